@@ -1,0 +1,52 @@
+"""Batched model-based planners for POMP: D3P and the paper's baselines, on a shared planning problem."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sb3_pomp.planning.base import BasePlanner, rollout_cost
+from sb3_pomp.planning.d3p import D3PPlanner, d3p_backward_pass, d3p_forward_pass
+from sb3_pomp.planning.gradient import GradientPlanner
+from sb3_pomp.planning.problem import PlanningProblem, PlanResult, Trajectory
+from sb3_pomp.planning.sampling import CEMPlanner, MPPIPlanner, RandomShootingPlanner
+
+#: Planner classes by name, for ``make_planner`` and the POMP agent's ``planner=`` argument.
+PLANNERS: dict[str, type[BasePlanner]] = {
+    "d3p": D3PPlanner,
+    "cem": CEMPlanner,
+    "mppi": MPPIPlanner,
+    "gradient": GradientPlanner,
+    "random_shooting": RandomShootingPlanner,
+}
+
+
+def make_planner(name: str, **kwargs: Any) -> BasePlanner:
+    """
+    Build a planner by name.
+
+    :param name: One of ``PLANNERS`` (``"d3p"``, ``"cem"``, ``"mppi"``, ``"gradient"``, ``"random_shooting"``).
+    :param kwargs: Passed to the planner's constructor (e.g. ``horizon``, ``n_iterations``, ``budget``).
+    :return: The planner.
+    """
+    key = name.lower()
+    if key not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; choose one of {sorted(PLANNERS)}")
+    return PLANNERS[key](**kwargs)
+
+
+__all__ = [
+    "PLANNERS",
+    "BasePlanner",
+    "CEMPlanner",
+    "D3PPlanner",
+    "GradientPlanner",
+    "MPPIPlanner",
+    "PlanResult",
+    "PlanningProblem",
+    "RandomShootingPlanner",
+    "Trajectory",
+    "d3p_backward_pass",
+    "d3p_forward_pass",
+    "make_planner",
+    "rollout_cost",
+]

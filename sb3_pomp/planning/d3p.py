@@ -1,0 +1,500 @@
+"""
+D3P: Deep Differential Dynamic Programming (Sec. 4.1, Algorithm 1, App. C.1 and App. E of the POMP paper).
+
+Notation (paper, App. E): at step ``h`` of the rolled plan, ``b = Q_a(x_h, a_h)`` (``[m]``) and
+``Q_x(x_h, a_h)`` (``[n]``) are the derivatives of the return-to-go ``Q_h = r(x_h, a_h) + gamma V(x_{h+1})``.
+With the maximum expected improvement ``Delta = V_max - Q`` (so ``Q - V_max = -Delta``), Eq. 14 with the
+regularised inverse of the rank-one ``b b^T`` reads::
+
+    u   = b / (||b||^2 + lambda),        lambda = reg * clamp(||b||, 1, 1000)
+    k   = (Q - V_max) u = -Delta u       (Eq. 14, first line)
+    K   = u Q_x^T                        (Eq. 14, second line; [m, n])
+
+and the action update of Eq. 3 / Eq. 15 is ``delta_a = -k - K delta_x = Delta u - u (Q_x . delta_x)``: the
+first part asks the linearised ``Q_h`` to rise by ``Delta``, the feedback part removes what the state change
+``delta_x`` caused by the earlier updates already delivers. Each part is clipped per dimension to
+``+-step_clip`` (as in the authors' code), the sum is clipped to ``[-1, 1]``, and the model is re-rolled.
+
+The value gradient handed back to the previous step is either the paper's Eq. 9 / Eq. 17,
+``V_x = Q_x - Q_a K = (1 - ||b||^2 / (||b||^2 + lambda)) Q_x``, which is almost exactly zero (so steps before
+the last only see their own reward), or, with ``value_gradient="backprop"``, the chain-rule gradient of the
+return-to-go, ``V_x = Q_x`` (the adjoint recursion; it equals autograd's gradient of the objective).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from sb3_pomp.planning.base import (
+    BasePlanner,
+    PlanOutcome,
+    rollout_cost,
+    row_has_nonfinite,
+    safe_objective,
+    select_plan,
+)
+from sb3_pomp.planning.problem import PlanningProblem, Trajectory
+
+VALUE_GRADIENTS = ("backprop", "paper")
+
+
+@dataclass
+class BackwardPass:
+    """
+    Per-step results of the D3P backward pass (lists indexed by the step ``h``).
+
+    :param q_a: ``Q_a(x_h, a_h)``, each ``[R, m]``.
+    :param q_x: ``Q_x(x_h, a_h)``, each ``[R, n]`` (zeros at ``h = 0``, where it is never used).
+    :param direction: ``u_h = Q_a / (||Q_a||^2 + lambda)``, each ``[R, m]``: ``k_h = -Delta u_h`` and
+        ``K_h = u_h Q_x^T``.
+    """
+
+    q_a: list[Tensor]
+    q_x: list[Tensor]
+    direction: list[Tensor]
+
+    def repeat(self, n: int) -> BackwardPass:
+        """Every row repeated ``n`` times (row ``b`` becomes rows ``b * n .. b * n + n - 1``)."""
+
+        def rep(tensors: list[Tensor]) -> list[Tensor]:
+            return [t.repeat_interleave(n, dim=0) for t in tensors]
+
+        return BackwardPass(rep(self.q_a), rep(self.q_x), rep(self.direction))
+
+
+def regularised_direction(q_a: Tensor, reg: float = 1e-3) -> Tensor:
+    """
+    ``u = b / (||b||^2 + lambda)`` with ``lambda = reg * clamp(||b||, 1, 1000)``: the regularised
+    pseudo-inverse of the rank-one ``b b^T`` applied to ``b`` (App. E, Eq. 14).
+
+    :param q_a: ``b = Q_a``, shape ``[R, m]``.
+    :param reg: The regulariser scale.
+    :return: ``u``, shape ``[R, m]`` (zero where ``b`` is zero).
+    """
+    norm = q_a.norm(dim=-1, keepdim=True)
+    lam = reg * norm.clamp(1.0, 1000.0)
+    return q_a / (norm.square() + lam)
+
+
+def _local_vjp(outputs: list[Tensor], inputs: list[Tensor], grad_outputs: list[Tensor]) -> list[Tensor]:
+    """Vector-Jacobian product of a step's local graph; unused inputs get zeros."""
+    grads = torch.autograd.grad(outputs, inputs, grad_outputs, allow_unused=True)
+    return [torch.zeros_like(x) if g is None else g for g, x in zip(grads, inputs)]
+
+
+def d3p_backward_pass(
+    trajectory: Trajectory, gamma: float, value_gradient: str = "backprop", reg: float = 1e-3
+) -> BackwardPass:
+    """
+    The D3P backward pass (Algorithm 1, lines 5-9) with vector-Jacobian products only.
+
+    Going from the last step back, for each step ``h`` one vector-Jacobian product of the step's local graph
+    gives (Eq. 4 and 5, Eq. 16 in vector form)::
+
+        Q_a = r_a + gamma V_x(x_{h+1}) f_a,     Q_x = r_x + gamma V_x(x_{h+1}) f_x
+
+    (``r`` is the step's objective term: the reward plus bonuses, or the terminal value at the last step,
+    where ``V_x`` is absent), then ``u_h`` (Eq. 14) and the ``V_x`` handed back (Eq. 9 / Eq. 17 for
+    ``"paper"``, ``V_x = Q_x`` for ``"backprop"``). Steps after a termination get zero derivatives.
+
+    :param trajectory: A plan rolled with ``graph="per_step"``.
+    :param gamma: Discount factor.
+    :param value_gradient: ``"backprop"`` or ``"paper"``.
+    :param reg: Regulariser scale of the rank-one inverse.
+    :return: Per-step ``Q_a``, ``Q_x`` and directions ``u``.
+    """
+    if value_gradient not in VALUE_GRADIENTS:
+        raise ValueError(f"value_gradient must be one of {VALUE_GRADIENTS}, got {value_gradient!r}")
+    horizon = len(trajectory.actions)
+    q_a_list: list[Tensor] = [torch.empty(0)] * horizon
+    q_x_list: list[Tensor] = [torch.empty(0)] * horizon
+    u_list: list[Tensor] = [torch.empty(0)] * horizon
+    v_x: Tensor | None = None
+    for h in reversed(range(horizon)):
+        x_h, a_h = trajectory.states[h], trajectory.actions[h]
+        alive = trajectory.alive[h][:, None] > 0
+        outputs = [trajectory.terms[h]]
+        grad_outputs = [trajectory.alive[h]]
+        if v_x is not None:
+            # Eq. 4 / 5: the V_x(f(x_h, a_h)) . f_a and . f_x products, masked after a termination.
+            alive_next = trajectory.alive[h + 1][:, None] > 0
+            outputs.append(trajectory.next_states[h])
+            grad_outputs.append(gamma * torch.where(alive_next, v_x, torch.zeros_like(v_x)))
+        inputs = [a_h, x_h] if h > 0 else [a_h]
+        grads = _local_vjp(outputs, inputs, grad_outputs)
+        q_a = torch.where(alive, grads[0], torch.zeros_like(grads[0]))
+        q_x = torch.where(alive, grads[1], torch.zeros_like(grads[1])) if h > 0 else torch.zeros_like(x_h)
+        u = regularised_direction(q_a, reg)  # Eq. 14 (App. E), regularised rank-one inverse
+        if value_gradient == "paper":
+            # Eq. 9 / Eq. 17: V_x = Q_x - Q_a K with K = u Q_x^T, i.e. (1 - Q_a . u) Q_x (almost zero).
+            v_x = (1.0 - (q_a * u).sum(-1, keepdim=True)) * q_x
+        else:
+            # Chain rule (adjoint recursion): the gradient of the return-to-go w.r.t. x_h, later actions fixed.
+            v_x = q_x
+        q_a_list[h], q_x_list[h], u_list[h] = q_a.detach(), q_x.detach(), u.detach()
+        v_x = v_x.detach()
+    return BackwardPass(q_a_list, q_x_list, u_list)
+
+
+def d3p_forward_pass(
+    problem: PlanningProblem,
+    obs: Tensor,
+    reference: Trajectory,
+    backward: BackwardPass,
+    step_size: StepSchedule,
+    step_clip: float,
+    feedback: bool,
+    graph: str = "per_step",
+) -> Trajectory:
+    """
+    The D3P forward pass (Algorithm 1, lines 10-14): update the actions one step after the other, each
+    from the new state reached with the already updated earlier actions (Eq. 3 / Eq. 15)::
+
+        delta_x_h = x'_h - x_h
+        delta_a_h = clip(Delta_h u_h) - clip(u_h (Q_x . delta_x_h))     (-k_h and -K_h delta_x_h)
+        a'_h = clip(a_h + delta_a_h, -1, 1),   x'_{h+1} = f(x'_h, a'_h)
+
+    :param problem: The planning problem.
+    :param obs: ``x_0``, shape ``[R, n]``.
+    :param reference: The plan the backward pass was taken on (``R`` rows).
+    :param backward: Its backward pass.
+    :param step_size: ``Delta`` per row and step.
+    :param step_clip: Per-dimension clip of each of the two parts of ``delta_a``.
+    :param feedback: Include the ``-K delta_x`` term (``False``: the no-feedback variant of Corollary 1).
+    :param graph: Graph mode of the new rollout (see :meth:`PlanningProblem.rollout`).
+    :return: The new trajectory.
+    """
+    ref_states = [x.detach() for x in reference.states]
+    ref_actions = [a.detach() for a in reference.actions]
+
+    def action_fn(h: int, x: Tensor) -> Tensor:
+        u = backward.direction[h]
+        delta = (step_size(h)[:, None] * u).clamp(-step_clip, step_clip)  # -k_h (Eq. 15), clipped
+        if feedback and h > 0:
+            delta_x = x.detach() - ref_states[h]
+            correction = -u * (backward.q_x[h] * delta_x).sum(-1, keepdim=True)  # -K_h delta_x_h (Eq. 15)
+            delta = delta + correction.clamp(-step_clip, step_clip)
+        return (ref_actions[h] + delta).clamp(-1.0, 1.0)
+
+    return problem.rollout(obs, len(ref_actions), action_fn, graph)
+
+
+class StepSchedule:
+    """
+    ``Delta`` per row at every (iteration, step): ``max(Delta_0 * decay^t, floor)``.
+
+    ``t`` counts time steps over all iterations (``decay_mode="step"``, the authors' "legacy" option:
+    ``t = i * H + h``) or iterations (``decay_mode="iteration"``: ``t = i``).
+
+    :param base: ``Delta_0`` per row, shape ``[R]``.
+    :param iteration: The iteration ``i``.
+    :param horizon: ``H``.
+    :param decay: Decay factor per time step or iteration.
+    :param decay_mode: ``"step"`` or ``"iteration"``.
+    :param floor: Lower bound of ``Delta``.
+    """
+
+    def __init__(self, base: Tensor, iteration: int, horizon: int, decay: float, decay_mode: str, floor: float) -> None:
+        self.base = base
+        self.iteration = iteration
+        self.horizon = horizon
+        self.decay = decay
+        self.decay_mode = decay_mode
+        self.floor = floor
+
+    def exponent(self, h: int) -> int:
+        """The decay exponent at step ``h`` of this iteration."""
+        return self.iteration * self.horizon + h if self.decay_mode == "step" else self.iteration
+
+    def __call__(self, h: int) -> Tensor:
+        return (self.base * self.decay ** self.exponent(h)).clamp_min(self.floor)
+
+
+class D3PPlanner(BasePlanner):
+    """
+    The D3P planner of POMP (Algorithm 1), batched over observations x step sizes.
+
+    The initial plan is the proposal rolled through the model (``init="policy"``) or uniform random actions
+    (``init="random"``, the paper's "RAND" ablation). Each iteration runs :func:`d3p_backward_pass` and
+    :func:`d3p_forward_pass`. The maximum expected improvement ``Delta`` is searched over a grid of
+    ``n_step_sizes`` log-spaced values in ``[min_improvement, max_improvement]`` (App. C.1), as parallel copies
+    in one batch of ``B * n_step_sizes`` rows:
+
+    * ``search="parallel"`` (the paper's): every copy keeps its own ``Delta`` and plan through all iterations;
+      at the end one copy is selected.
+    * ``search="line"`` (a faster variant): one backward pass per iteration on the current plan, the forward
+      pass tried for every ``Delta``, and the best result (if better) becomes the current plan: a per-iteration
+      line search. One backward pass instead of ``n_step_sizes`` per iteration.
+
+    Selection (``search="parallel"``): the candidates are the copies' final plans (or, with ``keep_best``,
+    each copy's best iterate) plus, with ``never_worse``, the initial plan. Deterministic calls take the
+    argmax of the objective; stochastic calls draw from ``softmax(improvement / temperature)`` as in the
+    authors' code (improvement = objective - initial objective). ``search="line"`` always keeps the best.
+
+    :param horizon: Plan length ``H``.
+    :param n_iterations: ``N_d``, the number of backward/forward iterations.
+    :param n_step_sizes: Size of the ``Delta`` grid (the paper: 64).
+    :param min_improvement: Smallest ``Delta`` of the grid.
+    :param max_improvement: Largest ``Delta`` of the grid (the paper's "maximum expected improvement").
+    :param step_clip: Per-dimension clip of each part of the action update, in the ``[-1, 1]`` action units
+        (the authors clip to ``0.025 * action_scale`` with ``action_scale = (high - low) / 2``, which is 1 here).
+    :param decay: ``Delta`` decay factor.
+    :param decay_mode: ``"step"`` (decay after every time step, the authors' default) or ``"iteration"``.
+    :param decay_floor: Lower bound of the decayed ``Delta``.
+    :param feedback: Use the feedback term ``-K delta_x`` (Eq. 3 / 15).
+    :param value_gradient: ``"backprop"`` (chain-rule ``V_x``) or ``"paper"`` (Eq. 9).
+    :param init: ``"policy"`` or ``"random"``.
+    :param search: ``"parallel"`` or ``"line"``.
+    :param keep_best: With ``search="parallel"``, select among each copy's best iterate instead of its last one.
+    :param temperature: Softmax temperature of the stochastic selection.
+    :param reg: Regulariser scale ``lambda = reg * clamp(||Q_a||, 1, 1000)``.
+    :param budget: Model evaluations per observation; if given, ``n_iterations`` becomes the largest count
+        that fits.
+    :param never_worse: Keep the initial plan as a candidate.
+    """
+
+    needs_grad = True
+
+    def __init__(
+        self,
+        horizon: int = 4,
+        n_iterations: int = 10,
+        n_step_sizes: int = 64,
+        min_improvement: float = 0.01,
+        max_improvement: float = 20.0,
+        step_clip: float = 0.025,
+        decay: float = 0.9,
+        decay_mode: str = "step",
+        decay_floor: float = 0.01,
+        feedback: bool = False,
+        value_gradient: str = "backprop",
+        init: str = "policy",
+        search: str = "parallel",
+        keep_best: bool = True,
+        temperature: float = 1.0,
+        reg: float = 1e-3,
+        budget: int | None = None,
+        never_worse: bool = True,
+    ) -> None:
+        super().__init__(horizon=horizon, budget=budget, never_worse=never_worse)
+        if value_gradient not in VALUE_GRADIENTS:
+            raise ValueError(f"value_gradient must be one of {VALUE_GRADIENTS}, got {value_gradient!r}")
+        if init not in ("policy", "random"):
+            raise ValueError(f"init must be 'policy' or 'random', got {init!r}")
+        if search not in ("parallel", "line"):
+            raise ValueError(f"search must be 'parallel' or 'line', got {search!r}")
+        if decay_mode not in ("step", "iteration"):
+            raise ValueError(f"decay_mode must be 'step' or 'iteration', got {decay_mode!r}")
+        if n_step_sizes < 1 or n_iterations < 0:
+            raise ValueError("n_step_sizes must be >= 1 and n_iterations >= 0")
+        if not 0.0 < min_improvement <= max_improvement:
+            raise ValueError("need 0 < min_improvement <= max_improvement")
+        if temperature <= 0.0:
+            raise ValueError("temperature must be > 0")
+        self.n_step_sizes = int(n_step_sizes)
+        self.min_improvement = float(min_improvement)
+        self.max_improvement = float(max_improvement)
+        self.step_clip = float(step_clip)
+        self.decay = float(decay)
+        self.decay_mode = decay_mode
+        self.decay_floor = float(decay_floor)
+        self.feedback = feedback
+        self.value_gradient = value_gradient
+        self.init = init
+        self.search = search
+        self.keep_best = keep_best
+        self.temperature = float(temperature)
+        self.reg = float(reg)
+        self.n_iterations = int(n_iterations) if budget is None else self._iterations_for_budget(budget)
+
+    # ----------------------------------------------------------------------------------------------- budget
+    def _cost_of(self, n_iterations: int) -> int:
+        """Model evaluations per observation for ``n_iterations`` iterations."""
+        c, s, n = rollout_cost(self.horizon), self.n_step_sizes, n_iterations
+        if n == 0:
+            return c
+        if self.search == "parallel":
+            # Initial rollout; first backward shared by all copies (they are identical); S forwards per
+            # iteration; S backwards per later iteration.
+            return c * (1 + 1 + s + (n - 1) * 2 * s)
+        # Initial rollout; per iteration one backward and S forwards; later iterations re-roll the chosen plan.
+        return c * (1 + n * (1 + s) + (n - 1))
+
+    def _iterations_for_budget(self, budget: int) -> int:
+        n = 0
+        while self._cost_of(n + 1) <= budget:
+            n += 1
+        return n
+
+    def cost(self, deterministic: bool = True) -> int:
+        return self._cost_of(self.n_iterations)
+
+    def step_size_grid(self, like: Tensor) -> Tensor:
+        """The ``Delta`` grid (log-spaced, ``[n_step_sizes]``); a single value is ``max_improvement``."""
+        if self.n_step_sizes == 1:
+            return torch.full((1,), self.max_improvement, device=like.device, dtype=like.dtype)
+        return torch.logspace(
+            math.log10(self.min_improvement),
+            math.log10(self.max_improvement),
+            self.n_step_sizes,
+            device=like.device,
+            dtype=like.dtype,
+        )
+
+    # ---------------------------------------------------------------------------------------------- helpers
+    def _schedule(self, base: Tensor, iteration: int) -> StepSchedule:
+        return StepSchedule(base, iteration, self.horizon, self.decay, self.decay_mode, self.decay_floor)
+
+    def _initial_plan(
+        self, obs: Tensor, problem: PlanningProblem, generator: torch.Generator | None
+    ) -> tuple[Trajectory, Tensor]:
+        """The initial trajectory (per-step graph) and the fallback plan."""
+        if self.init == "policy":
+            trajectory = problem.proposal_plan(obs, self.horizon, graph="per_step")
+            return trajectory, trajectory.stacked_actions()
+        with torch.no_grad():
+            first = problem.propose(obs)  # only for the fallback
+        m_dim = first.shape[-1]
+        plan = torch.rand(self.horizon, m_dim, generator=generator, device=obs.device, dtype=obs.dtype) * 2 - 1
+        trajectory = problem.rollout(obs, self.horizon, lambda h, _x: plan[h].expand(obs.shape[0], -1), "per_step")
+        fallback = torch.zeros(obs.shape[0], self.horizon, m_dim, device=obs.device, dtype=obs.dtype)
+        fallback[:, 0] = first
+        return trajectory, fallback
+
+    def _backward(self, trajectory: Trajectory, problem: PlanningProblem) -> BackwardPass:
+        return d3p_backward_pass(trajectory, problem.gamma, self.value_gradient, self.reg)
+
+    def _forward(
+        self,
+        problem: PlanningProblem,
+        obs: Tensor,
+        reference: Trajectory,
+        backward: BackwardPass,
+        schedule: StepSchedule,
+        graph: str,
+    ) -> Trajectory:
+        with self._maybe_no_grad(graph == "auto"):
+            return d3p_forward_pass(
+                problem, obs, reference, backward, schedule, self.step_clip, self.feedback, graph=graph
+            )
+
+    # ------------------------------------------------------------------------------------------------ search
+    def _plan(
+        self, obs: Tensor, problem: PlanningProblem, deterministic: bool, generator: torch.Generator | None
+    ) -> PlanOutcome:
+        obs = obs.detach()
+        initial, fallback = self._initial_plan(obs, problem, generator)
+        initial_objective = initial.objective.detach()
+        initial_actions = initial.stacked_actions()
+        nonfinite = ~torch.isfinite(initial_objective)
+        if self.n_iterations == 0:
+            zeros = torch.zeros_like(initial_objective)
+            return PlanOutcome(
+                initial_actions, initial_objective, initial_objective, fallback, nonfinite, self.cost(),
+                {"step_size": zeros},
+            )  # fmt: skip
+        if self.search == "parallel":
+            actions, objective, step, bad = self._parallel_search(obs, problem, initial, deterministic, generator)
+        else:
+            actions, objective, step, bad = self._line_search(obs, problem, initial)
+        return PlanOutcome(
+            actions, objective, initial_objective, fallback, nonfinite | bad, self.cost(), {"step_size": step}
+        )
+
+    def _parallel_search(
+        self,
+        obs: Tensor,
+        problem: PlanningProblem,
+        initial: Trajectory,
+        deterministic: bool,
+        generator: torch.Generator | None,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The paper's search: ``n_step_sizes`` copies, each with its own ``Delta``, through all iterations."""
+        batch, s = obs.shape[0], self.n_step_sizes
+        grid = self.step_size_grid(obs)
+        base = grid.repeat(batch)  # row b * S + j has Delta_0 = grid[j]
+        obs_rep = obs.repeat_interleave(s, dim=0)
+        backward = self._backward(initial, problem).repeat(s)  # identical copies: one shared backward pass
+        reference = _repeat_trajectory(initial, s)
+        nonfinite = torch.zeros(batch, dtype=torch.bool, device=obs.device)
+        best_objective = torch.full((batch * s,), -math.inf, device=obs.device, dtype=obs.dtype)
+        best_actions = reference.stacked_actions()
+        for i in range(self.n_iterations):
+            last = i == self.n_iterations - 1
+            if i > 0:
+                backward = self._backward(reference, problem)
+            reference = self._forward(
+                problem, obs_rep, reference, backward, self._schedule(base, i), "auto" if last else "per_step"
+            )
+            objective = reference.objective.detach()
+            nonfinite = nonfinite | row_has_nonfinite(objective, batch)
+            if self.keep_best or last:
+                safe = safe_objective(objective)
+                better = (safe > best_objective) if self.keep_best else torch.ones_like(safe, dtype=torch.bool)
+                best_objective = torch.where(better, safe, best_objective)
+                best_actions = torch.where(better[:, None, None], reference.stacked_actions(), best_actions)
+        cand_actions = best_actions.reshape(batch, s, self.horizon, -1)
+        cand_objective = best_objective.reshape(batch, s)
+        cand_steps = grid.expand(batch, s)
+        initial_objective = initial.objective.detach()
+        if self.never_worse:
+            cand_actions = torch.cat([initial.stacked_actions()[:, None], cand_actions], dim=1)
+            cand_objective = torch.cat([initial_objective[:, None], cand_objective], dim=1)
+            cand_steps = torch.cat([torch.zeros_like(cand_steps[:, :1]), cand_steps], dim=1)
+        scores = cand_objective - initial_objective[:, None]
+        actions, objective, index = select_plan(
+            cand_actions, cand_objective, deterministic, scores, self.temperature, generator
+        )
+        return actions, objective, cand_steps.gather(1, index[:, None]).squeeze(1), nonfinite
+
+    def _line_search(
+        self, obs: Tensor, problem: PlanningProblem, initial: Trajectory
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The faster variant: one backward pass per iteration and a line search over ``Delta``."""
+        batch, s = obs.shape[0], self.n_step_sizes
+        grid = self.step_size_grid(obs)
+        base = grid.repeat(batch)
+        obs_rep = obs.repeat_interleave(s, dim=0)
+        current = initial
+        current_actions = initial.stacked_actions()
+        current_objective = safe_objective(initial.objective.detach())
+        chosen_step = torch.zeros_like(current_objective)
+        nonfinite = torch.zeros(batch, dtype=torch.bool, device=obs.device)
+        for i in range(self.n_iterations):
+            if i > 0:
+                plan = current_actions
+                current = problem.rollout(obs, self.horizon, lambda h, _x, p=plan: p[:, h], "per_step")
+            backward = self._backward(current, problem).repeat(s)
+            trials = self._forward(
+                problem, obs_rep, _repeat_trajectory(current, s), backward, self._schedule(base, i), "auto"
+            )
+            objective = trials.objective.detach()
+            nonfinite = nonfinite | row_has_nonfinite(objective, batch)
+            trial_actions = trials.stacked_actions().reshape(batch, s, self.horizon, -1)
+            plan, trial_objective, index = select_plan(trial_actions, objective.reshape(batch, s), True)
+            trial_objective = safe_objective(trial_objective)
+            adopt = trial_objective > current_objective if self.never_worse else torch.isfinite(trial_objective)
+            current_actions = torch.where(adopt[:, None, None], plan, current_actions)
+            current_objective = torch.where(adopt, trial_objective, current_objective)
+            chosen_step = torch.where(adopt, grid[index], chosen_step)
+        return current_actions, current_objective, chosen_step, nonfinite
+
+
+def _repeat_trajectory(trajectory: Trajectory, n: int) -> Trajectory:
+    """A detached copy of a trajectory with every row repeated ``n`` times (states and actions only)."""
+
+    def rep(tensors: list[Tensor]) -> list[Tensor]:
+        return [t.detach().repeat_interleave(n, dim=0) for t in tensors]
+
+    return Trajectory(
+        states=rep(trajectory.states),
+        actions=rep(trajectory.actions),
+        terms=[],
+        next_states=[],
+        alive=rep(trajectory.alive),
+        objective=trajectory.objective.detach().repeat_interleave(n, dim=0),
+    )

@@ -1,0 +1,234 @@
+"""The planning problem shared by every planner, and the result every planner returns."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+DynamicsFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+ValueFn = Callable[[Tensor, Tensor], Tensor]
+ProposalFn = Callable[[Tensor], Tensor]
+TerminationFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+LogProbFn = Callable[[Tensor, Tensor], Tensor]
+ActionFn = Callable[[int, Tensor], Tensor]
+
+
+@dataclass
+class PlanResult:
+    """
+    What a planner returns for a batch of ``B`` observations.
+
+    :param actions: The chosen plans, shape ``[B, H, m]``, inside ``[-1, 1]``.
+    :param objective: The planning objective of ``actions`` as computed while planning, shape ``[B]``.
+    :param initial_objective: The objective of the initial plan (the proposal's plan), shape ``[B]``.
+    :param n_fallback: Number of observations (0-dim ``long`` tensor) that fell back to the proposal's
+        first action because a model, critic or proposal output was non-finite.
+    :param diagnostics: Extra per-observation (``[B]``) or scalar (0-dim) tensors, e.g. ``improvement``,
+        ``step_size``, ``model_evals``, ``fallback``.
+    """
+
+    actions: Tensor
+    objective: Tensor
+    initial_objective: Tensor
+    n_fallback: Tensor
+    diagnostics: dict[str, Tensor] = field(default_factory=dict)
+
+    @property
+    def first_action(self) -> Tensor:
+        """The action to execute now, shape ``[B, m]``."""
+        return self.actions[:, 0]
+
+
+@dataclass
+class Trajectory:
+    """
+    One rolled-out plan, kept step by step so that planners can take per-step vector-Jacobian products.
+
+    :param states: ``x_0 .. x_{H-1}``, each ``[B, n]``.
+    :param actions: ``a_0 .. a_{H-1}``, each ``[B, m]``.
+    :param terms: The per-step objective terms (reward plus bonuses for ``h < H-1``, terminal value plus
+        bonuses at ``h = H-1``), unmasked and undiscounted, each ``[B]``.
+    :param next_states: The dynamics outputs ``f(x_h, a_h)`` for ``h < H-1``, each ``[B, n]`` (kept with
+        their graph so that ``f_x`` and ``f_a`` products can be taken).
+    :param alive: ``m_0 .. m_{H-1}``, float masks ``[B]``: 1 while no termination happened before step h.
+    :param objective: The discounted, masked sum of the terms, ``[B]``; NaN where a state reached before a
+        termination is non-finite.
+    """
+
+    states: list[Tensor]
+    actions: list[Tensor]
+    terms: list[Tensor]
+    next_states: list[Tensor]
+    alive: list[Tensor]
+    objective: Tensor
+
+    def stacked_actions(self) -> Tensor:
+        """The plan as one ``[B, H, m]`` tensor (detached)."""
+        return torch.stack([a.detach() for a in self.actions], dim=1)
+
+
+class PlanningProblem:
+    """
+    The finite-horizon planning objective of POMP/D3P.
+
+    For a plan ``a_0 .. a_{H-1}`` from ``x_0``, with ``x_{h+1} = f(x_h, a_h)``::
+
+        J = sum_{h < H-1} gamma^h m_h (r(x_h, a_h) + e_h) + gamma^{H-1} m_{H-1} (Q(x_{H-1}, a_{H-1}) + e_{H-1})
+            + conservative_coef * log_prob(x_0, a_0)
+
+    where ``m_h`` is 1 until a transition before step ``h`` terminated (the terminal transition's own reward
+    still counts; later rewards and the terminal value are masked out) and ``e_h = -entropy_coef *
+    log_prob(x_h, a_h)`` is the entropy bonus of the authors' training-mode objective (off by default).
+    The conservative term (Sec. 4.2 of the paper) is only added when ``conservative_coef != 0``.
+
+    :param dynamics: ``(obs [B, n], act [B, m]) -> (next_obs [B, n], reward [B])``, differentiable.
+    :param terminal_value: ``(obs [B, n], act [B, m]) -> value [B]`` (the critic at the last step).
+        ``[B, 1]`` outputs are accepted and flattened.
+    :param proposal: ``obs [B, n] -> act [B, m]`` in ``[-1, 1]`` (the policy; its outputs are clamped to
+        ``[-1, 1]``). It may be stochastic; it is called once per step of the initial rollout.
+    :param gamma: Discount factor.
+    :param termination: Optional ``(obs, act, next_obs) -> bool [B]``; treated as non-differentiable.
+    :param log_prob: Optional ``(obs, act) -> [B]`` log-density of the policy, needed by the conservative
+        term and the entropy bonus. It must stay finite on the closed box ``[-1, 1]^m`` (clip inside it
+        if it inverts a tanh), otherwise the observation falls back to the proposal.
+    :param conservative_coef: Weight ``c`` of the conservative term ``c * log_prob(x_0, a_0)``.
+    :param entropy_coef: Weight ``alpha`` of the per-step entropy bonus ``-alpha * log_prob(x_h, a_h)``.
+    """
+
+    def __init__(
+        self,
+        dynamics: DynamicsFn,
+        terminal_value: ValueFn,
+        proposal: ProposalFn,
+        gamma: float = 0.99,
+        termination: TerminationFn | None = None,
+        log_prob: LogProbFn | None = None,
+        conservative_coef: float = 0.0,
+        entropy_coef: float = 0.0,
+    ) -> None:
+        if (conservative_coef != 0.0 or entropy_coef != 0.0) and log_prob is None:
+            raise ValueError("conservative_coef and entropy_coef need a log_prob function")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
+        self.dynamics = dynamics
+        self.terminal_value = terminal_value
+        self.proposal = proposal
+        self.gamma = float(gamma)
+        self.termination = termination
+        self.log_prob = log_prob
+        self.conservative_coef = float(conservative_coef)
+        self.entropy_coef = float(entropy_coef)
+
+    def propose(self, obs: Tensor) -> Tensor:
+        """One proposal action per row, clamped to ``[-1, 1]``."""
+        return self.proposal(obs).clamp(-1.0, 1.0)
+
+    def stage(self, step: int, horizon: int, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """
+        The objective term of one step, and the transition out of it.
+
+        :param step: The step index ``h``.
+        :param horizon: The plan length ``H``.
+        :param obs: ``x_h``, shape ``[B, n]``.
+        :param act: ``a_h``, shape ``[B, m]``.
+        :return: ``(term [B], next_obs [B, n] or None, done [B] bool or None)``; the transition is None at
+            the last step (where the term is the terminal value), ``done`` is None without a termination
+            function.
+        """
+        batch = obs.shape[0]
+        next_obs: Tensor | None = None
+        done: Tensor | None = None
+        if step < horizon - 1:
+            next_obs, reward = self.dynamics(obs, act)
+            term = reward.reshape(batch)
+            if self.termination is not None:
+                done = self.termination(obs, act, next_obs).reshape(batch).to(torch.bool)
+        else:
+            term = self.terminal_value(obs, act).reshape(batch)
+        if self.entropy_coef != 0.0 or (step == 0 and self.conservative_coef != 0.0):
+            assert self.log_prob is not None
+            log_p = self.log_prob(obs, act).reshape(batch)
+            if self.entropy_coef != 0.0:
+                term = term - self.entropy_coef * log_p
+            if step == 0 and self.conservative_coef != 0.0:
+                term = term + self.conservative_coef * log_p
+        return term, next_obs, done
+
+    def rollout(self, obs: Tensor, horizon: int, action_fn: ActionFn, graph: str = "auto") -> Trajectory:
+        """
+        Roll a plan through the model, step by step.
+
+        :param obs: ``x_0``, shape ``[B, n]``.
+        :param horizon: ``H >= 1``.
+        :param action_fn: ``(h, x_h) -> a_h``; called once per step, in order.
+        :param graph: ``"auto"``: whatever graph the current grad mode builds. ``"per_step"``: every ``x_h``
+            and ``a_h`` is a fresh leaf that requires grad (the graph is cut between steps), so that
+            ``terms[h]`` and ``next_states[h]`` hold exactly the local graph of step ``h`` and
+            vector-Jacobian products give ``r_x, r_a, f_x, f_a`` products. ``"actions"``: every ``a_h`` is a
+            fresh leaf that requires grad and the states keep their graph through the whole trajectory.
+        :return: The trajectory.
+        """
+        if graph not in ("auto", "per_step", "actions"):
+            raise ValueError(f"unknown graph mode {graph!r}")
+        states: list[Tensor] = []
+        actions: list[Tensor] = []
+        terms: list[Tensor] = []
+        next_states: list[Tensor] = []
+        alive: list[Tensor] = []
+        alive_h = torch.ones(obs.shape[0], dtype=obs.dtype, device=obs.device)
+        objective = torch.zeros_like(alive_h)
+        states_ok = torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device)
+        x = obs
+        for step in range(horizon):
+            a = action_fn(step, x)
+            if graph == "per_step":
+                x = x.detach().requires_grad_(True)
+            if graph != "auto":
+                a = a.detach().requires_grad_(True)
+            term, next_x, done = self.stage(step, horizon, x, a)
+            states.append(x)
+            actions.append(a)
+            terms.append(term)
+            alive.append(alive_h)
+            # Masked with `where`, not a product, so that non-finite values after a termination are ignored.
+            objective = objective + (self.gamma**step) * torch.where(alive_h > 0, term, torch.zeros_like(term))
+            if next_x is not None:
+                next_states.append(next_x)
+                states_ok = states_ok & (torch.isfinite(next_x.detach()).all(dim=-1) | (alive_h == 0))
+                if done is not None:
+                    alive_h = alive_h * (~done).to(alive_h.dtype)
+                x = next_x
+        # A non-finite model state on the live part of the plan makes the objective non-finite too, even where
+        # the reward and value happen to stay finite: the plan cannot be trusted.
+        objective = torch.where(states_ok, objective, torch.full_like(objective, math.nan))
+        return Trajectory(states, actions, terms, next_states, alive, objective)
+
+    def evaluate(self, obs: Tensor, actions: Tensor) -> Tensor:
+        """
+        The planning objective of given plans.
+
+        :param obs: ``x_0``, shape ``[B, n]``.
+        :param actions: Plans, shape ``[B, H, m]`` (not clamped here).
+        :return: The objective, shape ``[B]``.
+        """
+        return self.rollout(obs, actions.shape[1], lambda h, _x: actions[:, h]).objective
+
+    def proposal_plan(self, obs: Tensor, horizon: int, graph: str = "auto") -> Trajectory:
+        """
+        The proposal's plan: the proposal rolled through the dynamics for ``horizon`` steps.
+
+        :param obs: ``x_0``, shape ``[B, n]``.
+        :param horizon: ``H``.
+        :param graph: See :meth:`rollout`.
+        :return: The trajectory (its actions are detached from the proposal's parameters).
+        """
+
+        def action_fn(_h: int, x: Tensor) -> Tensor:
+            with torch.no_grad():
+                return self.propose(x.detach())
+
+        return self.rollout(obs, horizon, action_fn, graph)

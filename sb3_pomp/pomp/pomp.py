@@ -1,0 +1,580 @@
+"""POMP: Policy Optimization with Model Planning (Algorithm 2 of the paper) as an SB3 off-policy algorithm."""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wrapper
+
+from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
+from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.pomp.losses import TerminationFn, maac_actor_loss, sac_critic_loss
+from sb3_pomp.pomp.policies import MlpPolicy, POMPPolicy
+from sb3_pomp.termination import termination_fn_for_env
+
+SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
+logger = logging.getLogger(__name__)
+
+RolloutLength = int | tuple[int, int, int, int]
+
+
+def rollout_length_at(schedule: RolloutLength, timestep: int) -> int:
+    """
+    MBPO-style linear rollout-length schedule.
+
+    :param schedule: A constant length, or ``(start_timestep, end_timestep, min_length, max_length)``:
+        ``min_length`` until ``start_timestep``, then linear up to ``max_length`` at ``end_timestep``.
+    :param timestep: Current number of environment steps.
+    :return: The rollout length (>= 1).
+    """
+    if isinstance(schedule, int):
+        return schedule
+    start, end, low, high = schedule
+    frac = float(np.clip((timestep - start) / max(end - start, 1), 0.0, 1.0))
+    return int(round(low + frac * (high - low)))
+
+
+def _validate_rollout_length(schedule: Any) -> RolloutLength:
+    if isinstance(schedule, (int, np.integer)) and int(schedule) >= 1:
+        return int(schedule)
+    if isinstance(schedule, (list, tuple)) and len(schedule) == 4:
+        start, end, low, high = (int(v) for v in schedule)
+        if end >= start >= 0 and high >= low >= 1:
+            return (start, end, low, high)
+    raise ValueError(
+        f"rollout_length must be an int >= 1 or (start_timestep, end_timestep, min_length, max_length) with "
+        f"end >= start >= 0 and max >= min >= 1, got {schedule!r}."
+    )
+
+
+def _check_observation_space(space: spaces.Space) -> None:
+    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+        raise ValueError(
+            f"POMP needs a flat 1-D Box observation space, got {space}. Flatten Dict observations with "
+            "gymnasium.wrappers.FlattenObservation; image observations are not supported by the dynamics model."
+        )
+
+
+class POMP(OffPolicyAlgorithm):
+    """
+    Policy Optimization with Model Planning (POMP) with the D3P planner.
+
+    Paper: "Making Better Decision by Directly Planning in Continuous Control" (ICLR 2023), Algorithm 2.
+    A probabilistic ensemble learns dynamics and reward from real data (retrained every ``model_train_freq``
+    steps), branched model rollouts fill a model buffer, a SAC twin critic learns from batches mixing real
+    and model data (``real_ratio`` real), the actor is trained with the MAAC pathwise loss through the model
+    over ``horizon`` steps, and decisions are refined by a planner (D3P by default) at decision time.
+
+    :param policy: The policy model to use (``"MlpPolicy"`` or a :class:`POMPPolicy` subclass).
+    :param env: The environment to learn from (Box actions, flat Box observations).
+    :param learning_rate: Actor, critic and temperature learning rate (3e-4 in the paper).
+    :param buffer_size: Real replay buffer size.
+    :param learning_starts: Random-action warm-up steps before the first model fit and update
+        (5000 in the authors' code).
+    :param batch_size: Critic minibatch size (256).
+    :param tau: Soft update coefficient of the target critic.
+    :param gamma: Discount factor.
+    :param train_freq: Update the agent every ``train_freq`` steps (SB3 semantics).
+    :param n_policy_updates: N_p, critic updates and actor updates per environment step (10).
+    :param action_noise: Action noise for exploration (usually ``None``).
+    :param replay_buffer_class: Real replay buffer class (must keep ``next_observations``).
+    :param replay_buffer_kwargs: Keyword arguments of the real replay buffer.
+    :param ent_coef: Entropy temperature, ``"auto"`` / ``"auto_0.1"`` to learn it, or a float.
+    :param target_update_interval: Target critic update interval in gradient steps.
+    :param target_entropy: Target entropy for the automatic temperature (``"auto"``: -dim(A)).
+    :param horizon: H, MAAC horizon of the actor loss (the planner has its own, default the same).
+    :param real_ratio: Fraction of real data in critic batches (0.05).
+    :param actor_batch_size: Real start states per MAAC actor update (``None``: ``batch_size``).
+    :param actor_grad_clip_value: Clip actor gradients by value (5.0 in the authors' code, ``None`` to disable).
+    :param actor_max_grad_norm: Also clip actor gradients by global norm (``None`` to disable).
+    :param model_train_freq: Refit the dynamics ensemble every this many environment steps (250).
+    :param n_ensemble: Ensemble members (7).
+    :param n_elites: Elite members (5).
+    :param model_hidden_sizes: Hidden layers of each member (4 x 200).
+    :param model_learning_rate: Ensemble Adam learning rate (1e-3).
+    :param model_batch_size: Ensemble minibatch size (256).
+    :param model_holdout_ratio: Holdout fraction for early stopping and elites (0.2).
+    :param model_max_holdout: Holdout cap (5000).
+    :param model_max_epochs: Cap on epochs per refit (``None``: MBPO early stopping only).
+    :param model_kwargs: Extra :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` arguments.
+    :param rollout_batch_size: Number of branched model rollouts started at each refit (100k).
+    :param rollout_length: Constant rollout length or ``(start_timestep, end_timestep, min_len, max_len)``.
+    :param model_buffer_retain: How many refits' worth of rollouts the model buffer keeps (4 = one MBPO
+        epoch of 1000 steps at ``model_train_freq=250``).
+    :param model_buffer_size: Explicit model buffer capacity (overrides ``model_buffer_retain``).
+    :param termination_fn: ``(obs, act, next_obs) -> bool`` tensor function for model rollouts; ``None``
+        looks one up for known envs and warns (assuming no termination) for unknown ones.
+    :param planner: Decision-time planner name (``"d3p"``, ``"cem"``, ``"mppi"``, ``"gradient"``,
+        ``"random_shooting"``) or ``None`` to act with the policy alone (MAAC).
+    :param planner_kwargs: Keyword arguments of the planner and of the decision rule (see
+        :class:`sb3_pomp.pomp.decision.PlannedDecision`).
+    :param stats_window_size: Window size for the rollout logging.
+    :param tensorboard_log: The log location for tensorboard (if None, no logging).
+    :param policy_kwargs: Additional arguments to be passed to the policy on creation.
+    :param verbose: Verbosity level: 0 no output, 1 info, 2 debug.
+    :param seed: Seed for the pseudo random generators.
+    :param device: Device (cpu, cuda, ...) on which the code should be run.
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    policy: POMPPolicy
+
+    def __init__(
+        self,
+        policy: str | type[POMPPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 5000,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        n_policy_updates: int = 10,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        horizon: int = 4,
+        real_ratio: float = 0.05,
+        actor_batch_size: int | None = None,
+        actor_grad_clip_value: float | None = 5.0,
+        actor_max_grad_norm: float | None = None,
+        model_train_freq: int = 250,
+        n_ensemble: int = 7,
+        n_elites: int = 5,
+        model_hidden_sizes: tuple[int, ...] | list[int] = (200, 200, 200, 200),
+        model_learning_rate: float = 1e-3,
+        model_batch_size: int = 256,
+        model_holdout_ratio: float = 0.2,
+        model_max_holdout: int = 5000,
+        model_max_epochs: int | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        rollout_batch_size: int = 100_000,
+        rollout_length: RolloutLength = 1,
+        model_buffer_retain: int = 4,
+        model_buffer_size: int | None = None,
+        termination_fn: TerminationFn | None = None,
+        planner: str | None = None,
+        planner_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps=-1,  # as many env steps as collected; train() multiplies by n_policy_updates
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            supported_action_spaces=(spaces.Box,),
+            support_multi_env=True,
+        )
+        self.target_entropy = target_entropy
+        self.log_ent_coef: th.Tensor | None = None
+        self.ent_coef = ent_coef
+        self.target_update_interval = target_update_interval
+        self.ent_coef_optimizer: th.optim.Adam | None = None
+        self.n_policy_updates = n_policy_updates
+        self.horizon = horizon
+        self.real_ratio = real_ratio
+        self.actor_batch_size = actor_batch_size
+        self.actor_grad_clip_value = actor_grad_clip_value
+        self.actor_max_grad_norm = actor_max_grad_norm
+        self.model_train_freq = model_train_freq
+        self.n_ensemble = n_ensemble
+        self.n_elites = n_elites
+        self.model_hidden_sizes = tuple(model_hidden_sizes)
+        self.model_learning_rate = model_learning_rate
+        self.model_batch_size = model_batch_size
+        self.model_holdout_ratio = model_holdout_ratio
+        self.model_max_holdout = model_max_holdout
+        self.model_max_epochs = model_max_epochs
+        self.model_kwargs = dict(model_kwargs or {})
+        self.rollout_batch_size = rollout_batch_size
+        self.rollout_length = rollout_length
+        self.model_buffer_retain = model_buffer_retain
+        self.model_buffer_size = model_buffer_size
+        self.termination_fn = termination_fn
+        self.planner = planner
+        self.planner_kwargs = dict(planner_kwargs or {})
+        # Counters that make a resumed run continue the same schedule (saved with the agent).
+        self._last_model_fit_timestep: int | None = None
+        self._n_model_fits = 0
+        self._last_fit_info: EnsembleFitInfo | None = None
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        vec_env = OffPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+        _check_observation_space(vec_env.observation_space)
+        return vec_env
+
+    def _check_hyperparameters(self) -> None:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"POMP: {msg}")
+
+        need(int(self.n_policy_updates) >= 1, f"n_policy_updates must be >= 1, got {self.n_policy_updates}.")
+        need(int(self.horizon) >= 1, f"horizon must be >= 1, got {self.horizon}.")
+        need(0.0 <= float(self.real_ratio) <= 1.0, f"real_ratio must be in [0, 1], got {self.real_ratio}.")
+        need(int(self.model_train_freq) >= 1, f"model_train_freq must be >= 1, got {self.model_train_freq}.")
+        need(int(self.rollout_batch_size) >= 1, f"rollout_batch_size must be >= 1, got {self.rollout_batch_size}.")
+        need(int(self.model_buffer_retain) >= 1, f"model_buffer_retain must be >= 1, got {self.model_buffer_retain}.")
+        need(
+            1 <= int(self.n_elites) <= int(self.n_ensemble),
+            f"n_elites must be in [1, n_ensemble={self.n_ensemble}], got {self.n_elites}.",
+        )
+        need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}.")
+        self.rollout_length = _validate_rollout_length(self.rollout_length)
+        if self.optimize_memory_usage:
+            raise ValueError("POMP: optimize_memory_usage=True is not supported (the model needs next_observations).")
+        _check_observation_space(self.observation_space)
+
+    def _dynamics_kwargs(self) -> dict[str, Any]:
+        return dict(
+            n_members=int(self.n_ensemble),
+            n_elites=int(self.n_elites),
+            hidden_sizes=tuple(self.model_hidden_sizes),
+            learning_rate=float(self.model_learning_rate),
+            batch_size=int(self.model_batch_size),
+            holdout_ratio=float(self.model_holdout_ratio),
+            max_holdout=int(self.model_max_holdout),
+            max_epochs=self.model_max_epochs,
+            **self.model_kwargs,
+        )
+
+    def _setup_model(self) -> None:
+        self._check_hyperparameters()
+        # Fused Adam (one kernel per step instead of one per parameter) unless the user chose otherwise.
+        self.policy_kwargs = {"optimizer_kwargs": {"fused": True}, **self.policy_kwargs}
+        self.policy_kwargs["dynamics_kwargs"] = self._dynamics_kwargs()
+        super()._setup_model()
+        self._create_aliases()
+        if self.target_entropy == "auto":
+            self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
+        else:
+            self.target_entropy = float(self.target_entropy)
+        if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
+            init_value = float(self.ent_coef.split("_")[1]) if "_" in self.ent_coef else 1.0
+            if init_value <= 0.0:
+                raise ValueError(f"POMP: the initial value of ent_coef must be > 0, got {self.ent_coef!r}.")
+            self.log_ent_coef = th.log(th.ones(1, device=self.device) * init_value).requires_grad_(True)
+            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
+        else:
+            self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        self.model_buffer = ModelReplayBuffer(
+            self._model_buffer_capacity(), self._obs_dim, self._action_dim, self.device
+        )
+        self._resolve_termination_fn()
+        self.set_planner(self.planner, **self.planner_kwargs)
+
+    def _create_aliases(self) -> None:
+        self.actor = self.policy.actor
+        self.critic = self.policy.critic
+        self.critic_target = self.policy.critic_target
+        self.dynamics: ProbabilisticEnsemble = self.policy.dynamics
+
+    @property
+    def _obs_dim(self) -> int:
+        return int(self.observation_space.shape[0])  # type: ignore[index]
+
+    @property
+    def _action_dim(self) -> int:
+        return int(self.action_space.shape[0])  # type: ignore[index]
+
+    def _model_buffer_capacity(self) -> int:
+        if self.model_buffer_size is not None:
+            return int(self.model_buffer_size)
+        max_len = self.rollout_length if isinstance(self.rollout_length, int) else self.rollout_length[3]
+        return int(self.rollout_batch_size) * int(max_len) * int(self.model_buffer_retain)
+
+    def _resolve_termination_fn(self) -> None:
+        if self.termination_fn is not None or self.env is None:
+            return
+        fn = termination_fn_for_env(self.env)
+        if fn is None:
+            env_id = self._env_id()
+            message = (
+                f"POMP: no termination function is known for env {env_id!r}; model rollouts, the MAAC loss and "
+                "the planner will assume episodes never terminate. If this env can terminate, pass "
+                "`termination_fn=fn` with fn(obs, action, next_obs) -> bool tensor."
+            )
+            warnings.warn(message, stacklevel=2)
+            logger.warning(message)
+        self.termination_fn = fn
+
+    def _env_id(self) -> str | None:
+        try:
+            spec = self.env.get_attr("spec")[0] if self.env is not None else None
+        except AttributeError:
+            spec = None
+        return getattr(spec, "id", None)
+
+    def set_planner(self, planner: str | None, **planner_kwargs: Any) -> None:
+        """
+        Attach (or, with ``None``, detach) the decision-time planner used by ``predict`` and data collection.
+
+        :param planner: Planner name or ``None``.
+        :param planner_kwargs: Planner and decision-rule keyword arguments.
+        """
+        self.planner = planner
+        self.planner_kwargs = dict(planner_kwargs)
+        if planner is None:
+            self.policy.planner = None
+            return
+        from sb3_pomp.pomp.decision import PlannedDecision
+
+        self.policy.planner = PlannedDecision(self, planner, **self.planner_kwargs)
+
+    # ------------------------------------------------------------------ learning
+    def _ent_coef(self) -> th.Tensor:
+        if self.log_ent_coef is not None:
+            return th.exp(self.log_ent_coef.detach())
+        return self.ent_coef_tensor
+
+    def _check_vec_normalize(self) -> None:
+        vec_norm = unwrap_vec_wrapper(self.env, VecNormalize) if self.env is not None else None
+        if vec_norm is not None and (vec_norm.norm_obs or vec_norm.norm_reward):  # type: ignore[union-attr]
+            raise ValueError(
+                "POMP standardises model inputs and targets itself and its termination functions need raw "
+                "observations: do not wrap the env in VecNormalize (or use norm_obs=False, norm_reward=False)."
+            )
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        result = super()._setup_learn(*args, **kwargs)
+        self._check_vec_normalize()
+        return result
+
+    def _real_view(self) -> RealBufferView:
+        assert isinstance(self.replay_buffer, ReplayBuffer)
+        return RealBufferView(self.replay_buffer, self.device)
+
+    def _model_fit_due(self) -> bool:
+        return (
+            not self.dynamics.is_fitted
+            or self._last_model_fit_timestep is None
+            or self.num_timesteps - self._last_model_fit_timestep >= self.model_train_freq
+        )
+
+    def train_dynamics(self) -> EnsembleFitInfo:
+        """Refit the ensemble on the whole real buffer (Algorithm 2, lines 5-9) and log what happened."""
+        data = self._real_view().all()
+        info = self.dynamics.fit(data.observations, data.actions, data.rewards, data.next_observations)
+        self._last_model_fit_timestep = self.num_timesteps
+        self._last_fit_info = info
+        if info.improved:
+            self._n_model_fits += 1
+        else:
+            warnings.warn(
+                f"POMP: the dynamics model was not updated at step {self.num_timesteps}: {info.message}. "
+                "Likely causes: NaN/inf or unnormalised huge rewards/observations, or a broken env wrapper.",
+                stacklevel=2,
+            )
+        self.logger.record("model/holdout_loss", info.holdout_loss)
+        self.logger.record("model/holdout_mse", info.holdout_mse)
+        self.logger.record("model/train_loss", info.train_loss)
+        self.logger.record("model/epochs", info.epochs)
+        self.logger.record("model/fit_seconds", info.seconds)
+        self.logger.record("model/n_fits", self._n_model_fits)
+        self.logger.record("model/elites", ",".join(str(e) for e in info.elites), exclude=("tensorboard",))
+        return info
+
+    @th.no_grad()
+    def generate_model_rollouts(self) -> int:
+        """
+        Branched rollouts from real states into the model buffer (Algorithm 2, line 10).
+
+        ``rollout_batch_size`` real start states, each rolled for the scheduled length through a random elite
+        (sampled from its Gaussian) with actions from the current stochastic policy. Rollouts that terminate
+        stop there. Returns the number of transitions added.
+        """
+        length = rollout_length_at(self.rollout_length, self.num_timesteps)
+        obs = self._real_view().sample(int(self.rollout_batch_size)).observations
+        with self.dynamics.frozen_elites():
+            added, n_bad = self._rollout(obs, length)
+        if n_bad:
+            logger.warning("POMP: %d model rollout transitions were non-finite and dropped.", n_bad)
+        self.logger.record("model/rollout_length", length)
+        self.logger.record("model/buffer_size", self.model_buffer.size())
+        return added
+
+    def _rollout(self, obs: th.Tensor, length: int) -> tuple[int, int]:
+        added, n_bad = 0, 0
+        for _ in range(length):
+            actions, _ = self.actor.action_log_prob(obs)
+            next_obs, rewards = self.dynamics.step_random_elite(obs, actions, sample=True)
+            if self.termination_fn is not None:
+                dones = self.termination_fn(obs, actions, next_obs)
+            else:
+                dones = th.zeros(obs.shape[0], dtype=th.bool, device=obs.device)
+            finite = th.isfinite(next_obs).all(dim=1) & th.isfinite(rewards)
+            keep = finite
+            n_bad += int((~finite).sum())
+            self.model_buffer.add(
+                TransitionBatch(obs[keep], actions[keep], rewards[keep], next_obs[keep], dones[keep].float())
+            )
+            added += int(keep.sum())
+            alive = keep & ~dones
+            if not bool(alive.any()):
+                break
+            obs = next_obs[alive]
+        return added, n_bad
+
+    def _sample_critic_batches(self, n_updates: int) -> list[TransitionBatch]:
+        """All critic batches of one ``train`` call at once: ``real_ratio`` real, the rest model data."""
+        n_real = int(round(self.batch_size * self.real_ratio))
+        if self.model_buffer.size() == 0:
+            n_real = self.batch_size
+        n_model = self.batch_size - n_real
+        parts = []
+        if n_real > 0:
+            parts.append(self._real_view().sample(n_real * n_updates).split(n_updates))
+        if n_model > 0:
+            parts.append(self.model_buffer.sample(n_model * n_updates).split(n_updates))
+        if len(parts) == 1:
+            return parts[0]
+        return [TransitionBatch.cat(r, m) for r, m in zip(*parts)]
+
+    def _actor_step(self, loss: th.Tensor) -> None:
+        params = list(self.actor.parameters())
+        self.actor.optimizer.zero_grad(set_to_none=True)
+        # Only the actor's parameters receive gradients: the model and the critic are left untouched.
+        loss.backward(inputs=params)
+        if self.actor_grad_clip_value is not None:
+            th.nn.utils.clip_grad_value_(params, self.actor_grad_clip_value)
+        if self.actor_max_grad_norm is not None:
+            th.nn.utils.clip_grad_norm_(params, self.actor_max_grad_norm)
+        self.actor.optimizer.step()
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """One POMP training phase: refit the model when due, then N_p critic and actor updates per env step."""
+        self.policy.set_training_mode(True)
+        if self._model_fit_due():
+            self.train_dynamics()
+            self.model_buffer.reset()
+            self.generate_model_rollouts()
+        elif self.model_buffer.size() == 0:
+            # E.g. right after load(): the model buffer is not saved, regenerate it from the restored model.
+            self.generate_model_rollouts()
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+
+        n_updates = int(gradient_steps) * int(self.n_policy_updates)
+        critic_batches = self._sample_critic_batches(n_updates)
+        actor_batch = int(self.actor_batch_size or self.batch_size)
+        actor_starts = self._real_view().sample(actor_batch * n_updates).observations.split(actor_batch)
+        with self.dynamics.frozen_elites():
+            self._policy_updates(critic_batches, actor_starts)
+
+    def _policy_updates(self, critic_batches: list[TransitionBatch], actor_starts: tuple[th.Tensor, ...]) -> None:
+        """N_p critic and MAAC actor updates per env step (Algorithm 2, lines 12-15)."""
+        n_updates = len(critic_batches)
+        critic_losses, actor_losses, ent_coefs, ent_coef_losses = [], [], [], []
+        for step in range(n_updates):
+            ent_coef = self._ent_coef()
+            ent_coefs.append(ent_coef)
+            critic_loss = sac_critic_loss(
+                critic_batches[step], self.actor, self.critic, self.critic_target, ent_coef, self.gamma
+            )
+            self.critic.optimizer.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            self.critic.optimizer.step()
+            critic_losses.append(critic_loss.detach())
+
+            actor_loss, log_prob = maac_actor_loss(
+                actor_starts[step],
+                self.actor,
+                self.critic,
+                self.dynamics,
+                self.termination_fn,
+                self.horizon,
+                self.gamma,
+                ent_coef,
+            )
+            self._actor_step(actor_loss)
+            actor_losses.append(actor_loss.detach())
+
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
+                self.ent_coef_optimizer.zero_grad(set_to_none=True)
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
+                ent_coef_losses.append(ent_coef_loss.detach())
+
+            if step % self.target_update_interval == 0:
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+
+        self._n_updates += n_updates
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/ent_coef", th.stack(ent_coefs).mean().item())
+        self.logger.record("train/actor_loss", th.stack(actor_losses).mean().item())
+        self.logger.record("train/critic_loss", th.stack(critic_losses).mean().item())
+        if ent_coef_losses:
+            self.logger.record("train/ent_coef_loss", th.stack(ent_coef_losses).mean().item())
+        self.logger.record("model/buffer_size", self.model_buffer.size())
+
+    def learn(
+        self: SelfPOMP,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "POMP",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfPOMP:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    # ------------------------------------------------------------------ persistence
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "dynamics", "model_buffer"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics.optimizer"]
+        if self.ent_coef_optimizer is not None:
+            state_dicts.append("ent_coef_optimizer")
+            return state_dicts, ["log_ent_coef"]
+        return state_dicts, ["ent_coef_tensor"]

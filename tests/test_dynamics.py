@@ -1,0 +1,126 @@
+"""The probabilistic ensemble: fitting, noise level, elites, batched vs per-member, random elites."""
+
+import pytest
+import torch as th
+
+from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
+
+
+def _toy_data(n: int, noise: float, seed: int = 0):
+    g = th.Generator().manual_seed(seed)
+    obs = th.randn(n, 3, generator=g)
+    act = th.rand(n, 1, generator=g) * 2 - 1
+    delta = th.stack([th.sin(obs[:, 0]) * act[:, 0], 0.3 * obs[:, 1] ** 2, th.tanh(obs[:, 2])], 1)
+    rew = obs[:, 0] * act[:, 0]
+    next_obs = obs + delta + noise * th.randn(delta.shape, generator=g)
+    rew = rew + noise * th.randn(rew.shape, generator=g)
+    return obs, act, rew, next_obs, delta
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    th.manual_seed(0)
+    model = ProbabilisticEnsemble(3, 1, n_members=5, n_elites=3, hidden_sizes=(64, 64))
+    obs, act, rew, next_obs, _ = _toy_data(4000, noise=0.05)
+    info = model.fit(obs, act, rew, next_obs)
+    return model, info
+
+
+def test_fits_nonlinear_function_and_noise(fitted):
+    model, info = fitted
+    assert model.is_fitted and info.improved and info.epochs > 5
+    obs, act, _, _, delta = _toy_data(1000, noise=0.0, seed=1)
+    next_obs, reward = model.step_elite_mean(obs, act)
+    # Noise variance is 0.0025: the mean prediction must be well below that on clean targets.
+    assert ((next_obs - obs - delta) ** 2).mean() < 0.01
+    assert ((reward - obs[:, 0] * act[:, 0]) ** 2).mean() < 0.01
+    # The predicted standard deviation recovers the noise level (0.05) within a factor of 2.
+    _, _, logvar = model.predict_all(obs, act)
+    std = (th.exp(0.5 * logvar) * model.target_std).mean(dim=(0, 1))
+    assert ((std > 0.025) & (std < 0.1)).all(), std
+
+
+def test_elites_are_best_holdout_members(fitted):
+    model, info = fitted
+    mse = th.tensor(info.holdout_mse_per_member)
+    assert sorted(info.elites) == sorted(th.argsort(mse)[: model.n_elites].tolist())
+    assert model.elites.tolist() == info.elites
+    assert info.n_holdout == 800 and info.n_train == 3200
+
+
+def test_holdout_is_capped():
+    model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(8,), max_holdout=100, max_epochs=1)
+    obs, act, rew, next_obs, _ = _toy_data(1000, noise=0.05)
+    info = model.fit(obs, act, rew, next_obs)
+    assert info.n_holdout == 100 and info.epochs == 1
+
+
+def test_batched_equals_per_member(fitted):
+    model, _ = fitted
+    obs, act, *_ = _toy_data(64, noise=0.0, seed=2)
+    all_next, all_rew, _ = model.predict_all(obs, act)
+    for m in range(model.n_members):
+        next_obs, rew = model.step_member(obs, act, m)
+        th.testing.assert_close(next_obs, all_next[m], rtol=1e-5, atol=1e-5)
+        th.testing.assert_close(rew, all_rew[m], rtol=1e-5, atol=1e-5)
+    elite_next, elite_rew = model.step_elite_mean(obs, act)
+    th.testing.assert_close(elite_next, all_next[model.elites].mean(0), rtol=1e-5, atol=1e-5)
+    with model.frozen_elites():
+        frozen_next, _ = model.step_elite_mean(obs, act)
+    th.testing.assert_close(frozen_next, elite_next)
+
+
+def test_ensemble_linear_matches_loop():
+    layer = EnsembleLinear(4, 5, 3)
+    x = th.randn(4, 7, 5)
+    out = layer(x)
+    for m in range(4):
+        th.testing.assert_close(out[m], x[m] @ layer.weight[m] + layer.bias[m])
+    th.testing.assert_close(layer(x[[2, 0]], th.tensor([2, 0])), out[[2, 0]])
+
+
+def test_random_elite_uses_one_elite_per_sample_uniformly(fitted):
+    model, _ = fitted
+    obs, act, *_ = _toy_data(300, noise=0.0, seed=3)
+    all_next, _, _ = model.predict_all(obs, act)
+    counts = th.zeros(model.n_members)
+    for _ in range(30):
+        next_obs, _ = model.step_random_elite(obs, act, sample=False)
+        match = ((all_next - next_obs.unsqueeze(0)).abs().amax(-1) < 1e-5).float()  # [E, N]
+        assert (match.sum(0) >= 1).all()
+        counts += match.argmax(0).bincount(minlength=model.n_members)
+    assert set(th.nonzero(counts).flatten().tolist()) == set(model.elites.tolist())
+    frac = counts[model.elites] / counts.sum()
+    assert (frac - 1 / model.n_elites).abs().max() < 0.03
+
+
+def test_frozen_elites_give_no_model_gradient(fitted):
+    model, _ = fitted
+    obs, act, *_ = _toy_data(32, noise=0.0, seed=4)
+    act = act.clone().requires_grad_(True)
+    model.zero_grad(set_to_none=True)
+    with model.frozen_elites():
+        _, rew = model.step_random_elite(obs, act)
+        rew.sum().backward()
+    assert act.grad is not None and act.grad.abs().sum() > 0
+    assert all(p.grad is None for p in model.parameters())
+
+
+def test_non_finite_data_is_dropped_and_bad_fit_keeps_previous_model():
+    model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(8,), max_epochs=2)
+    obs, act, rew, next_obs, _ = _toy_data(500, noise=0.05)
+    rew[:10] = float("nan")
+    info = model.fit(obs, act, rew, next_obs)
+    assert info.improved and info.n_train + info.n_holdout == 490
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    info = model.fit(obs[:1], act[:1], rew[-1:], next_obs[:1])
+    assert not info.improved and "not enough" in info.message
+    for k, v in model.state_dict().items():
+        th.testing.assert_close(v, before[k])
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="n_elites"):
+        ProbabilisticEnsemble(3, 1, n_members=2, n_elites=3)
+    with pytest.raises(ValueError, match="weight_decays"):
+        ProbabilisticEnsemble(3, 1, hidden_sizes=(8, 8), weight_decays=(0.1,))

@@ -1,0 +1,227 @@
+"""The POMP agent: SB3 behaviour, the MAAC loss, save/load, seeding, errors."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_pomp import POMP
+from sb3_pomp.pomp.losses import maac_actor_loss
+from sb3_pomp.pomp.pomp import rollout_length_at
+
+
+@pytest.fixture(scope="module")
+def trained_hopper(tmp_path_factory):
+    kwargs = dict(
+        learning_starts=100,
+        batch_size=32,
+        n_policy_updates=2,
+        horizon=3,
+        model_train_freq=50,
+        n_ensemble=3,
+        n_elites=2,
+        model_hidden_sizes=(32, 32),
+        model_max_epochs=3,
+        rollout_batch_size=200,
+        buffer_size=5000,
+        policy_kwargs=dict(net_arch=[32, 32]),
+    )
+    model = POMP("MlpPolicy", "Hopper-v5", seed=1, **kwargs)
+    model.learn(220)
+    return model
+
+
+def test_learn_fits_model_fills_buffer_and_logs(trained_hopper):
+    model = trained_hopper
+    assert model.dynamics.is_fitted
+    assert model._n_model_fits >= 2  # at 101 and at >=151, >=201
+    assert model.model_buffer.size() > 0
+    assert model._n_updates == (220 - 100) * 2
+    logged = model.logger.name_to_value
+    for key in ("train/actor_loss", "train/critic_loss", "train/ent_coef", "model/holdout_mse", "model/buffer_size"):
+        assert key in logged
+    for p in model.policy.parameters():
+        assert th.isfinite(p).all()
+    assert "Hopper" in repr(model.termination_fn)
+
+
+def test_maac_gradient_reaches_actor_not_model_and_termination_stops(trained_hopper):
+    model = trained_hopper
+    obs = model._real_view().sample(16).observations
+    model.policy.zero_grad(set_to_none=True)
+    loss, _ = maac_actor_loss(
+        obs, model.actor, model.critic, model.dynamics, model.termination_fn, 3, 0.99, th.tensor(0.1)
+    )
+    loss.backward(inputs=list(model.actor.parameters()))
+    assert all(p.grad is not None and th.isfinite(p.grad).all() for p in model.actor.parameters())
+    assert any(p.grad.abs().sum() > 0 for p in model.actor.parameters())
+    assert all(p.grad is None for p in model.dynamics.parameters())
+    assert all(p.grad is None for p in model.critic.parameters())
+
+    # Same loss through the plain path (no `inputs=`) under frozen elites: still no model gradient.
+    with model.dynamics.frozen_elites():
+        loss, _ = maac_actor_loss(
+            obs, model.actor, model.critic, model.dynamics, model.termination_fn, 3, 0.99, th.tensor(0.1)
+        )
+        loss.backward()
+    assert all(p.grad is None for p in model.dynamics.parameters())
+
+    # A termination function that always fires: only the first reward counts (H=3 -> critic never reached).
+    def always(o, a, n):
+        return th.ones(o.shape[0], dtype=th.bool)
+
+    def never(o, a, n):
+        return th.zeros(o.shape[0], dtype=th.bool)
+
+    th.manual_seed(0)
+    done_loss, _ = maac_actor_loss(obs, model.actor, model.critic, model.dynamics, always, 3, 0.99, th.tensor(0.0))
+    th.manual_seed(0)
+    one_step, _ = maac_actor_loss(obs, model.actor, model.critic, model.dynamics, never, 2, 0.99, th.tensor(0.0))
+    th.manual_seed(0)
+    # With H=2 the loss is -(r_0 + gamma Q(x_1, a_1)); subtract the critic part to get -r_0.
+    a0, _ = model.actor.action_log_prob(obs)
+    next_obs, r0 = model.dynamics.step_random_elite(obs, a0, sample=True)
+    th.testing.assert_close(done_loss, -r0.mean(), rtol=1e-5, atol=1e-5)
+    assert not th.isclose(done_loss, one_step)
+
+
+def test_save_load_round_trip(trained_hopper, tmp_path):
+    model = trained_hopper
+    obs = np.stack([model.observation_space.sample() for _ in range(5)]).astype(np.float32)
+    before, _ = model.predict(obs, deterministic=True)
+    path = tmp_path / "pomp_hopper.zip"
+    model.save(path)
+    loaded = POMP.load(path)
+    after, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(before, after, rtol=1e-6, atol=1e-6)
+    for (k, v), (k2, v2) in zip(model.dynamics.state_dict().items(), loaded.dynamics.state_dict().items()):
+        assert k == k2
+        th.testing.assert_close(v, v2)
+    assert loaded.dynamics.is_fitted
+    assert loaded.dynamics.elites.tolist() == model.dynamics.elites.tolist()
+    assert loaded._last_model_fit_timestep == model._last_model_fit_timestep
+    assert loaded.model_buffer.size() == 0  # not saved, regenerated at the next training step
+    opt_a = model.policy.dynamics.optimizer.state_dict()["state"]
+    opt_b = loaded.policy.dynamics.optimizer.state_dict()["state"]
+    th.testing.assert_close(opt_a[0]["exp_avg"], opt_b[0]["exp_avg"])
+    th.testing.assert_close(model.log_ent_coef, loaded.log_ent_coef)
+    # The loaded agent keeps training: the model buffer is regenerated from the restored model.
+    loaded.set_env(make_vec_env("Hopper-v5", n_envs=1, seed=3))
+    loaded.learn(10, reset_num_timesteps=False)
+    assert loaded.model_buffer.size() > 0
+
+
+def test_replay_buffer_save_load(trained_hopper, tmp_path):
+    model = trained_hopper
+    path = tmp_path / "rb.pkl"
+    model.save_replay_buffer(path)
+    fresh = POMP("MlpPolicy", "Hopper-v5", buffer_size=5000, learning_starts=100)
+    fresh.load_replay_buffer(path)
+    assert fresh.replay_buffer.size() == model.replay_buffer.size()
+    np.testing.assert_array_equal(fresh.replay_buffer.observations, model.replay_buffer.observations)
+
+
+def test_seed_reproducible(tiny_pomp_kwargs):
+    def run():
+        model = POMP("MlpPolicy", "InvertedPendulum-v5", seed=7, **tiny_pomp_kwargs)
+        model.learn(160)
+        return th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+    th.testing.assert_close(run(), run(), rtol=0, atol=0)
+
+
+def test_n_envs_2(tiny_pomp_kwargs):
+    env = make_vec_env("InvertedPendulum-v5", n_envs=2, seed=0)
+    model = POMP("MlpPolicy", env, seed=0, **tiny_pomp_kwargs)
+    model.learn(200)
+    assert model.num_timesteps == 200
+    # N_p updates per environment step, whatever the number of envs.
+    assert model._n_updates == (200 - 100) * tiny_pomp_kwargs["n_policy_updates"]
+    actions, _ = model.predict(env.reset(), deterministic=True)
+    assert actions.shape == (2, 1)
+
+
+def test_progress_bar_and_callback_stop(tiny_pomp_kwargs, capsys):
+    class StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.num_timesteps < 130
+
+    model = POMP("MlpPolicy", "InvertedPendulum-v5", seed=0, **tiny_pomp_kwargs)
+    model.learn(1000, callback=StopAt(), progress_bar=True)
+    assert model.num_timesteps == 130
+
+
+def test_tensorboard_logging(tiny_pomp_kwargs, tmp_path):
+    model = POMP("MlpPolicy", "InvertedPendulum-v5", seed=0, tensorboard_log=str(tmp_path), **tiny_pomp_kwargs)
+    model.learn(120, log_interval=1)
+    runs = list(tmp_path.glob("POMP_*"))
+    assert len(runs) == 1 and any(runs[0].iterdir())
+
+
+def test_unsupported_spaces():
+    with pytest.raises(AssertionError, match="Box"):
+        POMP("MlpPolicy", "CartPole-v1")
+
+    class DictObs(gym.Env):
+        observation_space = spaces.Dict({"a": spaces.Box(-1, 1, (2,))})
+        action_space = spaces.Box(-1, 1, (1,))
+
+        def reset(self, seed=None, options=None):
+            return self.observation_space.sample(), {}
+
+        def step(self, action):
+            return self.observation_space.sample(), 0.0, False, False, {}
+
+    with pytest.raises(ValueError, match="flat 1-D Box"):
+        POMP("MlpPolicy", DictObs())
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(n_policy_updates=0), "n_policy_updates"),
+        (dict(real_ratio=1.5), "real_ratio"),
+        (dict(n_ensemble=3, n_elites=5), "n_elites"),
+        (dict(rollout_length=(10, 5, 1, 3)), "rollout_length"),
+        (dict(horizon=0), "horizon"),
+        (dict(ent_coef="auto_0"), "ent_coef"),
+    ],
+)
+def test_bad_hyperparameters(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        POMP("MlpPolicy", "InvertedPendulum-v5", **kwargs)
+
+
+def test_unknown_env_warns_and_custom_termination_fn(tiny_pomp_kwargs):
+    with pytest.warns(UserWarning, match="termination_fn"):
+        model = POMP("MlpPolicy", "MountainCarContinuous-v0", **tiny_pomp_kwargs)
+    assert model.termination_fn is None
+
+    def custom(obs, act, next_obs):
+        return next_obs[:, 0] > 0.45
+
+    model = POMP("MlpPolicy", "MountainCarContinuous-v0", termination_fn=custom, **tiny_pomp_kwargs)
+    assert model.termination_fn is custom
+
+
+def test_vec_normalize_rejected(tiny_pomp_kwargs):
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1))
+    with pytest.raises(ValueError, match="VecNormalize"):
+        POMP("MlpPolicy", env, **tiny_pomp_kwargs)
+    # Even with a user termination function, learning on normalised data is refused with a clear message.
+    model = POMP("MlpPolicy", env, termination_fn=lambda o, a, n: o[:, 0] > 10, **tiny_pomp_kwargs)
+    with pytest.raises(ValueError, match="VecNormalize"):
+        model.learn(10)
+
+
+def test_rollout_length_schedule():
+    assert rollout_length_at(3, 10**6) == 3
+    sched = (20_000, 150_000, 1, 15)
+    assert rollout_length_at(sched, 0) == 1
+    assert rollout_length_at(sched, 20_000) == 1
+    assert rollout_length_at(sched, 85_000) == 8
+    assert rollout_length_at(sched, 10**6) == 15
