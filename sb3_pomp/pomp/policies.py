@@ -129,7 +129,8 @@ class POMPPolicy(SACPolicy):
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         if self.planner is not None and self.dynamics.is_fitted:
-            return self.planner.act(self, observation, deterministic)  # type: ignore[arg-type]
+            assert isinstance(observation, th.Tensor)
+            return self.planner.act(self, observation.float(), deterministic)
         return self.actor(observation, deterministic)
 
 

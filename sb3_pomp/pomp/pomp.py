@@ -115,8 +115,8 @@ class POMP(OffPolicyAlgorithm):
     :param model_buffer_size: Explicit model buffer capacity (overrides ``model_buffer_retain``).
     :param termination_fn: ``(obs, act, next_obs) -> bool`` tensor function for model rollouts; ``None``
         looks one up for known envs and warns (assuming no termination) for unknown ones.
-    :param planner: Decision-time planner name (``"d3p"``, ``"cem"``, ``"mppi"``, ``"gradient"``,
-        ``"random_shooting"``) or ``None`` to act with the policy alone (MAAC).
+    :param planner: Decision-time planner name (``"d3p"``, the default, ``"cem"``, ``"mppi"``, ``"gradient"``,
+        ``"random_shooting"``) or ``None`` to act with the policy alone (which makes POMP plain MAAC).
     :param planner_kwargs: Keyword arguments of the planner and of the decision rule (see
         :class:`sb3_pomp.pomp.decision.PlannedDecision`).
     :param stats_window_size: Window size for the rollout logging.
@@ -169,7 +169,7 @@ class POMP(OffPolicyAlgorithm):
         model_buffer_retain: int = 4,
         model_buffer_size: int | None = None,
         termination_fn: TerminationFn | None = None,
-        planner: str | None = None,
+        planner: str | None = "d3p",
         planner_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,

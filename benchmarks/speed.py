@@ -1,0 +1,189 @@
+"""Training speed: POMP (paper settings, planner off) vs SB3 SAC per environment step, side by side.
+
+    python benchmarks/speed.py                      # Hopper-v5, 5 repeats
+    python -m benchmarks.speed --repeats 3 --threads 2
+
+Measures, in the same process and interleaved (so machine noise hits both alike):
+* SAC: wall time of one env step of ``learn`` (collection + one gradient step), median over windows;
+* POMP: the same end-to-end, plus a breakdown: critic updates, actor (MAAC) updates, model training
+  (amortised over ``model_train_freq``), model rollouts (amortised) and action selection;
+* the ensemble refit time on 20k real transitions (from scratch and warm-started).
+Writes ``benchmarks/results/speed_<env>.csv`` and ``.png`` and prints a table with the POMP/SAC ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import time
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+
+from benchmarks.common import RESULTS, write_machine_info
+from sb3_pomp import POMP
+from sb3_pomp.pomp.losses import maac_actor_loss, sac_critic_loss
+
+
+class StepTimer(BaseCallback):
+    """Wall time between consecutive env steps (collection + training) after warm-up."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.times: list[float] = []
+        self._last = None
+
+    def _on_step(self) -> bool:
+        now = time.perf_counter()
+        if self._last is not None:
+            self.times.append(now - self._last)
+        self._last = now
+        return True
+
+
+def median_ms(fn, n: int) -> float:
+    fn()
+    samples = []
+    for _ in range(n):
+        start = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - start)
+    return 1000 * statistics.median(samples)
+
+
+def pomp_breakdown(model: POMP, n: int) -> dict[str, float]:
+    """Per-env-step cost of each part of POMP training (ms)."""
+    n_p = model.n_policy_updates
+    batch = model._sample_critic_batches(1)[0]
+    starts = model._real_view().sample(model.batch_size).observations
+
+    def critic_update() -> None:
+        loss = sac_critic_loss(batch, model.actor, model.critic, model.critic_target, model._ent_coef(), model.gamma)
+        model.critic.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        model.critic.optimizer.step()
+
+    def actor_update() -> None:
+        with model.dynamics.frozen_elites():
+            loss, _ = maac_actor_loss(
+                starts,
+                model.actor,
+                model.critic,
+                model.dynamics,
+                model.termination_fn,
+                model.horizon,
+                model.gamma,
+                model._ent_coef(),
+            )
+            model._actor_step(loss)
+
+    obs = model._last_obs
+    out = {
+        "critic updates": n_p * median_ms(critic_update, n),
+        "actor updates": n_p * median_ms(actor_update, n),
+        "action selection": median_ms(lambda: model.predict(obs, deterministic=False), n),
+    }
+    start = time.perf_counter()
+    model.generate_model_rollouts()
+    out["model rollouts (amortised)"] = 1000 * (time.perf_counter() - start) / model.model_train_freq
+    start = time.perf_counter()
+    info = model.train_dynamics()
+    out["model training (amortised)"] = 1000 * (time.perf_counter() - start) / model.model_train_freq
+    out["_refit_s"] = info.seconds
+    out["_refit_epochs"] = info.epochs
+    out["train(1) total"] = median_ms(lambda: model.train(1, model.batch_size), max(3, n // 5))
+    return out
+
+
+def end_to_end(model, steps: int) -> float:
+    timer = StepTimer()
+    model.learn(steps, callback=timer, reset_num_timesteps=False)
+    return 1000 * statistics.median(timer.times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--real-transitions", type=int, default=20_000)
+    parser.add_argument("--window", type=int, default=100, help="env steps of learn() timed per repeat")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    write_machine_info("speed")
+
+    n_real = args.real_transitions
+    # Paper settings for Hopper: N_p=10, H=3, ensemble 7 / 5 elites, 4x200 model, batch 256, model every 250
+    # steps, 100k rollouts of length 1 (the schedule starts at 1), planner off.
+    pomp = POMP("MlpPolicy", args.env, horizon=3, n_policy_updates=10, learning_starts=n_real, planner=None, seed=0)
+    sac = SAC("MlpPolicy", args.env, learning_starts=n_real, seed=0)
+    start = time.perf_counter()
+    pomp.learn(n_real + 1)  # random warm-up, then the first fit from scratch on n_real transitions
+    first_fit = time.perf_counter() - start
+    sac.learn(n_real + 1)
+    print(
+        f"first ensemble fit on {n_real} transitions (incl. {n_real} random env steps): {first_fit:.1f} s, "
+        f"{pomp._last_fit_info.epochs} epochs, fit alone {pomp._last_fit_info.seconds:.1f} s"
+    )
+
+    rows = []
+    for r in range(args.repeats):
+        sac_step = end_to_end(sac, args.window)
+        pomp_step = end_to_end(pomp, args.window)
+        sac_train = median_ms(lambda: sac.train(1, sac.batch_size), 20)
+        parts = pomp_breakdown(pomp, 20)
+        row = {"repeat": r, "sac_step_ms": sac_step, "pomp_step_ms": pomp_step, "sac_train_ms": sac_train, **parts}
+        row["ratio"] = pomp_step / sac_step
+        rows.append(row)
+        print(
+            f"repeat {r}: SAC {sac_step:.1f} ms/step, POMP {pomp_step:.1f} ms/step, ratio {row['ratio']:.1f}x, "
+            f"refit {parts['_refit_s']:.1f} s ({parts['_refit_epochs']} epochs)",
+            flush=True,
+        )
+
+    keys = list(rows[0])
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    with (RESULTS / f"speed_{args.env}.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+    med = {k: statistics.median(r[k] for r in rows) for k in keys if k != "repeat"}
+    breakdown = [
+        "critic updates",
+        "actor updates",
+        "model training (amortised)",
+        "model rollouts (amortised)",
+        "action selection",
+    ]
+    print(f"\n{args.env}, {args.repeats} repeats, medians ({args.threads} torch threads):")
+    print(f"{'SB3 SAC env step':34s} {med['sac_step_ms']:8.1f} ms")
+    print(f"{'POMP env step (end to end)':34s} {med['pomp_step_ms']:8.1f} ms")
+    print(f"{'ratio POMP / SAC':34s} {statistics.median(r['ratio'] for r in rows):8.1f} x")
+    for k in breakdown:
+        print(f"  {k:32s} {med[k]:8.1f} ms")
+    print(f"{'ensemble refit on real buffer':34s} {med['_refit_s']:8.1f} s")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    left = 0.0
+    for k in breakdown:
+        ax.barh(["POMP"], [med[k]], left=left, label=k)
+        left += med[k]
+    ax.barh(["SAC"], [med["sac_step_ms"]], color="gray", label="SAC env step")
+    ax.set_xlabel("ms per environment step (median)")
+    ax.set_title(f"{args.env}: POMP/SAC = {statistics.median(r['ratio'] for r in rows):.1f}x")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(RESULTS / f"speed_{args.env}.png", dpi=120)
+    np.set_printoptions(precision=2)
+
+
+if __name__ == "__main__":
+    main()

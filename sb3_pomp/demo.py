@@ -1,0 +1,69 @@
+"""The main job: a short POMP training with a progress bar, then a planner-vs-policy evaluation.
+
+python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2500 steps (a few minutes on 2 cores)
+python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --save pomp_hopper.zip
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_pomp import POMP
+
+
+def evaluate_planner_vs_policy(model: POMP, env_id: str, n_episodes: int, seed: int) -> dict[str, tuple[float, float]]:
+    """Mean/std return of the agent with its planner and with the policy alone (same evaluation seeds)."""
+    results = {}
+    planner, planner_kwargs = model.planner, dict(model.planner_kwargs)
+    for label, name in (("policy only (MAAC)", None), (f"planner ({planner})", planner)):
+        model.set_planner(name, **(planner_kwargs if name else {}))
+        eval_env = make_vec_env(env_id, n_envs=1, seed=seed)
+        start = time.perf_counter()
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
+        results[label] = (float(mean), float(std), time.perf_counter() - start)
+    model.set_planner(planner, **planner_kwargs)
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="InvertedPendulum-v5")
+    parser.add_argument("--steps", type=int, default=2500)
+    parser.add_argument("--learning-starts", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--save", default=None, help="where to save the trained agent (.zip)")
+    args = parser.parse_args()
+
+    model = POMP(
+        "MlpPolicy",
+        args.env,
+        learning_starts=args.learning_starts,
+        rollout_batch_size=20_000,
+        seed=args.seed,
+        device=args.device,
+        verbose=0,
+    )
+    print(f"Training POMP (D3P planner) on {args.env} for {args.steps} steps on {model.device} ...")
+    start = time.perf_counter()
+    model.learn(args.steps, progress_bar=True)
+    print(f"trained in {time.perf_counter() - start:.0f} s; dynamics model refit {model._n_model_fits} times")
+    if args.save:
+        model.save(args.save)
+        print(f"saved to {args.save}")
+    results = evaluate_planner_vs_policy(model, args.env, args.eval_episodes, seed=args.seed + 100)
+    print(f"\nEvaluation on {args.env}, {args.eval_episodes} episodes each (deterministic):")
+    print(f"{'decision rule':24s} {'mean return':>12s} {'std':>8s} {'eval s':>8s}")
+    for label, (mean, std, seconds) in results.items():
+        print(f"{label:24s} {mean:12.1f} {std:8.1f} {seconds:8.1f}")
+    np.set_printoptions(precision=3)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""POMP with the planner wired into its decisions (policy._predict)."""
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_pomp import POMP
+from sb3_pomp.pomp.decision import PlannedDecision, squashed_gaussian_log_prob
+
+
+@pytest.fixture(scope="module")
+def agent(tmp_path_factory):
+    model = POMP(
+        "MlpPolicy",
+        "Hopper-v5",
+        seed=3,
+        learning_starts=200,
+        batch_size=64,
+        n_policy_updates=1,
+        horizon=3,
+        model_train_freq=100,
+        n_ensemble=3,
+        n_elites=2,
+        model_hidden_sizes=(64, 64),
+        model_max_epochs=20,
+        rollout_batch_size=500,
+        buffer_size=5000,
+        policy_kwargs=dict(net_arch=[64, 64]),
+        planner="d3p",
+        planner_kwargs=dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0),
+    )
+    model.learn(300)
+    return model
+
+
+def _obs(model, n=8, seed=0):
+    data = model._real_view().all().observations
+    idx = th.randperm(data.shape[0], generator=th.Generator().manual_seed(seed))[:n]
+    return data[idx].numpy()
+
+
+def test_predict_plans_and_beats_policy_under_model(agent):
+    obs = _obs(agent)
+    assert isinstance(agent.policy.planner, PlannedDecision)
+    planned, _ = agent.predict(obs, deterministic=True)
+    planner = agent.policy.planner
+    agent.set_planner(None)
+    try:
+        policy_only, _ = agent.predict(obs, deterministic=True)
+    finally:
+        agent.set_planner("d3p", n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+    assert not np.allclose(planned, policy_only, atol=1e-4)
+    obs_t = th.as_tensor(obs)
+    result = agent.policy.planner.plan(agent.policy, obs_t, deterministic=True)
+    problem = agent.policy.planner.problem(agent.policy, deterministic=True)
+    with th.no_grad(), agent.dynamics.frozen_elites():
+        proposal = problem.proposal_plan(obs_t, result.actions.shape[1], graph="actions").stacked_actions()
+        planned_score = problem.evaluate(obs_t, result.actions)
+        proposal_score = problem.evaluate(obs_t, proposal)
+    assert (planned_score >= proposal_score - 1e-5).all()
+    assert (planned_score > proposal_score + 1e-6).float().mean() >= 0.5
+    assert int(result.n_fallback) == 0
+    # Planned actions, rescaled, equal what predict returned.
+    np.testing.assert_allclose(agent.policy.unscale_action(result.first_action.numpy()), planned, atol=1e-5)
+    assert planner is not None
+
+
+def test_planning_survives_save_load(agent, tmp_path):
+    obs = _obs(agent, seed=1)
+    before, _ = agent.predict(obs, deterministic=True)
+    agent.save(tmp_path / "agent.zip")
+    loaded = POMP.load(tmp_path / "agent.zip")
+    assert isinstance(loaded.policy.planner, PlannedDecision)
+    after, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(before, after, rtol=1e-5, atol=1e-5)
+
+
+def test_stochastic_decisions_and_logging(agent):
+    obs = _obs(agent, n=1, seed=2)[0]
+    th.manual_seed(0)
+    actions = np.stack([agent.predict(obs, deterministic=False)[0] for _ in range(10)])
+    assert np.isfinite(actions).all()
+    assert (np.abs(actions) <= agent.action_space.high + 1e-6).all()
+    assert actions.std(axis=0).max() > 0
+    keys = agent.logger.name_to_value
+    assert "planner/improvement" in keys and "planner/n_fallback" in keys
+
+
+def test_every_planner_wires_in(agent):
+    obs = _obs(agent, n=2, seed=3)
+    for name, kwargs in [
+        ("cem", dict(budget=400)),
+        ("mppi", dict(budget=400)),
+        ("gradient", {}),
+        ("random_shooting", dict(budget=400)),
+    ]:
+        agent.set_planner(name, **kwargs)
+        actions, _ = agent.predict(obs, deterministic=True)
+        assert actions.shape == (2, 3) and np.isfinite(actions).all()
+    agent.set_planner("d3p", n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+    with pytest.raises(ValueError, match="unknown planner"):
+        agent.set_planner("mcts")
+    agent.set_planner("d3p", n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+
+
+def test_squashed_log_prob_matches_sb3(agent):
+    obs = th.as_tensor(_obs(agent, n=16, seed=4))
+    with th.no_grad():
+        actions, log_prob = agent.actor.action_log_prob(obs)
+        ours = squashed_gaussian_log_prob(agent.actor, obs, actions)
+    th.testing.assert_close(ours, log_prob, rtol=1e-3, atol=1e-3)
+    edge = squashed_gaussian_log_prob(agent.actor, obs, th.ones_like(actions))
+    assert th.isfinite(edge).all()
