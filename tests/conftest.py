@@ -7,8 +7,7 @@ import torch as th
 th.set_num_threads(int(os.environ.get("SB3_POMP_TEST_THREADS", "1")))
 
 
-@pytest.fixture
-def tiny_pomp_kwargs():
+def _tiny_pomp_kwargs() -> dict:
     """Small but real POMP settings so that agent-level tests run in seconds."""
     return dict(
         learning_starts=100,
@@ -24,3 +23,14 @@ def tiny_pomp_kwargs():
         buffer_size=5000,
         policy_kwargs=dict(net_arch=[32, 32]),
     )
+
+
+@pytest.fixture(scope="session")
+def tiny_pomp_config():
+    """Factory of fresh copies of the tiny settings (usable from module-scoped fixtures)."""
+    return _tiny_pomp_kwargs
+
+
+@pytest.fixture
+def tiny_pomp_kwargs():
+    return _tiny_pomp_kwargs()

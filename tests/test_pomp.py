@@ -15,21 +15,8 @@ from sb3_pomp.pomp.pomp import rollout_length_at
 
 
 @pytest.fixture(scope="module")
-def trained_hopper(tmp_path_factory):
-    kwargs = dict(
-        learning_starts=100,
-        batch_size=32,
-        n_policy_updates=2,
-        horizon=3,
-        model_train_freq=50,
-        n_ensemble=3,
-        n_elites=2,
-        model_hidden_sizes=(32, 32),
-        model_max_epochs=3,
-        rollout_batch_size=200,
-        buffer_size=5000,
-        policy_kwargs=dict(net_arch=[32, 32]),
-    )
+def trained_hopper(tiny_pomp_config):
+    kwargs = tiny_pomp_config()
     model = POMP("MlpPolicy", "Hopper-v5", seed=1, **kwargs)
     model.learn(220)
     return model

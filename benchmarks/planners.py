@@ -1,0 +1,274 @@
+"""Planner benchmarks on trained POMP agents: quality at equal budget, N_d sweep, conservative term, latency.
+
+    python -m benchmarks.planners quality --checkpoint benchmarks/results/checkpoints/pomp_InvertedPendulum-v5_0.zip
+    python -m benchmarks.planners latency --checkpoint benchmarks/results/checkpoints/pomp_Hopper-v5_0.zip
+
+``quality`` plans from states visited by the agent's policy and reports, for every planner configuration,
+the planning-objective improvement over the policy's plan (mean over states) and the real-env return of
+the planner-driven agent (``--episodes`` episodes, run as one batched VecEnv so that every decision plans a
+batch; episodes are capped at ``--max-steps`` steps to keep the benchmark affordable on 2 cores).
+``latency`` times ``model.predict`` (1 observation and a batch of 16) for each planner at the paper's
+settings, and D3P's quality-vs-latency trade-off over the number of step sizes and iterations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+
+from benchmarks.common import RESULTS, write_machine_info
+from sb3_pomp import POMP
+
+PAPER_DELTA = {"InvertedPendulum-v5": 50.0, "Hopper-v5": 20.0, "Walker2d-v5": 10.0, "HalfCheetah-v5": 20.0}
+
+
+def env_id_of(checkpoint: str) -> str:
+    """``pomp_<env>_<seed>.zip`` (the learning benchmark's naming) -> ``<env>``."""
+    stem = Path(checkpoint).stem
+    parts = stem.split("_")
+    if len(parts) < 3:
+        raise SystemExit(f"cannot tell the env from {checkpoint!r}: pass --env")
+    return "_".join(parts[1:-1])
+
+
+def collect_states(model: POMP, env_id: str, n: int, seed: int) -> th.Tensor:
+    """States visited by the policy alone (deterministic), with resets, as a ``[n, obs_dim]`` tensor."""
+    model.set_planner(None)
+    env = make_vec_env(env_id, n_envs=8, seed=seed)
+    obs, states = env.reset(), []
+    while sum(len(s) for s in states) < n:
+        states.append(obs.copy())
+        actions, _ = model.predict(obs, deterministic=True)
+        obs, *_ = env.step(actions)
+    return th.as_tensor(np.concatenate(states)[:n], dtype=th.float32)
+
+
+def configs(delta: float, horizon: int) -> dict[str, tuple[str, dict[str, Any]]]:
+    """Planner configurations of the comparison; baselines get D3P's default budget."""
+    from sb3_pomp.planning import D3PPlanner
+
+    d3p = dict(max_improvement=delta, n_iterations=10, horizon=horizon)
+    budget = D3PPlanner(**d3p).cost()
+    return {
+        "D3P (backprop V_x, default)": ("d3p", d3p),
+        "D3P paper V_x (Eq. 9)": ("d3p", {**d3p, "value_gradient": "paper"}),
+        "D3P + feedback": ("d3p", {**d3p, "feedback": True}),
+        "D3P paper V_x + feedback (as published)": ("d3p", {**d3p, "value_gradient": "paper", "feedback": True}),
+        "D3P RAND init": ("d3p", {**d3p, "init": "random"}),
+        "D3P 8 step sizes": ("d3p", {**d3p, "n_step_sizes": 8}),
+        "D3P line search, 8 step sizes": ("d3p", {**d3p, "n_step_sizes": 8, "search": "line"}),
+        "gradient (equal budget)": ("gradient", {"horizon": horizon, "budget": budget}),
+        "CEM (equal budget)": ("cem", {"horizon": horizon, "budget": budget}),
+        "MPPI (equal budget)": ("mppi", {"horizon": horizon, "budget": budget}),
+        "random shooting (equal budget)": ("random_shooting", {"horizon": horizon, "budget": budget}),
+    }
+
+
+def improvement(model: POMP, states: th.Tensor, name: str | None, kwargs: dict[str, Any]) -> tuple[float, float]:
+    """Mean planning-objective improvement over the policy's plan (evaluation mode) and ms per state."""
+    if name is None:
+        return 0.0, 0.0
+    model.set_planner(name, **kwargs)
+    decision = model.policy.planner
+    start = time.perf_counter()
+    with th.no_grad():
+        result = decision.plan(model.policy, states, deterministic=True)
+    ms = 1000 * (time.perf_counter() - start) / states.shape[0]
+    # Score both plans with the same (evaluation-mode) objective; the policy's plan is the baseline even for
+    # the RAND initialisation, whose own initial plan is random.
+    problem = decision.problem(model.policy, deterministic=True)
+    with th.no_grad(), model.dynamics.frozen_elites():
+        horizon = result.actions.shape[1]
+        policy_plan = problem.proposal_plan(states, horizon, graph="actions").stacked_actions()
+        gain = problem.evaluate(states, result.actions) - problem.evaluate(states, policy_plan)
+    return float(gain.mean()), ms
+
+
+def real_return(
+    model: POMP, env_id: str, name: str | None, kwargs: dict[str, Any], episodes: int, max_steps: int, seed: int
+) -> tuple[float, float]:
+    """Return of ``episodes`` episodes (capped at ``max_steps``) run side by side, planner-driven."""
+    model.set_planner(name, **kwargs) if name is not None else model.set_planner(None)
+    env = make_vec_env(env_id, n_envs=episodes, seed=seed)
+    obs = env.reset()
+    returns = np.zeros(episodes)
+    alive = np.ones(episodes, dtype=bool)
+    for _ in range(max_steps):
+        actions, _ = model.predict(obs, deterministic=True)
+        obs, rewards, dones, _ = env.step(actions)
+        returns += rewards * alive
+        alive &= ~dones
+        if not alive.any():
+            break
+    return float(returns.mean()), float(returns.std())
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def quality(args: argparse.Namespace) -> None:
+    model = POMP.load(args.checkpoint, device="cpu")
+    env_id = args.env or env_id_of(args.checkpoint)
+    model.set_env(make_vec_env(env_id, n_envs=1, seed=args.seed))
+    delta = PAPER_DELTA.get(env_id, 20.0)
+    horizon = int(model.horizon)
+    states = collect_states(model, env_id, args.states, args.seed)
+    rows = []
+
+    def record(group: str, label: str, name: str | None, kwargs: dict[str, Any], with_return: bool = True) -> None:
+        imp, ms = improvement(model, states, name, kwargs)
+        ret, ret_std = (
+            real_return(model, env_id, name, kwargs, args.episodes, args.max_steps, args.seed + 7)
+            if with_return
+            else (float("nan"), float("nan"))
+        )
+        rows.append(dict(env=env_id, group=group, planner=label, improvement=imp, ms_per_state=ms,
+                         real_return=ret, real_return_std=ret_std))  # fmt: skip
+        print(f"{group:13s} {label:42s} improvement {imp:9.4f}  {ms:7.1f} ms/state  return {ret:8.1f} +- {ret_std:6.1f}",
+              flush=True)  # fmt: skip
+
+    record("planners", "policy alone (MAAC)", None, {})
+    for label, (name, kwargs) in configs(delta, horizon).items():
+        record("planners", label, name, kwargs)
+    base = dict(max_improvement=delta, horizon=horizon)
+    for n_d in range(0, 11, 2 if args.quick else 1):
+        record("N_d sweep", f"N_d={n_d}", "d3p", {**base, "n_iterations": n_d}, with_return=not args.quick)
+    for coef in (0.0, 0.1):
+        record("conservative", f"conservative_coef={coef}", "d3p", {**base, "conservative_coef": coef})
+    for coef in (0.0, 0.1):
+        record("conservative", f"RAND init, conservative_coef={coef}", "d3p",
+               {**base, "init": "random", "conservative_coef": coef})  # fmt: skip
+
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_csv(RESULTS / f"planners_quality_{env_id}.csv", rows)
+    plot_quality(rows, RESULTS / f"planners_quality_{env_id}.png", env_id)
+
+
+def plot_quality(rows: list[dict[str, Any]], path: Path, env_id: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    planners = [r for r in rows if r["group"] == "planners"]
+    labels = [r["planner"] for r in planners]
+    axes[0].barh(labels, [r["improvement"] for r in planners])
+    axes[0].set_xlabel("planning objective improvement over the policy")
+    axes[0].tick_params(axis="y", labelsize=7)
+    axes[1].barh(labels, [r["real_return"] for r in planners], xerr=[r["real_return_std"] for r in planners])
+    axes[1].set_xlabel("real-env return")
+    axes[1].set_yticklabels([])
+    sweep = [r for r in rows if r["group"] == "N_d sweep"]
+    n_d = [int(r["planner"].split("=")[1]) for r in sweep]
+    axes[2].plot(n_d, [r["improvement"] for r in sweep], "o-", label="objective improvement")
+    axes[2].set_xlabel("N_d (D3P iterations)")
+    axes[2].set_ylabel("objective improvement")
+    if not np.isnan(sweep[0]["real_return"]):
+        twin = axes[2].twinx()
+        twin.plot(n_d, [r["real_return"] for r in sweep], "s--", color="C1", label="real return")
+        twin.set_ylabel("real-env return")
+    fig.suptitle(f"{env_id}: planners on a trained POMP agent")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def time_predict(model: POMP, obs: np.ndarray, repeats: int) -> float:
+    model.predict(obs, deterministic=True)
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        model.predict(obs, deterministic=True)
+        samples.append(time.perf_counter() - start)
+    return 1000 * statistics.median(samples)
+
+
+def latency(args: argparse.Namespace) -> None:
+    model = POMP.load(args.checkpoint, device="cpu")
+    env_id = args.env or env_id_of(args.checkpoint)
+    model.set_env(make_vec_env(env_id, n_envs=1, seed=args.seed))
+    states = collect_states(model, env_id, max(args.states, 16), args.seed)
+    one, batch = states[:1].numpy(), states[:16].numpy()
+    horizon = args.horizon
+    rows = []
+    paper = dict(horizon=horizon, n_iterations=10, max_improvement=PAPER_DELTA.get(env_id, 20.0))
+    paper_imp, _ = improvement(model, states, "d3p", paper)
+    for label, (name, kwargs) in configs(paper["max_improvement"], horizon).items():
+        model.set_planner(name, **kwargs)
+        t1 = time_predict(model, one, args.repeats)
+        t16 = time_predict(model, batch, args.repeats)
+        imp, _ = improvement(model, states, name, kwargs)
+        rows.append(dict(env=env_id, group="planners", planner=label, n_step_sizes="", n_iterations="",
+                         ms_1=t1, ms_16=t16, improvement=imp, share_of_paper=imp / paper_imp if paper_imp else 0))  # fmt: skip
+        print(f"{label:42s} 1 obs {t1:7.1f} ms  16 obs {t16:8.1f} ms ({t16 / t1:4.1f}x)  improvement {imp:.4f}",
+              flush=True)  # fmt: skip
+    for search in ("parallel", "line"):
+        for n_s in (1, 2, 4, 8, 16, 32, 64):
+            for n_it in (1, 3, 5, 10):
+                if search == "line" and n_s > 16:
+                    continue
+                kwargs = {**paper, "n_step_sizes": n_s, "n_iterations": n_it, "search": search}
+                model.set_planner("d3p", **kwargs)
+                t1 = time_predict(model, one, args.repeats)
+                imp, _ = improvement(model, states, "d3p", kwargs)
+                rows.append(dict(env=env_id, group=f"d3p {search}", planner=f"D3P {search}", n_step_sizes=n_s,
+                                 n_iterations=n_it, ms_1=t1, ms_16=float("nan"), improvement=imp,
+                                 share_of_paper=imp / paper_imp if paper_imp else 0))  # fmt: skip
+                print(f"D3P {search:8s} S={n_s:2d} N_d={n_it:2d}: 1 obs {t1:7.1f} ms, "
+                      f"{100 * rows[-1]['share_of_paper']:5.1f}% of paper-settings improvement", flush=True)  # fmt: skip
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_csv(RESULTS / f"planners_latency_{env_id}.csv", rows)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for search, marker in (("parallel", "o"), ("line", "s")):
+        pts = [r for r in rows if r["group"] == f"d3p {search}"]
+        ax.scatter([r["ms_1"] for r in pts], [r["share_of_paper"] for r in pts], marker=marker, label=f"D3P {search}")
+    ax.axhline(0.9, color="gray", ls=":")
+    ax.axvline(25, color="gray", ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("ms per single-observation decision (median)")
+    ax.set_ylabel("improvement / paper-settings improvement")
+    ax.set_title(f"{env_id}: D3P quality vs latency (H={horizon})")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(RESULTS / f"planners_latency_{env_id}.png", dpi=120)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=["quality", "latency"])
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--env", default=None)
+    parser.add_argument("--states", type=int, default=64)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--max-steps", type=int, default=300)
+    parser.add_argument("--horizon", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="N_d sweep on even values, objective only")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    write_machine_info(f"planners_{args.what}")
+    quality(args) if args.what == "quality" else latency(args)
+
+
+if __name__ == "__main__":
+    main()
