@@ -134,10 +134,21 @@ def quality(args: argparse.Namespace) -> None:
             if with_return
             else (float("nan"), float("nan"))
         )
-        rows.append(dict(env=env_id, group=group, planner=label, improvement=imp, ms_per_state=ms,
-                         real_return=ret, real_return_std=ret_std))  # fmt: skip
-        print(f"{group:13s} {label:42s} improvement {imp:9.4f}  {ms:7.1f} ms/state  return {ret:8.1f} +- {ret_std:6.1f}",
-              flush=True)  # fmt: skip
+        rows.append(
+            dict(
+                env=env_id,
+                group=group,
+                planner=label,
+                improvement=imp,
+                ms_per_state=ms,
+                real_return=ret,
+                real_return_std=ret_std,
+            )
+        )
+        print(
+            f"{group:13s} {label:42s} improvement {imp:9.4f}  {ms:7.1f} ms/state  return {ret:8.1f} +- {ret_std:6.1f}",
+            flush=True,
+        )
 
     record("planners", "policy alone (MAAC)", None, {})
     for label, (name, kwargs) in configs(delta, horizon).items():
@@ -148,8 +159,12 @@ def quality(args: argparse.Namespace) -> None:
     for coef in (0.0, 0.1):
         record("conservative", f"conservative_coef={coef}", "d3p", {**base, "conservative_coef": coef})
     for coef in (0.0, 0.1):
-        record("conservative", f"RAND init, conservative_coef={coef}", "d3p",
-               {**base, "init": "random", "conservative_coef": coef})  # fmt: skip
+        record(
+            "conservative",
+            f"RAND init, conservative_coef={coef}",
+            "d3p",
+            {**base, "init": "random", "conservative_coef": coef},
+        )
 
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_csv(RESULTS / f"planners_quality_{env_id}.csv", rows)
@@ -210,10 +225,23 @@ def latency(args: argparse.Namespace) -> None:
         t1 = time_predict(model, one, args.repeats)
         t16 = time_predict(model, batch, args.repeats)
         imp, _ = improvement(model, states, name, kwargs)
-        rows.append(dict(env=env_id, group="planners", planner=label, n_step_sizes="", n_iterations="",
-                         ms_1=t1, ms_16=t16, improvement=imp, share_of_paper=imp / paper_imp if paper_imp else 0))  # fmt: skip
-        print(f"{label:42s} 1 obs {t1:7.1f} ms  16 obs {t16:8.1f} ms ({t16 / t1:4.1f}x)  improvement {imp:.4f}",
-              flush=True)  # fmt: skip
+        rows.append(
+            dict(
+                env=env_id,
+                group="planners",
+                planner=label,
+                n_step_sizes="",
+                n_iterations="",
+                ms_1=t1,
+                ms_16=t16,
+                improvement=imp,
+                share_of_paper=imp / paper_imp if paper_imp else 0,
+            )
+        )
+        print(
+            f"{label:42s} 1 obs {t1:7.1f} ms  16 obs {t16:8.1f} ms ({t16 / t1:4.1f}x)  improvement {imp:.4f}",
+            flush=True,
+        )
     for search in ("parallel", "line"):
         for n_s in (1, 2, 4, 8, 16, 32, 64):
             for n_it in (1, 3, 5, 10):
@@ -223,11 +251,24 @@ def latency(args: argparse.Namespace) -> None:
                 model.set_planner("d3p", **kwargs)
                 t1 = time_predict(model, one, args.repeats)
                 imp, _ = improvement(model, states, "d3p", kwargs)
-                rows.append(dict(env=env_id, group=f"d3p {search}", planner=f"D3P {search}", n_step_sizes=n_s,
-                                 n_iterations=n_it, ms_1=t1, ms_16=float("nan"), improvement=imp,
-                                 share_of_paper=imp / paper_imp if paper_imp else 0))  # fmt: skip
-                print(f"D3P {search:8s} S={n_s:2d} N_d={n_it:2d}: 1 obs {t1:7.1f} ms, "
-                      f"{100 * rows[-1]['share_of_paper']:5.1f}% of paper-settings improvement", flush=True)  # fmt: skip
+                rows.append(
+                    dict(
+                        env=env_id,
+                        group=f"d3p {search}",
+                        planner=f"D3P {search}",
+                        n_step_sizes=n_s,
+                        n_iterations=n_it,
+                        ms_1=t1,
+                        ms_16=float("nan"),
+                        improvement=imp,
+                        share_of_paper=imp / paper_imp if paper_imp else 0,
+                    )
+                )
+                print(
+                    f"D3P {search:8s} S={n_s:2d} N_d={n_it:2d}: 1 obs {t1:7.1f} ms, "
+                    f"{100 * rows[-1]['share_of_paper']:5.1f}% of paper-settings improvement",
+                    flush=True,
+                )
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_csv(RESULTS / f"planners_latency_{env_id}.csv", rows)
 
