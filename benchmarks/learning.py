@@ -57,9 +57,9 @@ class PeriodicEval(BaseCallback):
         return True
 
 
-def run(algo: str, env_id: str, seed: int, steps: int, eval_freq: int, n_episodes: int) -> Path:
+def run(algo: str, env_id: str, seed: int, steps: int, eval_freq: int, n_episodes: int, name: str = "learning") -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
-    csv_path = RESULTS / f"learning_{env_id}_{algo}_{seed}.csv"
+    csv_path = RESULTS / f"{name}_{env_id}_{algo}_{seed}.csv"
     env = make_vec_env(env_id, n_envs=1, seed=seed)
     eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 1000)
     if algo == "pomp":
@@ -69,7 +69,8 @@ def run(algo: str, env_id: str, seed: int, steps: int, eval_freq: int, n_episode
     else:
         raise ValueError(f"unknown algo {algo!r}")
     model.learn(steps, callback=PeriodicEval(eval_env, eval_freq, n_episodes, csv_path, algo, seed))
-    ckpt = RESULTS / "checkpoints" / f"{algo}_{env_id}_{seed}.zip"
+    suffix = "" if name == "learning" else f"_{name}"
+    ckpt = RESULTS / "checkpoints" / f"{algo}_{env_id}_{seed}{suffix}.zip"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     model.save(ckpt)
     return csv_path
@@ -118,6 +119,9 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report", action="store_true")
+    parser.add_argument(
+        "--name", default="learning", help="output prefix; anything but 'learning' is left out of --report"
+    )
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     np.set_printoptions(precision=3)
@@ -125,7 +129,7 @@ def main() -> None:
         report(args.env)
         return
     write_machine_info("learning")
-    run(args.algo, args.env, args.seed, args.steps, args.eval_freq, args.eval_episodes)
+    run(args.algo, args.env, args.seed, args.steps, args.eval_freq, args.eval_episodes, args.name)
 
 
 if __name__ == "__main__":
