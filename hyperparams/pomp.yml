@@ -1,0 +1,157 @@
+# POMP hyper-parameters for the RL Zoo: `python -m rl_zoo3.train --algo pomp --env Hopper-v5`.
+#
+# MuJoCo entries: the paper's Table 1 (steps, H = horizon, N_p = n_policy_updates, N_d = planner n_iterations,
+# Delta_max = planner max_improvement; for all tasks batch 256, lr 3e-4, model retrain every 250 steps,
+# ensemble of 7 with 5 elites) and the authors' per-env choices:
+#   - Ant and Humanoid use MBPO's truncated observations (qpos[2:] + qvel: 27 and 45 dims), obtained from the
+#     gymnasium v5 envs through `env_kwargs` (the plugin also applies them to the evaluation env and to
+#     enjoy / record_video / push_to_hub, see docs/zoo.md);
+#   - MBPO's rollout-length schedules [epoch_start, epoch_end, min_len, max_len], converted to POMP's
+#     `rollout_length: [start_timestep, end_timestep, min_len, max_len]` in env steps (1 MBPO epoch = 1000
+#     steps; 250 for InvertedPendulum, whose schedule is a constant 1 anyway).
+# Everything not listed uses POMP's defaults (README "Hyper-parameters"): learning_starts 5000, real_ratio 0.05,
+# rollout_batch_size 100k per refit, model 4 x 200 SiLU, the D3P decision rule with conservative_coef 0.1 at
+# evaluation and N_d drawn in 0..n_iterations during data collection.
+# Memory: the model buffer holds rollout_batch_size * max_len * 4 transitions (Hopper 6M, Ant/Humanoid 10M:
+# ~0.65 GB / 2.6 GB / 4.4 GB of float32); pass `-params model_buffer_size:...` to cap it.
+
+InvertedPendulum-v5:
+  n_timesteps: !!float 15e3
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 4
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: 1  # MBPO [1, 15, 1, 1]
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 10
+    max_improvement: 50.0
+
+Hopper-v5:
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 3
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: [20000, 150000, 1, 15]  # MBPO [20, 150, 1, 15]
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 10
+    max_improvement: 20.0
+
+Walker2d-v5:
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 4
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: 1  # MBPO [20, 150, 1, 1]
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 10
+    max_improvement: 10.0
+
+HalfCheetah-v5:
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 4
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: 1  # MBPO [20, 150, 1, 1]
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 10
+    max_improvement: 20.0
+
+Ant-v5:
+  n_timesteps: !!float 1.5e5
+  policy: MlpPolicy
+  env_kwargs:
+    include_cfrc_ext_in_observation: false  # MBPO's truncated observation: qpos[2:] + qvel, 27 dims
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 4
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: [20000, 100000, 1, 25]  # MBPO [20, 100, 1, 25]
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 10
+    max_improvement: 20.0
+
+Humanoid-v5:
+  n_timesteps: !!float 1.5e5
+  policy: MlpPolicy
+  env_kwargs:  # MBPO's truncated observation: qpos[2:] + qvel, 45 dims
+    include_cinert_in_observation: false
+    include_cvel_in_observation: false
+    include_qfrc_actuator_in_observation: false
+    include_cfrc_ext_in_observation: false
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 4
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: [20000, 300000, 1, 25]  # MBPO [20, 300, 1, 25]
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 10
+    max_improvement: 50.0
+
+# Small entry for quick demos (not from the paper): ~5 minutes on one CPU core, return about -170 at the end.
+Pendulum-v1:
+  n_timesteps: 2000
+  policy: MlpPolicy
+  learning_starts: 500
+  learning_rate: !!float 1e-3
+  batch_size: 256
+  horizon: 3
+  n_policy_updates: 5
+  model_train_freq: 250
+  n_ensemble: 5
+  n_elites: 3
+  model_hidden_sizes: [128, 128, 128]
+  rollout_batch_size: 20000
+  rollout_length: 1
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 5
+    n_step_sizes: 16
+    max_improvement: 20.0
+
+# Any other env: the settings Table 1 shares across tasks.
+default:
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 4
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: 1
+  planner: d3p
+  planner_kwargs:
+    n_iterations: 10
+    max_improvement: 20.0
