@@ -34,7 +34,7 @@ class ModelReplayBuffer:
 
     Storage is allocated on the first :meth:`add`, so loading an agent for inference never allocates it.
     It is not saved by ``save``/``save_replay_buffer``: a loaded or resumed agent regenerates it from the
-    restored dynamics model at its next training step (see ``docs/design.md``).
+    restored dynamics model at its next training step (see ``docs/reliability.md``).
 
     :param capacity: Maximum number of transitions kept.
     :param obs_dim: Observation size.
@@ -103,15 +103,27 @@ class RealBufferView:
     On CPU the numpy storage is shared with torch (no copy); indices are drawn with torch's global RNG.
     ``dones`` are true terminations only: time-limit truncations (``timeouts``) are not terminal.
 
+    Invalid transitions (a NaN/inf, or with ``max_abs`` a value larger than ``max_abs`` in absolute value, in
+    the observation, action, reward or next observation, e.g. from a faulty env) stay in the SB3 buffer but
+    are never returned: :meth:`sample` redraws them (so it samples uniformly among the valid transitions and
+    draws exactly what it drew before when every transition is valid) and :meth:`all` leaves them out. The
+    check runs on the host on the sampled rows only, so it costs no device synchronisation.
+
     :param buffer: The SB3 replay buffer (``optimize_memory_usage=False``).
     :param device: Device of the returned tensors.
+    :param max_abs: Largest absolute value a valid transition may hold (``None``: only non-finite values are
+        invalid).
     """
 
-    def __init__(self, buffer: ReplayBuffer, device: th.device | str) -> None:
+    #: Rejection rounds before :meth:`sample` falls back to listing every valid transition.
+    max_redraws = 8
+
+    def __init__(self, buffer: ReplayBuffer, device: th.device | str, max_abs: float | None = None) -> None:
         if buffer.optimize_memory_usage:
             raise ValueError("POMP needs `optimize_memory_usage=False` (it reads next_observations directly).")
         self.buffer = buffer
         self.device = th.device(device)
+        self.max_abs = max_abs
 
     def size(self) -> int:
         """Number of stored transitions (all envs)."""
@@ -120,11 +132,10 @@ class RealBufferView:
     def _flat(self, array: np.ndarray) -> np.ndarray:
         return array.reshape(array.shape[0] * array.shape[1], *array.shape[2:])
 
-    def _get(self, idx: th.Tensor) -> TransitionBatch:
-        b = self.buffer
+    def _gather(self, np_idx: np.ndarray) -> tuple[np.ndarray, ...]:
         # Indices are over the flattened [buffer_size * n_envs] layout; only the first size() rows are valid
         # because rows are filled in time order for all envs at once.
-        np_idx = idx.cpu().numpy()
+        b = self.buffer
         obs = self._flat(b.observations)[np_idx]
         next_obs = self._flat(b.next_observations)[np_idx]
         actions = self._flat(b.actions)[np_idx]
@@ -132,16 +143,65 @@ class RealBufferView:
         dones = self._flat(b.dones)[np_idx]
         if b.handle_timeout_termination:
             dones = dones * (1.0 - self._flat(b.timeouts)[np_idx])
+        return obs, actions, rewards, next_obs, dones
 
+    def _valid_rows(
+        self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray
+    ) -> np.ndarray:
+        n = obs.shape[0]
+        values = (obs.reshape(n, -1), actions.reshape(n, -1), rewards.reshape(n, -1), next_obs.reshape(n, -1))
+        ok = np.ones(n, dtype=bool)
+        for v in values:
+            if self.max_abs is None:
+                ok &= np.isfinite(v).all(axis=1)
+            else:
+                # NaN compares False, so this also rejects NaN (and inf exceeds any finite bound).
+                ok &= (np.abs(v) <= self.max_abs).all(axis=1)
+        return ok
+
+    def valid_mask(self) -> np.ndarray:
+        """``[size()]`` bool: which stored transitions are valid (a full scan: for diagnostics and fallbacks)."""
+        obs, actions, rewards, next_obs, _ = self._gather(np.arange(self.size()))
+        return self._valid_rows(obs, actions, rewards, next_obs)
+
+    def _to_batch(self, arrays: tuple[np.ndarray, ...]) -> TransitionBatch:
         def to(x: np.ndarray) -> th.Tensor:
             return th.as_tensor(x, dtype=th.float32).to(self.device)
 
+        obs, actions, rewards, next_obs, dones = arrays
         return TransitionBatch(to(obs), to(actions), to(rewards), to(next_obs), to(dones))
 
+    def _get(self, idx: th.Tensor) -> TransitionBatch:
+        return self._to_batch(self._gather(idx.cpu().numpy()))
+
     def sample(self, n: int) -> TransitionBatch:
-        """Uniformly sample ``n`` transitions with replacement."""
-        return self._get(th.randint(0, self.size(), (n,)))
+        """Uniformly sample ``n`` valid transitions with replacement."""
+        size = self.size()
+        np_idx = th.randint(0, size, (n,)).numpy()
+        arrays = self._gather(np_idx)
+        bad = ~self._valid_rows(*arrays[:4])
+        if not bad.any():
+            return self._to_batch(arrays)
+        # Rejection sampling: redraw the invalid rows (exactly uniform over the valid transitions).
+        for _ in range(self.max_redraws):
+            n_bad = int(bad.sum())
+            np_idx[bad] = th.randint(0, size, (n_bad,)).numpy()
+            arrays = self._gather(np_idx)
+            bad = ~self._valid_rows(*arrays[:4])
+            if not bad.any():
+                return self._to_batch(arrays)
+        valid = np.flatnonzero(self.valid_mask())
+        if valid.size == 0:
+            raise RuntimeError(
+                "Every transition in the real replay buffer is invalid (NaN/inf or huge values): check the env."
+            )
+        np_idx[bad] = valid[th.randint(0, valid.size, (int(bad.sum()),)).numpy()]
+        return self._to_batch(self._gather(np_idx))
 
     def all(self) -> TransitionBatch:
-        """Every stored transition (used to fit the dynamics model)."""
-        return self._get(th.arange(self.size()))
+        """Every valid stored transition (used to fit the dynamics model)."""
+        arrays = self._gather(np.arange(self.size()))
+        ok = self._valid_rows(*arrays[:4])
+        if not ok.all():
+            arrays = tuple(a[ok] for a in arrays)
+        return self._to_batch(arrays)

@@ -14,6 +14,7 @@ chosen by holdout MSE.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -365,8 +366,11 @@ class ProbabilisticEnsemble(nn.Module):
 
         Normalisers are refit on the training split. Each member sees its own random order of the data.
         At the end each member is restored to its best holdout snapshot and the elites are the ``n_elites``
-        members with the lowest holdout MSE. If the data or the losses are not finite the previous model is
-        kept and ``info.improved`` is False with a message saying why.
+        members with the lowest holdout MSE. If the losses or the final predictions are not finite the
+        previous model (weights, normalisers, elites and optimiser state) is kept and
+        ``info.improved`` is False with a message saying why; a non-finite holdout loss mid-fit restores the
+        best snapshot and the optimiser state from before the fit. An exception escaping the fit (e.g. a
+        ``KeyboardInterrupt``) also restores the previous model and optimiser state before propagating.
 
         :param obs: ``[N, obs_dim]`` observations.
         :param actions: ``[N, action_dim]`` actions (in the squashed ``[-1, 1]`` space).
@@ -375,6 +379,29 @@ class ProbabilisticEnsemble(nn.Module):
         :param generator: Optional torch generator for the split and the minibatch orders.
         :return: What the fit did.
         """
+        # Anything that escapes the fit (Ctrl-C, an error) leaves the previous model and optimiser untouched.
+        model_before = {k: v.detach().clone() for k, v in self.state_dict().items()}
+        optimizer_before = copy.deepcopy(self.optimizer.state_dict())
+        try:
+            return self._fit(obs, actions, rewards, next_obs, generator, model_before, optimizer_before)
+        except BaseException:
+            self._restore_state(model_before, optimizer_before)
+            raise
+
+    def _restore_state(self, model_state: dict[str, th.Tensor], optimizer_state: dict) -> None:
+        self.load_state_dict(model_state)
+        self.optimizer.load_state_dict(optimizer_state)
+
+    def _fit(
+        self,
+        obs: th.Tensor,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        next_obs: th.Tensor,
+        generator: th.Generator | None,
+        model_before: dict[str, th.Tensor],
+        optimizer_before: dict,
+    ) -> EnsembleFitInfo:
         start = time.perf_counter()
         info = EnsembleFitInfo()
         inputs = th.cat([obs, actions], dim=-1)
@@ -396,7 +423,6 @@ class ProbabilisticEnsemble(nn.Module):
         holdout_idx, train_idx = perm[:n_holdout], perm[n_holdout:]
         if train_idx.numel() == 0:
             train_idx = holdout_idx
-        snapshot_before = {k: v.detach().clone() for k, v in self.state_dict().items()}
         self._fit_normalizers(inputs[train_idx], targets[train_idx])
         norm_in = (inputs - self.input_mean) / self.input_std
         norm_tg = (targets - self.target_mean) / self.target_std
@@ -428,6 +454,8 @@ class ProbabilisticEnsemble(nn.Module):
             hold_loss, _ = self.holdout_errors(hold_in, hold_tg)
             if not bool(th.isfinite(hold_loss).all()):
                 self._restore_all(best)
+                # The Adam moments may hold NaN/inf now: keep the ones from before this fit.
+                self.optimizer.load_state_dict(copy.deepcopy(optimizer_before))
                 info.message = "non-finite holdout loss during model training: restored the best snapshot"
                 logger.warning("Ensemble fit: %s.", info.message)
                 break
@@ -452,7 +480,7 @@ class ProbabilisticEnsemble(nn.Module):
         self._restore_members(best, th.ones(self.n_members, dtype=th.bool, device=device))
         hold_nll, hold_mse = self.holdout_errors(hold_in, hold_tg)
         if not bool(th.isfinite(hold_mse).all()):
-            self.load_state_dict(snapshot_before)
+            self._restore_state(model_before, optimizer_before)
             info.improved = False
             info.message = "model training produced non-finite predictions: kept the previous model"
             logger.warning("Ensemble fit: %s. Check rewards/observations for NaN or huge values.", info.message)

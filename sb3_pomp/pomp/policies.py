@@ -2,18 +2,48 @@
 
 from __future__ import annotations
 
+import logging
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.utils import is_vectorized_observation, obs_as_tensor
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
+
+logger = logging.getLogger(__name__)
+
+#: What ``predict`` may do with observation rows that hold NaN/inf (see :attr:`POMPPolicy.nonfinite_obs`).
+NONFINITE_OBS_MODES = ("fallback", "raise")
+
+
+@contextmanager
+def no_distribution_validation() -> Iterator[None]:
+    """
+    Switch off torch's argument validation of distributions (process-wide, restored on exit).
+
+    SB3's actor builds a ``torch.distributions.Normal`` from its mean; with validation on (torch's default)
+    a NaN mean, e.g. from an observation so large that the activations overflow, raises a ``ValueError``
+    deep inside torch instead of producing a NaN that the callers' guards can replace (``predict``) or undo
+    (the policy updates). Validation is a debugging aid only: switching it off changes no result.
+    """
+    distribution = th.distributions.Distribution
+    previous = distribution._validate_args
+    distribution.set_default_validate_args(False)
+    try:
+        yield
+    finally:
+        distribution.set_default_validate_args(previous)
 
 
 class BatchedContinuousCritic(BaseModel):
@@ -84,6 +114,15 @@ class POMPPolicy(SACPolicy):
     :meth:`sb3_pomp.POMP.set_planner`) and the dynamics model has been fitted, actions are planned with the
     model, the critic and the actor; otherwise the actor alone decides.
 
+    Bad input to :meth:`predict` (see ``docs/reliability.md``): a wrong shape raises SB3's ``ValueError``, a
+    non-numeric dtype (or a dict) raises a ``ValueError``. Observation rows holding NaN/inf are handled by
+    :attr:`nonfinite_obs`: ``"fallback"`` (default) replaces their non-finite entries by the model's mean
+    observation (0 before the first model fit) and lets the actor alone decide for those rows (the planner
+    still decides for the others); ``"raise"`` raises a ``ValueError``. Either way the event is counted
+    (:attr:`n_nonfinite_obs`) and warned about. Whatever happens inside, returned actions are finite (a
+    non-finite action, e.g. from NaN weights, is replaced by the middle of the action box, counted in
+    :attr:`n_nonfinite_actions` and warned about) and clipped to the action bounds.
+
     :param observation_space: Observation space (1-D Box).
     :param action_space: Action space (Box).
     :param lr_schedule: Learning rate schedule for actor and critic.
@@ -107,6 +146,13 @@ class POMPPolicy(SACPolicy):
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
         self.planner: Any | None = None
+        #: ``"fallback"`` or ``"raise"``: what :meth:`predict` does with NaN/inf observation rows.
+        self.nonfinite_obs = "fallback"
+        #: Observation rows with NaN/inf seen by :meth:`predict` (sanitised or refused).
+        self.n_nonfinite_obs = 0
+        #: Non-finite actions replaced by the middle of the action box in :meth:`predict`.
+        self.n_nonfinite_actions = 0
+        self._fallback_rows: th.Tensor | None = None
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
@@ -127,11 +173,112 @@ class POMPPolicy(SACPolicy):
         super().set_training_mode(mode)
         self.dynamics.train(mode)
 
+    def _warn(self, message: str, detail: str, stacklevel: int) -> None:
+        logger.warning("%s %s", message, detail)
+        # Constant text, so that Python's default filter shows it once per call site, not at every step.
+        warnings.warn(message, RuntimeWarning, stacklevel=stacklevel + 1)
+
+    def obs_to_tensor(self, observation: Any) -> tuple[PyTorchObs, bool]:
+        """
+        Validate and convert observations; rows holding NaN/inf are sanitised (and marked for the actor
+        fallback of :meth:`_predict`) or refused, depending on :attr:`nonfinite_obs`.
+
+        :param observation: One observation ``[n]`` or a batch ``[B, n]``.
+        :return: The ``[B, n]`` tensor and whether the input was a batch.
+        :raises ValueError: For dict observations, non-numeric dtypes and wrong shapes (SB3's message), and
+            for NaN/inf rows when ``nonfinite_obs == "raise"``.
+        """
+        if isinstance(observation, dict):
+            raise ValueError(f"POMP takes flat Box observations of shape {self.observation_space.shape}, got a dict.")
+        obs = np.asarray(observation)
+        if obs.dtype.kind not in "biuf":
+            raise ValueError(
+                f"POMP: observations must be an array of real numbers, got dtype {obs.dtype} "
+                f"(shape {obs.shape}; expected {self.observation_space.shape} or (n_env, "
+                f"{', '.join(map(str, self.observation_space.shape))}))."
+            )
+        vectorized = is_vectorized_observation(obs, self.observation_space)  # SB3's ValueError for bad shapes
+        rows = obs.reshape(-1, *self.observation_space.shape)
+        if obs.dtype.kind == "f":
+            bad = ~np.isfinite(rows).all(axis=1)
+            if bad.any():
+                n_bad = int(bad.sum())
+                self.n_nonfinite_obs += n_bad
+                where = f"{n_bad} of {rows.shape[0]} row(s), indices {np.flatnonzero(bad)[:10].tolist()}"
+                if self.nonfinite_obs == "raise":
+                    raise ValueError(
+                        f"POMP.predict: observation(s) with NaN/inf values ({where}). Set nonfinite_obs='fallback' "
+                        "(POMP(..., nonfinite_obs='fallback')) to act with the policy on a sanitised observation."
+                    )
+                self._warn(
+                    "POMP.predict: NaN/inf in observations; those rows act with the policy on a sanitised "
+                    "observation (non-finite entries set to the model's mean observation).",
+                    f"({where}; {self.n_nonfinite_obs} in total)",
+                    stacklevel=5,  # obs_to_tensor < BasePolicy.predict < POMPPolicy.predict < POMP.predict < caller
+                )
+                rows = self._sanitise(rows)
+                self._fallback_rows = th.as_tensor(bad, device=self.device)
+        return obs_as_tensor(rows, self.device), vectorized
+
+    def _sanitise(self, rows: np.ndarray) -> np.ndarray:
+        """Replace the non-finite entries of ``rows`` by the model's mean observation (0 before any fit)."""
+        n = rows.shape[1]
+        fill = np.zeros(n, dtype=rows.dtype)
+        if self.dynamics.is_fitted:
+            fill = self.dynamics.input_mean[:n].detach().cpu().numpy().astype(rows.dtype)
+        clean = rows.copy()
+        finite = np.isfinite(clean)
+        clean[~finite] = np.broadcast_to(fill, clean.shape)[~finite]
+        return clean
+
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        fallback_rows, self._fallback_rows = self._fallback_rows, None
+        with no_distribution_validation():
+            return self._decide(observation, deterministic, fallback_rows)
+
+    def _decide(self, observation: PyTorchObs, deterministic: bool, fallback_rows: th.Tensor | None) -> th.Tensor:
         if self.planner is not None and self.dynamics.is_fitted:
             assert isinstance(observation, th.Tensor)
-            return self.planner.act(self, observation.float(), deterministic)
+            obs = observation.float()
+            actions = self.planner.act(self, obs, deterministic)
+            if fallback_rows is not None and fallback_rows.shape[0] == obs.shape[0]:
+                # Rows that held NaN/inf: the model is not trusted there, the policy decides.
+                actions = th.where(fallback_rows[:, None], self.actor(obs, deterministic), actions)
+            return actions
         return self.actor(observation, deterministic)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        SB3's ``predict`` plus the input checks of :meth:`obs_to_tensor` and a last guard on the output:
+        non-finite actions are replaced by the middle of the action box and all actions are clipped to the
+        bounds.
+        """
+        self._fallback_rows = None
+        try:
+            actions, state = super().predict(observation, state, episode_start, deterministic)
+        finally:
+            self._fallback_rows = None
+        assert isinstance(self.action_space, spaces.Box)
+        low, high = self.action_space.low, self.action_space.high
+        bad = ~np.isfinite(actions)
+        if bad.any():
+            middle = np.where(np.isfinite(low) & np.isfinite(high), (low / 2 + high / 2), 0.0).astype(actions.dtype)
+            actions = np.where(bad, np.broadcast_to(middle, actions.shape), actions)
+            n_bad = int(bad.reshape(-1, *self.action_space.shape).any(axis=1).sum())
+            self.n_nonfinite_actions += n_bad
+            self._warn(
+                "POMP.predict: the policy produced non-finite actions (NaN/inf weights or activations); they were "
+                "replaced by the middle of the action box.",
+                f"({n_bad} action(s); {self.n_nonfinite_actions} in total)",
+                stacklevel=3,  # POMPPolicy.predict < POMP.predict < caller
+            )
+        return np.clip(actions, low, high).astype(actions.dtype, copy=False), state
 
 
 MlpPolicy = POMPPolicy

@@ -2,8 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
 import logging
+import os
+import pathlib
+import pickle
+import random
+import uuid
 import warnings
+import zipfile
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -13,6 +23,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wrapper
@@ -20,7 +31,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wr
 from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.pomp.losses import TerminationFn, maac_actor_loss, sac_critic_loss
-from sb3_pomp.pomp.policies import MlpPolicy, POMPPolicy
+from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES, MlpPolicy, POMPPolicy, no_distribution_validation
 from sb3_pomp.termination import termination_fn_for_env
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
@@ -63,6 +74,149 @@ def _check_observation_space(space: spaces.Space) -> None:
         raise ValueError(
             f"POMP needs a flat 1-D Box observation space, got {space}. Flatten Dict observations with "
             "gymnasium.wrappers.FlattenObservation; image observations are not supported by the dynamics model."
+        )
+
+
+# ---------------------------------------------------------------------- reliability helpers (docs/reliability.md)
+def _capture_rng_state(action_space: spaces.Space | None) -> dict[str, Any]:
+    """The process-wide random streams a training run draws from (saved in the zip for an exact resume)."""
+    # numpy's legacy global RNG: SB3's set_random_seed seeds it and user code may draw from it.
+    numpy_state = np.random.get_state()  # noqa: NPY002
+    state: dict[str, Any] = {"torch": th.get_rng_state(), "numpy": numpy_state, "random": random.getstate()}
+    if th.cuda.is_available() and th.cuda.is_initialized():
+        state["cuda"] = th.cuda.get_rng_state_all()
+    if action_space is not None:
+        state["action_space"] = dict(action_space.np_random.bit_generator.state)
+    return state
+
+
+def _restore_rng_state(state: dict[str, Any], action_space: spaces.Space | None) -> None:
+    th.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002
+    version, internal, gauss = state["random"]
+    random.setstate((version, tuple(internal), gauss))
+    cuda = state.get("cuda")
+    if cuda is not None and th.cuda.is_available() and len(cuda) == th.cuda.device_count():
+        th.cuda.set_rng_state_all(cuda)
+    if action_space is not None and state.get("action_space") is not None:
+        action_space.np_random.bit_generator.state = state["action_space"]
+
+
+class _TensorSnapshot:
+    """Copies of some tensors and of their optimisers' states, to undo a faulty train() call."""
+
+    def __init__(self, tensors: list[th.Tensor], optimizers: list[th.optim.Optimizer]) -> None:
+        self.tensors = tensors
+        self.optimizers = optimizers
+        self.values = [t.detach().clone() for t in tensors]
+        self.states = [
+            {p: {k: v.clone() if isinstance(v, th.Tensor) else v for k, v in st.items()} for p, st in opt.state.items()}
+            for opt in optimizers
+        ]
+
+    def current_tensors(self) -> list[th.Tensor]:
+        """The live tensors and optimiser moments (not the step counters) that must stay finite."""
+        moments = [
+            v
+            for opt in self.optimizers
+            for st in opt.state.values()
+            for k, v in st.items()
+            if k != "step" and isinstance(v, th.Tensor)
+        ]
+        return [*self.tensors, *moments]
+
+    @th.no_grad()
+    def restore(self) -> None:
+        for tensor, value in zip(self.tensors, self.values):
+            tensor.copy_(value)
+        for opt, state in zip(self.optimizers, self.states):
+            opt.state.clear()
+            opt.state.update(state)
+
+
+def _all_finite(tensors: list[th.Tensor]) -> bool:
+    """Whether every entry of every tensor is finite: fused norms, then a single host synchronisation."""
+    tensors = [t.detach() for t in tensors if t.is_floating_point()]
+    if not tensors:
+        return True
+    device = tensors[0].device
+    if all(t.device == device for t in tensors) and hasattr(th, "_foreach_norm"):
+        norms = th._foreach_norm(tensors)
+    else:
+        norms = [th.linalg.vector_norm(t) for t in tensors]
+    # A norm is NaN/inf iff an entry is (or the weights are so huge that their norm overflows: as bad).
+    return bool(th.isfinite(th.stack([n.to(device, th.float32) for n in norms]).sum()))
+
+
+def _atomic_write(path: str | pathlib.Path | io.BufferedIOBase, suffix: str, write: Callable[[Any], None]) -> None:
+    """
+    Write a file through ``write(file_object)`` into a temporary file next to the target, then rename it over
+    the target (``os.replace``, atomic on POSIX and Windows): a crash mid-write never leaves a truncated file
+    under the final name. The final name follows SB3's rules (``.suffix`` added when there is none).
+    """
+    if not isinstance(path, (str, pathlib.Path)):
+        write(path)
+        return
+    final = pathlib.Path(path)
+    if final.suffix == "":
+        final = pathlib.Path(f"{final}.{suffix}")
+    if final.is_dir():
+        warnings.warn(f"Path '{final}' is a folder. Will save instead to {final}_2", stacklevel=3)
+        final = pathlib.Path(f"{final}_2")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "xb") as file:
+            write(file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, final)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+def _guess_algorithm(data: dict[str, Any]) -> str:
+    """A readable guess of which SB3 algorithm saved a zip, from the module of its serialised policy class."""
+    policy = data.get("policy_class")
+    module = str(policy.get("__module__", "")) if isinstance(policy, dict) else ""
+    names = {"sac": "SAC", "td3": "TD3", "ddpg": "DDPG", "ppo": "PPO", "a2c": "A2C", "dqn": "DQN"}
+    for part in module.split("."):
+        if part in names:
+            return names[part]
+    return f"{module.split('.')[0]} ({module})" if module else "non-POMP"
+
+
+def _check_model_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """Refuse, with a message naming the file, a corrupted zip or one that another algorithm saved."""
+    if not isinstance(path, (str, pathlib.Path)):
+        return
+    file = pathlib.Path(path)
+    if not file.is_file() and file.suffix == "" and pathlib.Path(f"{file}.zip").is_file():
+        file = pathlib.Path(f"{file}.zip")
+    if not file.is_file():
+        return  # SB3 raises its FileNotFoundError
+    try:
+        with zipfile.ZipFile(file) as archive:
+            names = archive.namelist()
+            corrupted = archive.testzip()  # reads every member and checks its CRC
+            raw = archive.read("data") if "data" in names else None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as error:
+        raise ValueError(f"POMP.load: {file} is not a readable zip file (truncated or corrupted?): {error}") from error
+    if corrupted is not None:
+        raise ValueError(f"POMP.load: {file} is corrupted: member {corrupted!r} fails its CRC check.")
+    if raw is None or "policy.pth" not in names:
+        raise ValueError(f"POMP.load: {file} is not a Stable-Baselines3 model zip (it holds {names}).")
+    try:
+        data = json.loads(raw.decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"POMP.load: {file} is corrupted: its 'data' member is not valid JSON.") from error
+    if not isinstance(data, dict) or "model_train_freq" not in data or "n_ensemble" not in data:
+        algo = _guess_algorithm(data) if isinstance(data, dict) else "another algorithm"
+        raise ValueError(
+            f"POMP.load: {file} was not saved by POMP (it looks like a {algo} model): load it with the class "
+            "that saved it."
         )
 
 
@@ -119,6 +273,12 @@ class POMP(OffPolicyAlgorithm):
         ``"random_shooting"``) or ``None`` to act with the policy alone (which makes POMP plain MAAC).
     :param planner_kwargs: Keyword arguments of the planner and of the decision rule (see
         :class:`sb3_pomp.pomp.decision.PlannedDecision`).
+    :param nonfinite_obs: What ``predict`` does with observation rows holding NaN/inf: ``"fallback"`` (act
+        with the policy on a sanitised observation, count and warn) or ``"raise"`` (``ValueError``, also
+        during ``learn``). See ``docs/reliability.md``.
+    :param max_abs_transition_value: Real transitions with a NaN/inf, or a value larger than this in absolute
+        value, in the observation, action, reward or next observation are counted and warned about when
+        stored, and kept out of model fits, model rollouts and critic/actor batches (``None``: only NaN/inf).
     :param stats_window_size: Window size for the rollout logging.
     :param tensorboard_log: The log location for tensorboard (if None, no logging).
     :param policy_kwargs: Additional arguments to be passed to the policy on creation.
@@ -171,6 +331,8 @@ class POMP(OffPolicyAlgorithm):
         termination_fn: TerminationFn | None = None,
         planner: str | None = "d3p",
         planner_kwargs: dict[str, Any] | None = None,
+        nonfinite_obs: str = "fallback",
+        max_abs_transition_value: float | None = 1e6,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -230,10 +392,19 @@ class POMP(OffPolicyAlgorithm):
         self.termination_fn = termination_fn
         self.planner = planner
         self.planner_kwargs = dict(planner_kwargs or {})
+        self.nonfinite_obs = nonfinite_obs
+        self.max_abs_transition_value = max_abs_transition_value
         # Counters that make a resumed run continue the same schedule (saved with the agent).
+        # `_last_model_fit_timestep` is in agent timesteps (`_agent_timesteps`: env steps over all learn()
+        # calls, which SB3's num_timesteps is not after `learn(reset_num_timesteps=True)`).
         self._last_model_fit_timestep: int | None = None
         self._n_model_fits = 0
+        self._timestep_offset = 0
         self._last_fit_info: EnsembleFitInfo | None = None
+        # Fault counters (saved with the agent, logged under reliability/).
+        self._n_failed_model_fits = 0
+        self._n_skipped_train_calls = 0
+        self._n_invalid_transitions = 0
         if _init_setup_model:
             self._setup_model()
 
@@ -260,6 +431,14 @@ class POMP(OffPolicyAlgorithm):
             f"n_elites must be in [1, n_ensemble={self.n_ensemble}], got {self.n_elites}.",
         )
         need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}.")
+        need(
+            self.nonfinite_obs in NONFINITE_OBS_MODES,
+            f"nonfinite_obs must be one of {NONFINITE_OBS_MODES}, got {self.nonfinite_obs!r}.",
+        )
+        need(
+            self.max_abs_transition_value is None or float(self.max_abs_transition_value) > 0,
+            f"max_abs_transition_value must be > 0 or None, got {self.max_abs_transition_value}.",
+        )
         self.rollout_length = _validate_rollout_length(self.rollout_length)
         if self.optimize_memory_usage:
             raise ValueError("POMP: optimize_memory_usage=True is not supported (the model needs next_observations).")
@@ -302,6 +481,7 @@ class POMP(OffPolicyAlgorithm):
         )
         self._resolve_termination_fn()
         self.set_planner(self.planner, **self.planner_kwargs)
+        self.policy.nonfinite_obs = self.nonfinite_obs
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -375,36 +555,59 @@ class POMP(OffPolicyAlgorithm):
                 "observations: do not wrap the env in VecNormalize (or use norm_obs=False, norm_reward=False)."
             )
 
-    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
-        result = super()._setup_learn(*args, **kwargs)
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> Any:
+        pending_rng = self.__dict__.pop("_pending_rng_state", None)
+        if pending_rng is not None:
+            # First learn() after load(): continue the random streams of the saved run (docs/reliability.md).
+            _restore_rng_state(pending_rng, self.action_space)
+        if reset_num_timesteps:
+            # SB3 restarts num_timesteps at 0 (rl_zoo3's `-i` does this): keep the model schedule's position.
+            self._timestep_offset += int(self.num_timesteps)
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         self._check_vec_normalize()
         return result
 
+    @property
+    def _agent_timesteps(self) -> int:
+        """Environment steps over the agent's whole life (all learn() calls), for the model schedule."""
+        return int(self._timestep_offset) + int(self.num_timesteps)
+
     def _real_view(self) -> RealBufferView:
         assert isinstance(self.replay_buffer, ReplayBuffer)
-        return RealBufferView(self.replay_buffer, self.device)
+        return RealBufferView(self.replay_buffer, self.device, max_abs=self.max_abs_transition_value)
 
     def _model_fit_due(self) -> bool:
         return (
             not self.dynamics.is_fitted
             or self._last_model_fit_timestep is None
-            or self.num_timesteps - self._last_model_fit_timestep >= self.model_train_freq
+            or self._agent_timesteps - self._last_model_fit_timestep >= self.model_train_freq
         )
 
     def train_dynamics(self) -> EnsembleFitInfo:
         """Refit the ensemble on the whole real buffer (Algorithm 2, lines 5-9) and log what happened."""
         data = self._real_view().all()
         info = self.dynamics.fit(data.observations, data.actions, data.rewards, data.next_observations)
-        self._last_model_fit_timestep = self.num_timesteps
+        self._last_model_fit_timestep = self._agent_timesteps
         self._last_fit_info = info
         if info.improved:
             self._n_model_fits += 1
         else:
-            warnings.warn(
-                f"POMP: the dynamics model was not updated at step {self.num_timesteps}: {info.message}. "
-                "Likely causes: NaN/inf or unnormalised huge rewards/observations, or a broken env wrapper.",
-                stacklevel=2,
+            self._n_failed_model_fits += 1
+            message = (
+                f"POMP: the dynamics model was not updated at step {self._agent_timesteps}: {info.message}; the "
+                "previous model is kept and the fit is retried after model_train_freq steps. Likely causes: "
+                "NaN/inf or unnormalised huge rewards/observations, or a broken env wrapper."
             )
+            logger.warning(message)
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
+            self.logger.record("reliability/n_failed_model_fits", self._n_failed_model_fits)
         self.logger.record("model/holdout_loss", info.holdout_loss)
         self.logger.record("model/holdout_mse", info.holdout_mse)
         self.logger.record("model/train_loss", info.train_loss)
@@ -423,7 +626,7 @@ class POMP(OffPolicyAlgorithm):
         (sampled from its Gaussian) with actions from the current stochastic policy. Rollouts that terminate
         stop there. Returns the number of transitions added.
         """
-        length = rollout_length_at(self.rollout_length, self.num_timesteps)
+        length = rollout_length_at(self.rollout_length, self._agent_timesteps)
         obs = self._real_view().sample(int(self.rollout_batch_size)).observations
         with self.dynamics.frozen_elites():
             added, n_bad = self._rollout(obs, length)
@@ -483,6 +686,11 @@ class POMP(OffPolicyAlgorithm):
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """One POMP training phase: refit the model when due, then N_p critic and actor updates per env step."""
+        # NaN from a blown-up model state must reach the finite check of _policy_updates, not raise in torch.
+        with no_distribution_validation():
+            self._train(gradient_steps)
+
+    def _train(self, gradient_steps: int) -> None:
         self.policy.set_training_mode(True)
         if self._model_fit_due():
             self.train_dynamics()
@@ -503,8 +711,26 @@ class POMP(OffPolicyAlgorithm):
         with self.dynamics.frozen_elites():
             self._policy_updates(critic_batches, actor_starts)
 
+    def _policy_tensors(self) -> tuple[list[th.Tensor], list[th.optim.Optimizer]]:
+        """What one train() call changes besides the model: actor/critic/target weights, temperature, optimisers."""
+        tensors = [*self.actor.parameters(), *self.critic.parameters(), *self.critic_target.parameters()]
+        optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.critic.optimizer]
+        if self.log_ent_coef is not None and self.ent_coef_optimizer is not None:
+            tensors.append(self.log_ent_coef)
+            optimizers.append(self.ent_coef_optimizer)
+        return tensors, optimizers
+
     def _policy_updates(self, critic_batches: list[TransitionBatch], actor_starts: tuple[th.Tensor, ...]) -> None:
-        """N_p critic and MAAC actor updates per env step (Algorithm 2, lines 12-15)."""
+        """
+        N_p critic and MAAC actor updates per env step (Algorithm 2, lines 12-15).
+
+        Guarded against numerical faults with one check per call (one host synchronisation, which the loss
+        logging needs anyway): if a loss, a weight or an optimiser moment came out NaN/inf, every update of
+        this call is undone (weights, target, temperature and optimiser states restored), counted in
+        ``reliability/n_skipped_train_calls`` and warned about.
+        """
+        tensors, optimizers = self._policy_tensors()
+        snapshot = _TensorSnapshot(tensors, optimizers)
         n_updates = len(critic_batches)
         critic_losses, actor_losses, ent_coefs, ent_coef_losses = [], [], [], []
         for step in range(n_updates):
@@ -541,6 +767,30 @@ class POMP(OffPolicyAlgorithm):
             if step % self.target_update_interval == 0:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
 
+        losses = [*critic_losses, *actor_losses, *ent_coef_losses]
+        if not _all_finite([*losses, *snapshot.current_tensors()]):
+            snapshot.restore()
+            self._n_skipped_train_calls += 1
+            critic_loss, actor_loss = th.stack(critic_losses).mean().item(), th.stack(actor_losses).mean().item()
+            message = (
+                "POMP: non-finite values (NaN/inf) in the critic/actor updates: the updates of this train() call "
+                "were undone. Likely causes: unnormalised or huge rewards, a termination function that misses "
+                "terminal states (the critic then bootstraps through them and explodes), a dynamics model that "
+                "blows up under the actor's actions, or a too large learning rate."
+            )
+            logger.warning(
+                "%s (step %d, %d updates, mean critic loss %.3g, actor loss %.3g, %d skipped calls so far)",
+                message,
+                self._agent_timesteps,
+                n_updates,
+                critic_loss,
+                actor_loss,
+                self._n_skipped_train_calls,
+            )
+            # Constant text: Python's default filter shows it once, the logger has every occurrence.
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
+            self.logger.record("reliability/n_skipped_train_calls", self._n_skipped_train_calls)
+            return
         self._n_updates += n_updates
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/ent_coef", th.stack(ent_coefs).mean().item())
@@ -559,18 +809,209 @@ class POMP(OffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfPOMP:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
+        try:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        except BaseException as error:
+            # A Ctrl-C (or an error) can land between env.step() and storing that step's transition, leaving
+            # the env one step ahead of `_last_obs`. Resetting the env at the next learn() avoids storing a
+            # transition that joins two unrelated states. The rest stays usable: an interrupted model fit
+            # restores the previous model, policy updates already applied are kept.
+            self._last_obs = None  # type: ignore[assignment]
+            logger.warning(
+                "POMP.learn stopped at step %d by %s; the agent is usable and can be saved, the next learn() "
+                "resets the env.",
+                self.num_timesteps,
+                type(error).__name__,
+            )
+            raise
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        self._check_transition(buffer_action, new_obs, reward, dones, infos)
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
+    def _check_transition(
+        self,
+        action: np.ndarray,
+        new_obs: Any,
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """Count and warn about real transitions holding NaN/inf or huge values (kept out of training batches)."""
+        limit = self.max_abs_transition_value
+        n_envs = len(dones)
+
+        def ok(x: Any) -> np.ndarray:
+            x = np.asarray(x, dtype=np.float64).reshape(n_envs, -1)
+            return np.isfinite(x).all(axis=1) if limit is None else (np.abs(x) <= float(limit)).all(axis=1)
+
+        ok_next = ok(new_obs)
+        for i, done in enumerate(dones):
+            terminal = infos[i].get("terminal_observation") if done else None
+            if terminal is not None:
+                ok_next[i] = ok(np.broadcast_to(np.asarray(terminal), (n_envs, *np.shape(terminal))))[0]
+        parts = {
+            "reward": ok(reward),
+            "observation": ok(self._last_obs),
+            "next observation": ok_next,
+            "action": ok(action),
+        }
+        valid = np.logical_and.reduce(list(parts.values()))
+        if valid.all():
+            return
+        n_bad = int((~valid).sum())
+        self._n_invalid_transitions += n_bad
+        which = ", ".join(name for name, good in parts.items() if not good.all())
+        bound = "NaN/inf" if limit is None else f"NaN/inf or |value| > {limit:g}"
+        message = (
+            f"POMP: the env returned {bound} in a transition's {which}: such transitions are stored but kept out "
+            "of model fits, model rollouts and critic/actor batches. Likely causes: a broken env or wrapper, "
+            "simulator instability, or unnormalised huge rewards/observations (raise max_abs_transition_value "
+            "if such values are legitimate)."
         )
+        logger.warning(
+            "%s (step %d, env index %s, %d such transitions so far)",
+            message,
+            self.num_timesteps,
+            np.flatnonzero(~valid).tolist(),
+            self._n_invalid_transitions,
+        )
+        warnings.warn(message, RuntimeWarning, stacklevel=2)
+        if getattr(self, "_logger", None) is not None:
+            self.logger.record("reliability/n_invalid_transitions", self._n_invalid_transitions)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, with the input and output checks of :meth:`POMPPolicy.predict` (logged here)."""
+        before = (self.policy.n_nonfinite_obs, self.policy.n_nonfinite_actions)
+        try:
+            return self.policy.predict(observation, state, episode_start, deterministic)
+        finally:
+            after = (self.policy.n_nonfinite_obs, self.policy.n_nonfinite_actions)
+            if after != before and getattr(self, "_logger", None) is not None:
+                self.logger.record("reliability/n_nonfinite_obs", after[0])
+                self.logger.record("reliability/n_nonfinite_actions", after[1])
 
     # ------------------------------------------------------------------ persistence
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "actor", "critic", "critic_target", "dynamics", "model_buffer"]
+        return [
+            *super()._excluded_save_params(),
+            "actor",
+            "critic",
+            "critic_target",
+            "dynamics",
+            "model_buffer",
+            "_pending_rng_state",
+        ]
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Any = None,
+        include: Any = None,
+    ) -> None:
+        """
+        SB3's ``save``, written atomically (temporary file, then ``os.replace``) and with the process-wide RNG
+        states (torch, numpy, python, action space) so that a resumed run continues the same random streams.
+        """
+        # A loaded agent that has not trained yet keeps the streams of the run it was loaded from.
+        pending = self.__dict__.get("_pending_rng_state")
+        self._saved_rng_state = pending if pending is not None else _capture_rng_state(self.action_space)
+        try:
+            _atomic_write(path, "zip", lambda file: super(POMP, self).save(file, exclude=exclude, include=include))
+        finally:
+            self.__dict__.pop("_saved_rng_state", None)
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """SB3's ``save_replay_buffer``, written atomically (the model buffer is not saved: see docs/reliability.md)."""
+        assert self.replay_buffer is not None, "The replay buffer is not defined"
+        _atomic_write(path, "pkl", lambda file: save_to_pkl(file, self.replay_buffer, self.verbose))
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        SB3's ``load_replay_buffer`` with clear errors: a truncated or corrupted file, or a buffer whose spaces
+        do not match this agent, raises a ``ValueError`` naming the file and leaves the current buffer in place.
+        """
+        try:
+            buffer = load_from_pkl(path, self.verbose)
+        except FileNotFoundError:
+            raise
+        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as e:
+            raise ValueError(f"POMP.load_replay_buffer: could not read {path} (truncated or corrupted?): {e!r}") from e
+        if not isinstance(buffer, ReplayBuffer):
+            kind = type(buffer).__name__
+            raise ValueError(f"POMP.load_replay_buffer: {path} holds a {kind}, not an SB3 ReplayBuffer.")
+        if tuple(buffer.obs_shape) != tuple(self.observation_space.shape) or buffer.action_dim != self._action_dim:
+            raise ValueError(
+                f"POMP.load_replay_buffer: {path} holds observations {tuple(buffer.obs_shape)} and actions of size "
+                f"{buffer.action_dim}, this agent has {tuple(self.observation_space.shape)} and {self._action_dim}."
+            )
+        if not hasattr(buffer, "handle_timeout_termination"):  # pragma: no cover - SB3 < 2.1 buffers
+            buffer.handle_timeout_termination = False
+            buffer.timeouts = np.zeros_like(buffer.dones)
+        buffer.device = self.device
+        self.replay_buffer = buffer
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfPOMP],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        resume_rng: bool | None = None,
+        **kwargs: Any,
+    ) -> SelfPOMP:
+        """
+        SB3's ``load`` with clear errors (a ``ValueError`` naming the file for a truncated or corrupted zip
+        and for a zip saved by another algorithm) and an exact resume of the random streams.
+
+        :param resume_rng: Restore the torch/numpy/python/action-space RNG states saved in the zip at the
+            next ``learn()`` (so that ``learn(N); save; load; learn(M)`` draws what ``learn(N + M)`` draws).
+            ``None`` (default): restore unless a ``seed`` is passed, which then wins.
+        :param kwargs: As in SB3 (attributes to change, e.g. ``learning_starts=0``).
+        """
+        _check_model_zip(path)
+        try:
+            model = super().load(
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, KeyError) as error:
+            raise ValueError(f"POMP.load: could not load {path}: {error}") from error
+        rng_state = model.__dict__.pop("_saved_rng_state", None)
+        if resume_rng is None:
+            resume_rng = "seed" not in kwargs
+        if resume_rng and isinstance(rng_state, dict):
+            model._pending_rng_state = rng_state
+        return model
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics.optimizer"]

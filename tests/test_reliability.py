@@ -1,0 +1,644 @@
+"""Reliability (issue 5): exact resume, interrupts and files, bad predict input, numerical faults, memory."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import stable_baselines3.common.save_util as save_util
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.env_util import make_vec_env
+
+import sb3_pomp.pomp.pomp as pomp_module
+from sb3_pomp import POMP
+from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.pomp.pomp import rollout_length_at
+
+ENV = "InvertedPendulum-v5"
+# Small but real settings (as tests/conftest.py::tiny_pomp_kwargs): refits at steps 101, 151, 201, ...
+TINY = dict(
+    learning_starts=100,
+    batch_size=32,
+    n_policy_updates=2,
+    horizon=3,
+    model_train_freq=50,
+    n_ensemble=3,
+    n_elites=2,
+    model_hidden_sizes=(32, 32),
+    model_max_epochs=3,
+    rollout_batch_size=200,
+    buffer_size=5000,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
+SMALL_D3P = dict(planner="d3p", planner_kwargs=dict(n_iterations=3, n_step_sizes=8))
+SCHEDULE = (100, 300, 1, 3)  # rollout length 1 -> 3 between steps 100 and 300
+
+
+def _load_soak_module():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "soak.py"
+    spec = importlib.util.spec_from_file_location("pomp_soak", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["pomp_soak"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def agent_state(model: POMP) -> dict[str, th.Tensor]:
+    """Everything a resume must restore that lives in tensors: weights, normalisers, elites, optimisers."""
+    state = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    optimizers = {
+        "actor": model.actor.optimizer,
+        "critic": model.critic.optimizer,
+        "dynamics": model.dynamics.optimizer,
+        "ent_coef": model.ent_coef_optimizer,
+    }
+    for name, opt in optimizers.items():
+        for pid, st in opt.state_dict()["state"].items():
+            for k, v in st.items():
+                state[f"opt.{name}.{pid}.{k}"] = th.as_tensor(v).clone()
+    state["log_ent_coef"] = model.log_ent_coef.detach().clone()
+    return state
+
+
+def counters(model: POMP) -> dict[str, object]:
+    return dict(
+        num_timesteps=model.num_timesteps,
+        agent_timesteps=model._agent_timesteps,
+        n_updates=model._n_updates,
+        n_model_fits=model._n_model_fits,
+        last_model_fit=model._last_model_fit_timestep,
+        rollout_length=rollout_length_at(model.rollout_length, model._agent_timesteps),
+        episodes=model._episode_num,
+    )
+
+
+def replay(model: POMP) -> dict[str, np.ndarray]:
+    rb = model.replay_buffer
+    n = rb.size()
+    data = {k: getattr(rb, k)[:n].copy() for k in ("observations", "next_observations", "actions", "rewards", "dones")}
+    data["pos_full"] = np.array([rb.pos, rb.full])
+    return data
+
+
+def assert_same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], th.Tensor):
+            assert th.equal(a[key], b[key]), key
+        else:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def all_finite(model: POMP) -> bool:
+    return all(bool(th.isfinite(p).all()) for p in model.policy.parameters())
+
+
+def real_obs(model: POMP, n: int = 4, seed: int = 0) -> np.ndarray:
+    data = model._real_view().all().observations
+    idx = th.randperm(data.shape[0], generator=th.Generator().manual_seed(seed))[:n]
+    return data[idx].numpy()
+
+
+def in_bounds(model: POMP, actions: np.ndarray) -> bool:
+    low, high = model.action_space.low, model.action_space.high
+    return bool(np.isfinite(actions).all() and (actions >= low).all() and (actions <= high).all())
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    model = POMP("MlpPolicy", ENV, seed=2, rollout_length=SCHEDULE, **TINY, **SMALL_D3P)
+    model.learn(160)  # fits at 101 and 151
+    return model
+
+
+# ------------------------------------------------------------------------------------------------ 1. resume
+def test_resume_is_exact_at_a_model_refit(tmp_path):
+    """learn(N + M) == learn(N), save, load, learn(M): bit for bit, when step N + 1 refits the model."""
+    n_first, n_second = 150, 50  # the resumed run's first train() (step 151) refits the model
+    kwargs = dict(TINY, **SMALL_D3P, rollout_length=SCHEDULE, device="cpu")  # CUDA kernels may not be deterministic
+    single = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
+    single.learn(n_first + n_second)
+
+    first = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
+    first.learn(n_first)
+    first.save(tmp_path / "agent.zip")
+    first.save_replay_buffer(tmp_path / "replay.pkl")
+    env = first.get_env()  # the same env object continues its episode (force_reset=False below)
+    del first
+    loaded = POMP.load(tmp_path / "agent.zip", env=env, force_reset=False, device="cpu")
+    th.rand(100)  # draws between load and learn (e.g. a predict) do not matter,
+    loaded.save(tmp_path / "again.zip")  # nor does saving again before training
+    resumed = POMP.load(tmp_path / "again.zip", env=env, force_reset=False, device="cpu")
+    resumed.load_replay_buffer(tmp_path / "replay.pkl")
+    assert resumed.model_buffer.size() == 0  # not saved: regenerated at the next train()
+    resumed.learn(n_second, reset_num_timesteps=False)
+
+    assert counters(resumed) == counters(single)
+    assert_same(agent_state(resumed), agent_state(single))
+    assert_same(replay(resumed), replay(single))
+    assert resumed._n_model_fits == 2 and resumed._last_model_fit_timestep == 151
+
+
+def test_resume_between_refits_diverges_within_the_adam_bound(tmp_path):
+    """
+    Resuming between refits cannot be exact: the single run's model buffer holds the rollouts generated at the
+    last refit (step 151, with the actor of that time), the resumed run regenerates it at step 171 with the
+    current actor, so critic batches differ from there on. What stays identical is the schedule and the
+    ensemble (not refit before 201); actor, critic, target and temperature can differ by at most what two
+    runs of K Adam steps each can move a weight apart: 2 K lr (1 - b1) / sqrt((1 - b2)(1 - b1^2 / b2)).
+    """
+    n_first, n_second = 170, 30
+    kwargs = dict(TINY, planner=None, device="cpu")
+    single = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
+    single.learn(n_first + n_second)
+    first = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
+    first.learn(n_first)
+    first.save(tmp_path / "agent.zip")
+    first.save_replay_buffer(tmp_path / "replay.pkl")
+    env = first.get_env()
+    resumed = POMP.load(tmp_path / "agent.zip", env=env, force_reset=False, device="cpu")
+    resumed.load_replay_buffer(tmp_path / "replay.pkl")
+    resumed.learn(n_second, reset_num_timesteps=False)
+
+    # Episode counts may differ (the actions differ), the schedule does not.
+    schedule = {k: v for k, v in counters(single).items() if k != "episodes"}
+    assert {k: v for k, v in counters(resumed).items() if k != "episodes"} == schedule
+    a, b = agent_state(single), agent_state(resumed)
+    for key in a:
+        if key.startswith(("policy.dynamics.", "opt.dynamics.")):
+            assert th.equal(a[key], b[key]), key
+    beta1, beta2 = single.actor.optimizer.defaults["betas"]
+    step_bound = (1 - beta1) / math.sqrt((1 - beta2) * (1 - beta1**2 / beta2))
+    n_steps = n_second * TINY["n_policy_updates"]
+    bound = 2 * n_steps * single.learning_rate * step_bound
+    moved = [(a[k] - b[k]).abs().max().item() for k in a if k.startswith(("policy.actor", "policy.critic", "log_ent"))]
+    assert 0 < max(moved) <= bound
+
+
+class RecordingCheckpoint(CheckpointCallback):
+    """SB3's CheckpointCallback that also records the agent's state at each checkpoint."""
+
+    def __init__(self, save_freq: int, save_path: Path) -> None:
+        super().__init__(save_freq, str(save_path), name_prefix="pomp", save_replay_buffer=True)
+        self.states: dict[int, tuple] = {}
+
+    def _on_step(self) -> bool:
+        due = self.n_calls % self.save_freq == 0
+        result = super()._on_step()
+        if due:
+            self.states[self.num_timesteps] = (agent_state(self.model), counters(self.model), replay(self.model))
+        return result
+
+
+def test_checkpoint_callback_restores_the_run(tmp_path):
+    model = POMP("MlpPolicy", ENV, seed=1, rollout_length=SCHEDULE, **TINY, planner=None)
+    checkpoints = RecordingCheckpoint(80, tmp_path)
+    model.learn(170, callback=checkpoints)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [
+        "pomp_160_steps.zip",
+        "pomp_80_steps.zip",
+        "pomp_replay_buffer_160_steps.pkl",
+        "pomp_replay_buffer_80_steps.pkl",
+    ]  # and no temporary files left behind by the atomic writes
+
+    # A fresh process: new env, the checkpoint and its replay buffer.
+    resumed = POMP.load(tmp_path / "pomp_160_steps.zip", env=make_vec_env(ENV, n_envs=1, seed=5))
+    resumed.load_replay_buffer(tmp_path / "pomp_replay_buffer_160_steps.pkl")
+    state, count, data = checkpoints.states[160]
+    assert_same(agent_state(resumed), state)  # ensemble, normalisers, elites, optimisers, temperature
+    assert counters(resumed) == count  # rollout schedule position and model-retrain counter
+    assert count["last_model_fit"] == 151 and count["rollout_length"] == 2
+    assert_same(replay(resumed), data)
+    assert resumed.model_buffer.size() == 0
+
+    resumed.learn(60, reset_num_timesteps=False)  # steps 161..220: the model buffer is regenerated at 161
+    assert resumed._last_model_fit_timestep == 201 and resumed._n_model_fits == count["n_model_fits"] + 1
+    assert resumed.model_buffer.size() > 0 and all_finite(resumed)
+
+
+def test_resume_with_reset_num_timesteps_keeps_the_model_schedule(fitted, tmp_path):
+    """rl_zoo3's `-i agent.zip` calls learn() with reset_num_timesteps=True: SB3 restarts num_timesteps at 0."""
+    fitted.save(tmp_path / "agent.zip")
+    fitted.save_replay_buffer(tmp_path / "replay_buffer.pkl")
+    resumed = POMP.load(tmp_path / "agent.zip", env=make_vec_env(ENV, n_envs=1, seed=4), learning_starts=0)
+    resumed.load_replay_buffer(tmp_path / "replay_buffer.pkl")
+    lengths = []
+    rollout = resumed._rollout
+
+    def recording_rollout(obs, length):
+        lengths.append(length)
+        return rollout(obs, length)
+
+    resumed._rollout = recording_rollout
+    resumed.learn(60)  # reset_num_timesteps=True
+    assert resumed.num_timesteps == 60 and resumed._agent_timesteps == 220
+    # The schedule continues from step 160: rollouts of length 2 at 161, a refit at 201 (50 after 151).
+    assert lengths[0] == rollout_length_at(SCHEDULE, 161) == 2
+    assert resumed._last_model_fit_timestep == 201 and resumed._n_model_fits == fitted._n_model_fits + 1
+
+
+# ------------------------------------------------------------------------------------ 2. interrupts and files
+class TransitionLog(gym.Wrapper):
+    """Records every (observation, next observation) pair the env really produced."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.pairs: set[tuple[bytes, bytes]] = set()
+        self.last = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.last = np.asarray(obs, dtype=np.float64)
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        obs64 = np.asarray(obs, dtype=np.float64)
+        self.pairs.add((self.last.tobytes(), obs64.tobytes()))
+        self.last = obs64
+        return obs, reward, terminated, truncated, info
+
+
+def test_ctrl_c_in_learn_leaves_the_agent_usable(tmp_path):
+    log = TransitionLog(gym.make(ENV))
+    model = POMP("MlpPolicy", log, seed=0, **TINY, planner=None)
+
+    class CtrlC(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps == 130:  # after env.step(), before its transition is stored
+                raise KeyboardInterrupt
+            return True
+
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(1000, callback=CtrlC())
+    assert model.num_timesteps == 130
+    model.save(tmp_path / "interrupted.zip")
+    loaded = POMP.load(tmp_path / "interrupted.zip")
+    assert in_bounds(loaded, loaded.predict(real_obs(model), deterministic=True)[0])
+
+    model.learn(40, reset_num_timesteps=False)
+    rb = model.replay_buffer
+    stored = {
+        (np.float64(rb.observations[i, 0]).tobytes(), np.float64(rb.next_observations[i, 0]).tobytes())
+        for i in range(rb.size())
+    }
+    # No stored transition joins the state before the interrupted step to one after it.
+    assert stored <= log.pairs
+    assert model.num_timesteps == 170 and all_finite(model)
+
+
+def _random_transitions(n: int, seed: int, obs_dim: int = 3, action_dim: int = 2) -> tuple[th.Tensor, ...]:
+    g = th.Generator().manual_seed(seed)
+    obs = th.randn(n, obs_dim, generator=g)
+    actions = th.rand(n, action_dim, generator=g) * 2 - 1
+    weights = th.randn(obs_dim + action_dim, obs_dim, generator=g)
+    next_obs = obs + 0.1 * th.tanh(th.cat([obs, actions], dim=1) @ weights)
+    return obs, actions, obs.sum(dim=1) + actions[:, 0], next_obs
+
+
+def _ensemble(seed: int = 0) -> ProbabilisticEnsemble:
+    th.manual_seed(seed)
+    return ProbabilisticEnsemble(3, 2, n_members=3, n_elites=2, hidden_sizes=(16, 16), max_epochs=5)
+
+
+def _ensemble_state(ensemble: ProbabilisticEnsemble) -> dict[str, th.Tensor]:
+    state = {k: v.clone() for k, v in ensemble.state_dict().items()}
+    for pid, st in ensemble.optimizer.state_dict()["state"].items():
+        state.update({f"opt.{pid}.{k}": th.as_tensor(v).clone() for k, v in st.items()})
+    return state
+
+
+def test_ctrl_c_during_a_model_fit_keeps_the_previous_model(monkeypatch):
+    ensemble = _ensemble()
+    assert ensemble.fit(*_random_transitions(300, seed=0)).improved
+    before = _ensemble_state(ensemble)
+    holdout_errors = ensemble.holdout_errors
+    calls = {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:  # after two epochs on new data with refit normalisers
+            raise KeyboardInterrupt
+        return holdout_errors(*args, **kwargs)
+
+    monkeypatch.setattr(ensemble, "holdout_errors", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ensemble.fit(*(2.0 * t for t in _random_transitions(300, seed=1)))
+    assert_same(_ensemble_state(ensemble), before)
+
+
+def test_ctrl_c_inside_train_leaves_the_agent_consistent(tmp_path):
+    calls = {"actor_batches": 0}
+
+    def termination(obs, actions, next_obs):
+        if obs.shape[0] == TINY["batch_size"]:  # the MAAC actor loss, inside the policy updates
+            calls["actor_batches"] += 1
+            if calls["actor_batches"] == 5:
+                raise KeyboardInterrupt
+        return th.zeros(obs.shape[0], dtype=th.bool, device=obs.device)
+
+    model = POMP("MlpPolicy", ENV, seed=0, termination_fn=termination, **TINY, **SMALL_D3P)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(300)
+    assert model.dynamics._frozen_elites is None
+    assert model.policy.planner.planner.n_iterations == model.policy.planner.eval_iterations
+    assert th.distributions.Distribution._validate_args is True
+    assert all_finite(model)
+    model.save(tmp_path / "agent.zip")
+    loaded = POMP.load(tmp_path / "agent.zip", env=make_vec_env(ENV, n_envs=1), termination_fn=termination)
+    assert in_bounds(loaded, loaded.predict(real_obs(model), deterministic=True)[0])
+    model.learn(20, reset_num_timesteps=False)
+    assert all_finite(model) and model.num_timesteps > 100
+
+
+def test_save_is_atomic(fitted, tmp_path, monkeypatch):
+    path = tmp_path / "agent.zip"
+    fitted.save(path)
+    fitted.save_replay_buffer(tmp_path / "replay.pkl")
+    good_zip, good_pkl = path.read_bytes(), (tmp_path / "replay.pkl").read_bytes()
+
+    def disk_full(obj, file, *args, **kwargs):
+        file.write(b"\0" * 4096)  # a part of the file, then the write fails
+        raise OSError(28, "No space left on device (simulated)")
+
+    monkeypatch.setattr(save_util.th, "save", disk_full)
+    monkeypatch.setattr(save_util.pickle, "dump", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        fitted.save(path)
+    with pytest.raises(OSError, match="No space left"):
+        fitted.save(tmp_path / "new")  # would be new.zip
+    with pytest.raises(OSError, match="No space left"):
+        fitted.save_replay_buffer(tmp_path / "replay.pkl")
+    monkeypatch.undo()
+    assert path.read_bytes() == good_zip and (tmp_path / "replay.pkl").read_bytes() == good_pkl
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "replay.pkl"]  # no partial or temp file
+    assert POMP.load(path).dynamics.is_fitted
+
+
+def test_load_errors_name_the_file(fitted, tmp_path):
+    sac = SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(net_arch=[8]))
+    sac.save(tmp_path / "sac.zip")
+    with pytest.raises(ValueError, match=r"sac\.zip was not saved by POMP \(it looks like a SAC model\)"):
+        POMP.load(tmp_path / "sac.zip")
+
+    fitted.save(tmp_path / "agent.zip")
+    data = (tmp_path / "agent.zip").read_bytes()
+    (tmp_path / "truncated.zip").write_bytes(data[: len(data) // 2])
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF
+    (tmp_path / "flipped.zip").write_bytes(bytes(flipped))
+    (tmp_path / "text.zip").write_bytes(b"not a zip at all")
+    for name in ("truncated.zip", "flipped.zip", "text.zip"):
+        with pytest.raises(ValueError, match=rf"POMP.load: .*{name}"):
+            POMP.load(tmp_path / name)
+
+    fitted.save_replay_buffer(tmp_path / "replay.pkl")
+    pkl = (tmp_path / "replay.pkl").read_bytes()
+    (tmp_path / "truncated.pkl").write_bytes(pkl[: len(pkl) // 2])
+    sac.save_replay_buffer(tmp_path / "sac_replay.pkl")
+    buffer = fitted.replay_buffer
+    with pytest.raises(ValueError, match=r"truncated\.pkl"):
+        fitted.load_replay_buffer(tmp_path / "truncated.pkl")
+    with pytest.raises(ValueError, match=r"sac_replay\.pkl holds observations \(3,\)"):
+        fitted.load_replay_buffer(tmp_path / "sac_replay.pkl")
+    assert fitted.replay_buffer is buffer  # left in place
+
+
+# ----------------------------------------------------------------------------------- 3. bad input to predict
+def test_predict_rejects_bad_shapes_and_dtypes(fitted):
+    n = fitted.observation_space.shape[0]
+    for shape in [(n + 1,), (2, n + 1), (2, 1, n), ()]:
+        with pytest.raises(ValueError, match="Unexpected observation shape"):
+            fitted.predict(np.zeros(shape, dtype=np.float32))
+    for bad in [np.array(["a"] * n), np.zeros(n, dtype=complex), np.array([None] * n), [[1.0, "x", 2.0, 3.0]]]:
+        with pytest.raises(ValueError, match="dtype"):
+            fitted.predict(bad)
+    with pytest.raises(ValueError, match="dict"):
+        fitted.predict({"obs": np.zeros(n)})
+    actions, _ = fitted.predict(np.zeros(n, dtype=np.int64))  # integers are fine
+    assert actions.shape == fitted.action_space.shape
+
+
+def test_nonfinite_observations_fall_back_to_the_policy(fitted):
+    obs = real_obs(fitted, n=5, seed=1)
+    bad = obs.copy()
+    bad[1, 0], bad[3, 2], bad[4, :] = np.nan, np.inf, -np.inf
+    count = fitted.policy.n_nonfinite_obs
+    with pytest.warns(RuntimeWarning, match="NaN/inf in observations"):
+        actions, _ = fitted.predict(bad, deterministic=True)
+    assert in_bounds(fitted, actions) and fitted.policy.n_nonfinite_obs == count + 3
+    clean, _ = fitted.predict(obs[[0, 2]], deterministic=True)  # the planner still decides for finite rows
+    np.testing.assert_allclose(actions[[0, 2]], clean, atol=1e-5)
+    mean_obs = fitted.dynamics.input_mean[: obs.shape[1]].numpy()
+    sanitised = th.as_tensor(np.where(np.isfinite(bad), bad, mean_obs)[[1, 3, 4]])
+    with th.no_grad():
+        policy_actions = fitted.policy.unscale_action(fitted.actor(sanitised, deterministic=True).numpy())
+    np.testing.assert_allclose(actions[[1, 3, 4]], policy_actions, atol=1e-5)
+    with pytest.warns(RuntimeWarning):
+        assert in_bounds(fitted, fitted.predict(bad, deterministic=False)[0])
+
+    fitted.policy.nonfinite_obs = "raise"
+    try:
+        with pytest.raises(ValueError, match=r"NaN/inf values \(3 of 5 row\(s\), indices \[1, 3, 4\]"):
+            fitted.predict(bad)
+        assert in_bounds(fitted, fitted.predict(obs)[0])
+    finally:
+        fitted.policy.nonfinite_obs = "fallback"
+    assert POMP("MlpPolicy", ENV, nonfinite_obs="raise", **TINY).policy.nonfinite_obs == "raise"
+    with pytest.raises(ValueError, match="nonfinite_obs"):
+        POMP("MlpPolicy", ENV, nonfinite_obs="ignore")
+
+
+def test_far_out_of_distribution_observations_give_bounded_actions(fitted):
+    obs = real_obs(fitted, n=4, seed=2).astype(np.float32)
+    with np.errstate(over="ignore"):  # the last one overflows to inf in places, on purpose
+        extreme = [obs * 1e3, obs * 1e6, np.full_like(obs, 3e38), np.full_like(obs, -3e38), obs * np.float32(1e38)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for x in extreme:
+            for deterministic in (True, False):
+                assert in_bounds(fitted, fitted.predict(x, deterministic=deterministic)[0])
+            single, _ = fitted.predict(x[0], deterministic=True)
+            assert single.shape == fitted.action_space.shape and in_bounds(fitted, single)
+
+
+def test_nonfinite_model_or_policy_outputs_never_reach_the_action(fitted, monkeypatch):
+    obs = real_obs(fitted, n=6, seed=3)
+    step = fitted.dynamics.step_elite_mean
+
+    def blows_up(o, a):
+        next_obs, reward = step(o, a)
+        bad = o[:, :1] > float(np.median(obs[:, 0]))
+        return th.where(bad, th.full_like(next_obs, math.nan), next_obs), reward
+
+    monkeypatch.setattr(fitted.dynamics, "step_elite_mean", blows_up)
+    fallbacks = fitted.policy.planner.n_fallback_total
+    actions, _ = fitted.predict(obs, deterministic=True)
+    assert in_bounds(fitted, actions) and fitted.policy.planner.n_fallback_total > fallbacks
+    monkeypatch.undo()
+
+    weights = [p.detach().clone() for p in fitted.actor.parameters()]
+    try:
+        with th.no_grad():
+            next(iter(fitted.actor.parameters())).fill_(math.nan)
+        # With the planner: its fallback (the proposal is NaN) gives the middle of the action box.
+        assert in_bounds(fitted, fitted.predict(obs, deterministic=True)[0])
+        fitted.set_planner(None)
+        count = fitted.policy.n_nonfinite_actions
+        with pytest.warns(RuntimeWarning, match="non-finite actions"):
+            actions, _ = fitted.predict(obs, deterministic=False)
+        middle = (fitted.action_space.low + fitted.action_space.high) / 2
+        np.testing.assert_allclose(actions, np.broadcast_to(middle, actions.shape))
+        assert fitted.policy.n_nonfinite_actions == count + len(obs)
+    finally:
+        with th.no_grad():
+            for p, w in zip(fitted.actor.parameters(), weights):
+                p.copy_(w)
+        fitted.set_planner(SMALL_D3P["planner"], **SMALL_D3P["planner_kwargs"])
+
+
+# --------------------------------------------------------------------------------- 4. numerical faults in training
+class FaultyEnv(gym.Wrapper):
+    """Emits a NaN reward, a huge observation and an inf observation once each, at given steps."""
+
+    def __init__(self, env: gym.Env, faults: dict[int, str]) -> None:
+        super().__init__(env)
+        self.faults = faults
+        self.t = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        kind = self.faults.get(self.t)
+        if kind == "nan_reward":
+            reward = math.nan
+        elif kind == "huge_obs":
+            obs = np.full_like(obs, 1e30)
+        elif kind == "inf_obs":
+            obs = obs.copy()
+            obs[0] = np.inf
+        return obs, reward, terminated, truncated, info
+
+
+def test_faulty_env_transitions_never_reach_training():
+    env = FaultyEnv(gym.make(ENV), {110: "nan_reward", 125: "huge_obs", 140: "inf_obs"})
+    # real_ratio=0.5: half of every critic batch is real data, so a faulty transition would be drawn often.
+    model = POMP("MlpPolicy", env, seed=0, **TINY, planner=None, real_ratio=0.5)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model.learn(250)
+    messages = " ".join(str(w.message) for w in caught)
+    assert "NaN/inf or |value| > 1e+06 in a transition's reward" in messages
+    assert "in a transition's next observation" in messages and "Likely causes" in messages
+    # One faulty reward, and each faulty observation ends one transition and starts the next.
+    assert model._n_invalid_transitions == 5
+    assert model._n_skipped_train_calls == 0 and model._n_failed_model_fits == 0
+    assert model._last_model_fit_timestep == 201 and all_finite(model)
+    batch = model._real_view().sample(20_000)
+    assert all(bool((t.abs() <= 1e6).all()) for t in batch)
+    next_obs, reward = model.dynamics.step_elite_mean(batch.observations[:100], batch.actions[:100])
+    assert th.isfinite(next_obs).all() and th.isfinite(reward).all()
+
+
+@pytest.mark.parametrize("fault", ["nan_actor_loss", "exploding_critic"])
+def test_a_faulty_policy_update_is_undone(fitted, monkeypatch, fault):
+    def policy_state() -> dict[str, th.Tensor]:
+        return {k: v for k, v in agent_state(fitted).items() if "dynamics" not in k}
+
+    if fault == "nan_actor_loss":
+        actor_loss = pomp_module.maac_actor_loss
+
+        def faulty(*args, **kwargs):
+            loss, log_prob = actor_loss(*args, **kwargs)
+            return loss * math.nan, log_prob
+
+        monkeypatch.setattr(pomp_module, "maac_actor_loss", faulty)
+    else:  # finite weights, but Adam's second moments overflow and would freeze the critic for good
+        critic_loss = pomp_module.sac_critic_loss
+        monkeypatch.setattr(pomp_module, "sac_critic_loss", lambda *a, **k: critic_loss(*a, **k) * 1e30)
+    before, n_updates, skipped = policy_state(), fitted._n_updates, fitted._n_skipped_train_calls
+    with pytest.warns(RuntimeWarning, match=r"non-finite values \(NaN/inf\) in the critic/actor updates.*Likely"):
+        fitted.train(gradient_steps=1)
+    assert_same(policy_state(), before)
+    assert fitted._n_updates == n_updates and fitted._n_skipped_train_calls == skipped + 1
+    monkeypatch.undo()
+    fitted.train(gradient_steps=1)
+    after = policy_state()
+    assert fitted._n_updates == n_updates + TINY["n_policy_updates"]
+    assert not th.equal(after["policy.actor.latent_pi.0.weight"], before["policy.actor.latent_pi.0.weight"])
+    assert all(bool(th.isfinite(v).all()) for v in after.values())
+
+
+def test_a_nan_model_loss_leaves_a_trainable_model(monkeypatch):
+    ensemble = _ensemble()
+    data = _random_transitions(400, seed=0)
+    assert ensemble.fit(*data).improved
+    nll = ProbabilisticEnsemble.gaussian_nll
+    calls = {"n": 0}
+
+    def nan_once(self, mean, logvar, target):
+        calls["n"] += 1
+        out = nll(self, mean, logvar, target)
+        return out * math.nan if calls["n"] == 3 else out  # the second minibatch of the next fit
+
+    monkeypatch.setattr(ProbabilisticEnsemble, "gaussian_nll", nan_once)
+    info = ensemble.fit(*data)
+    assert "non-finite holdout loss" in info.message
+    monkeypatch.undo()
+    moments = [v for st in ensemble.optimizer.state_dict()["state"].values() for k, v in st.items() if k != "step"]
+    assert all(bool(th.isfinite(v).all()) for v in moments)
+    # The next fit trains normally (with NaN Adam moments every later fit would stop after one epoch).
+    info = ensemble.fit(*data)
+    assert info.improved and info.message == "" and info.epochs == 5
+    assert all(bool(th.isfinite(p).all()) for p in ensemble.parameters())
+
+
+def test_a_failed_model_retrain_keeps_the_previous_model(fitted, monkeypatch):
+    before = {k: v.clone() for k, v in fitted.dynamics.state_dict().items()}
+    fits, failed = fitted._n_model_fits, fitted._n_failed_model_fits
+    failure = EnsembleFitInfo(improved=False, message="model training produced non-finite predictions")
+    monkeypatch.setattr(fitted.dynamics, "fit", lambda *args, **kwargs: failure)
+    with pytest.warns(RuntimeWarning, match="previous model is kept.*Likely causes: NaN/inf or unnormalised"):
+        fitted.train_dynamics()
+    assert fitted._n_model_fits == fits and fitted._n_failed_model_fits == failed + 1
+    assert_same({k: v for k, v in fitted.dynamics.state_dict().items()}, before)
+
+
+# ----------------------------------------------------------------------------------------------- 6. memory
+def test_short_soak_memory_is_flat():
+    """CI-sized version of benchmarks/soak.py: RSS must not grow once the buffers are full."""
+    soak = _load_soak_module()
+    buffer_size = 300
+    kwargs = soak.soak_kwargs(
+        buffer_size=buffer_size,
+        rollout_batch_size=300,
+        n_policy_updates=1,
+        planner=None,
+        learning_starts=200,
+        batch_size=32,
+        horizon=3,
+        model_train_freq=100,
+        n_ensemble=3,
+        n_elites=2,
+        model_hidden_sizes=(32, 32),
+        model_max_epochs=3,
+        policy_kwargs=dict(net_arch=[32, 32]),
+    )
+    records = soak.run_soak("Hopper-v5", 1250, 125, seed=0, **kwargs)
+    start = soak.full_from(records, buffer_size, kwargs["learning_starts"])
+    assert start <= 500
+    after = [r for r in records if r["step"] >= start]
+    growth = after[-1]["rss_mib"] - after[0]["rss_mib"]
+    slope = soak.rss_slope(records, start)
+    assert growth < 10.0 and slope < 8.0, (growth, slope, records)
