@@ -1,6 +1,6 @@
 """The main job: a short POMP training with a progress bar, then a planner-vs-policy evaluation.
 
-python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2500 steps (a few minutes on 2 cores)
+python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2000 steps (about 5-10 minutes on 2 cores)
 python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --save pomp_hopper.zip
 """
 
@@ -33,7 +33,7 @@ def evaluate_planner_vs_policy(model: POMP, env_id: str, n_episodes: int, seed: 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="InvertedPendulum-v5")
-    parser.add_argument("--steps", type=int, default=2500)
+    parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--learning-starts", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=5)
