@@ -107,6 +107,11 @@ def report(env_id: str) -> None:
     print(f"{'algo':8s} {'steps':>7s} {'final mean':>11s} {'std':>7s} {'seeds':>5s} {'median wall s':>13s}")
     for algo, t, mean, std, n, wall in rows:
         print(f"{algo:8s} {t:7d} {mean:11.1f} {std:7.1f} {n:5d} {wall:13.0f}")
+    # Equal-steps comparison: mean over the seeds that reached each evaluation step.
+    table = df.groupby(["timestep", "algo"])["mean_return"].agg(["mean", "count"]).unstack("algo")
+    table.to_csv(RESULTS / f"learning_{env_id}_by_step.csv")
+    print("\nmean return (seeds) at equal environment steps")
+    print(table.to_string(float_format=lambda v: f"{v:.1f}"))
 
 
 def main() -> None:
