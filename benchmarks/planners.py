@@ -157,7 +157,13 @@ def quality(args: argparse.Namespace) -> None:
     for n_d in range(0, 11, 2 if args.quick else 1):
         record("N_d sweep", f"N_d={n_d}", "d3p", {**base, "n_iterations": n_d}, with_return=not args.quick)
     for coef in (0.0, 0.1):
-        record("conservative", f"conservative_coef={coef}", "d3p", {**base, "conservative_coef": coef})
+        record(
+            "conservative",
+            f"conservative_coef={coef}",
+            "d3p",
+            {**base, "conservative_coef": coef},
+            with_return=not args.quick,
+        )
     for coef in (0.0, 0.1):
         record(
             "conservative",
@@ -304,7 +310,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--quick", action="store_true", help="N_d sweep on even values, objective only")
+    parser.add_argument(
+        "--quick", action="store_true", help="N_d sweep on even values; sweep and conservative rows: objective only"
+    )
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     write_machine_info(f"planners_{args.what}")
