@@ -253,47 +253,46 @@ class Walker2dTermination(TerminationFunction):
         return ~healthy
 
 
-class AntTermination(TerminationFunction):
+class _TorsoHeightTermination(TerminationFunction):
     """
-    Ant: healthy while the observation is finite and the torso z is in the *closed* ``healthy_z_range``.
+    Healthy while the observation is finite and the torso z lies in ``healthy_z_range`` (closed or open).
 
     :param z_index: Observation index of the torso z (``qpos[2]``)
-    :param healthy_z_range: Closed interval of healthy torso heights
+    :param healthy_z_range: Interval of healthy torso heights
     :param obs_dim: Expected observation size, ``None`` to skip the check
     """
 
+    #: Whether the env's healthy interval includes its end points.
+    closed_interval: bool = False
+    default_z_range: tuple[float, float] = (1.0, 2.0)
+
     def __init__(
-        self, z_index: int = 0, healthy_z_range: tuple[float, float] = (0.2, 1.0), obs_dim: int | None = None
+        self, z_index: int = 0, healthy_z_range: tuple[float, float] | None = None, obs_dim: int | None = None
     ) -> None:
         super().__init__(obs_dim)
         self.z_index = z_index
-        self.healthy_z_range = _as_range(healthy_z_range, "healthy_z_range")
+        self.healthy_z_range = _as_range(
+            self.default_z_range if healthy_z_range is None else healthy_z_range, "healthy_z_range"
+        )
 
     def terminated(self, next_obs: torch.Tensor) -> torch.Tensor:
-        healthy = _all_finite(next_obs) & _closed_interval(next_obs[..., self.z_index], self.healthy_z_range)
+        interval = _closed_interval if self.closed_interval else _open_interval
+        healthy = _all_finite(next_obs) & interval(next_obs[..., self.z_index], self.healthy_z_range)
         return ~healthy
 
 
-class HumanoidTermination(TerminationFunction):
-    """
-    Humanoid: healthy while the torso z is in the open ``healthy_z_range``; terminates otherwise (and on
-    non-finite observations).
+class AntTermination(_TorsoHeightTermination):
+    """Ant: healthy while finite and the torso z is in the *closed* ``healthy_z_range`` (default (0.2, 1.0))."""
 
-    :param z_index: Observation index of the torso z (``qpos[2]``)
-    :param healthy_z_range: Open interval of healthy torso heights
-    :param obs_dim: Expected observation size, ``None`` to skip the check
-    """
+    closed_interval = True
+    default_z_range = (0.2, 1.0)
 
-    def __init__(
-        self, z_index: int = 0, healthy_z_range: tuple[float, float] = (1.0, 2.0), obs_dim: int | None = None
-    ) -> None:
-        super().__init__(obs_dim)
-        self.z_index = z_index
-        self.healthy_z_range = _as_range(healthy_z_range, "healthy_z_range")
 
-    def terminated(self, next_obs: torch.Tensor) -> torch.Tensor:
-        healthy = _all_finite(next_obs) & _open_interval(next_obs[..., self.z_index], self.healthy_z_range)
-        return ~healthy
+class HumanoidTermination(_TorsoHeightTermination):
+    """Humanoid: healthy while finite and the torso z is in the *open* ``healthy_z_range`` (default (1.0, 2.0))."""
+
+    closed_interval = False
+    default_z_range = (1.0, 2.0)
 
 
 class InvertedPendulumTermination(TerminationFunction):

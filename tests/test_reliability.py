@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import stable_baselines3.common.save_util as save_util
 import torch as th
+from settings import TINY_POMP_KWARGS
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -23,21 +24,7 @@ from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.pomp.pomp import rollout_length_at
 
 ENV = "InvertedPendulum-v5"
-# Small but real settings (as tests/conftest.py::tiny_pomp_kwargs): refits at steps 101, 151, 201, ...
-TINY = dict(
-    learning_starts=100,
-    batch_size=32,
-    n_policy_updates=2,
-    horizon=3,
-    model_train_freq=50,
-    n_ensemble=3,
-    n_elites=2,
-    model_hidden_sizes=(32, 32),
-    model_max_epochs=3,
-    rollout_batch_size=200,
-    buffer_size=5000,
-    policy_kwargs=dict(net_arch=[32, 32]),
-)
+TINY = TINY_POMP_KWARGS  # refits at steps 101, 151, 201, ...
 SMALL_D3P = dict(planner="d3p", planner_kwargs=dict(n_iterations=3, n_step_sizes=8))
 SCHEDULE = (100, 300, 1, 3)  # rollout length 1 -> 3 between steps 100 and 300
 
