@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
 import io
-import json
 import logging
-import os
 import pathlib
 import pickle
-import random
-import uuid
 import warnings
 import zipfile
-from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -32,6 +26,14 @@ from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.pomp.losses import TerminationFn, maac_actor_loss, sac_critic_loss
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES, MlpPolicy, POMPPolicy, no_distribution_validation
+from sb3_pomp.pomp.safety import (
+    _all_finite,
+    _atomic_write,
+    _capture_rng_state,
+    _check_model_zip,
+    _restore_rng_state,
+    _TensorSnapshot,
+)
 from sb3_pomp.termination import termination_fn_for_env
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
@@ -78,148 +80,6 @@ def _check_observation_space(space: spaces.Space) -> None:
 
 
 # ---------------------------------------------------------------------- reliability helpers (docs/reliability.md)
-def _capture_rng_state(action_space: spaces.Space | None) -> dict[str, Any]:
-    """The process-wide random streams a training run draws from (saved in the zip for an exact resume)."""
-    # numpy's legacy global RNG: SB3's set_random_seed seeds it and user code may draw from it.
-    numpy_state = np.random.get_state()  # noqa: NPY002
-    state: dict[str, Any] = {"torch": th.get_rng_state(), "numpy": numpy_state, "random": random.getstate()}
-    if th.cuda.is_available() and th.cuda.is_initialized():
-        state["cuda"] = th.cuda.get_rng_state_all()
-    if action_space is not None:
-        state["action_space"] = dict(action_space.np_random.bit_generator.state)
-    return state
-
-
-def _restore_rng_state(state: dict[str, Any], action_space: spaces.Space | None) -> None:
-    th.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])  # noqa: NPY002
-    version, internal, gauss = state["random"]
-    random.setstate((version, tuple(internal), gauss))
-    cuda = state.get("cuda")
-    if cuda is not None and th.cuda.is_available() and len(cuda) == th.cuda.device_count():
-        th.cuda.set_rng_state_all(cuda)
-    if action_space is not None and state.get("action_space") is not None:
-        action_space.np_random.bit_generator.state = state["action_space"]
-
-
-class _TensorSnapshot:
-    """Copies of some tensors and of their optimisers' states, to undo a faulty train() call."""
-
-    def __init__(self, tensors: list[th.Tensor], optimizers: list[th.optim.Optimizer]) -> None:
-        self.tensors = tensors
-        self.optimizers = optimizers
-        self.values = [t.detach().clone() for t in tensors]
-        self.states = [
-            {p: {k: v.clone() if isinstance(v, th.Tensor) else v for k, v in st.items()} for p, st in opt.state.items()}
-            for opt in optimizers
-        ]
-
-    def current_tensors(self) -> list[th.Tensor]:
-        """The live tensors and optimiser moments (not the step counters) that must stay finite."""
-        moments = [
-            v
-            for opt in self.optimizers
-            for st in opt.state.values()
-            for k, v in st.items()
-            if k != "step" and isinstance(v, th.Tensor)
-        ]
-        return [*self.tensors, *moments]
-
-    @th.no_grad()
-    def restore(self) -> None:
-        for tensor, value in zip(self.tensors, self.values):
-            tensor.copy_(value)
-        for opt, state in zip(self.optimizers, self.states):
-            opt.state.clear()
-            opt.state.update(state)
-
-
-def _all_finite(tensors: list[th.Tensor]) -> bool:
-    """Whether every entry of every tensor is finite: fused norms, then a single host synchronisation."""
-    tensors = [t.detach() for t in tensors if t.is_floating_point()]
-    if not tensors:
-        return True
-    device = tensors[0].device
-    if all(t.device == device for t in tensors) and hasattr(th, "_foreach_norm"):
-        norms = th._foreach_norm(tensors)
-    else:
-        norms = [th.linalg.vector_norm(t) for t in tensors]
-    # A norm is NaN/inf iff an entry is (or the weights are so huge that their norm overflows: as bad).
-    return bool(th.isfinite(th.stack([n.to(device, th.float32) for n in norms]).sum()))
-
-
-def _atomic_write(path: str | pathlib.Path | io.BufferedIOBase, suffix: str, write: Callable[[Any], None]) -> None:
-    """
-    Write a file through ``write(file_object)`` into a temporary file next to the target, then rename it over
-    the target (``os.replace``, atomic on POSIX and Windows): a crash mid-write never leaves a truncated file
-    under the final name. The final name follows SB3's rules (``.suffix`` added when there is none).
-    """
-    if not isinstance(path, (str, pathlib.Path)):
-        write(path)
-        return
-    final = pathlib.Path(path)
-    if final.suffix == "":
-        final = pathlib.Path(f"{final}.{suffix}")
-    if final.is_dir():
-        warnings.warn(f"Path '{final}' is a folder. Will save instead to {final}_2", stacklevel=3)
-        final = pathlib.Path(f"{final}_2")
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as file:
-            write(file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
-
-
-def _guess_algorithm(data: dict[str, Any]) -> str:
-    """A readable guess of which SB3 algorithm saved a zip, from the module of its serialised policy class."""
-    policy = data.get("policy_class")
-    module = str(policy.get("__module__", "")) if isinstance(policy, dict) else ""
-    names = {"sac": "SAC", "td3": "TD3", "ddpg": "DDPG", "ppo": "PPO", "a2c": "A2C", "dqn": "DQN"}
-    for part in module.split("."):
-        if part in names:
-            return names[part]
-    return f"{module.split('.')[0]} ({module})" if module else "non-POMP"
-
-
-def _check_model_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
-    """Refuse, with a message naming the file, a corrupted zip or one that another algorithm saved."""
-    if not isinstance(path, (str, pathlib.Path)):
-        return
-    file = pathlib.Path(path)
-    if not file.is_file() and file.suffix == "" and pathlib.Path(f"{file}.zip").is_file():
-        file = pathlib.Path(f"{file}.zip")
-    if not file.is_file():
-        return  # SB3 raises its FileNotFoundError
-    try:
-        with zipfile.ZipFile(file) as archive:
-            names = archive.namelist()
-            corrupted = archive.testzip()  # reads every member and checks its CRC
-            raw = archive.read("data") if "data" in names else None
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as error:
-        raise ValueError(f"POMP.load: {file} is not a readable zip file (truncated or corrupted?): {error}") from error
-    if corrupted is not None:
-        raise ValueError(f"POMP.load: {file} is corrupted: member {corrupted!r} fails its CRC check.")
-    if raw is None or "policy.pth" not in names:
-        raise ValueError(f"POMP.load: {file} is not a Stable-Baselines3 model zip (it holds {names}).")
-    try:
-        data = json.loads(raw.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ValueError(f"POMP.load: {file} is corrupted: its 'data' member is not valid JSON.") from error
-    if not isinstance(data, dict) or "model_train_freq" not in data or "n_ensemble" not in data:
-        algo = _guess_algorithm(data) if isinstance(data, dict) else "another algorithm"
-        raise ValueError(
-            f"POMP.load: {file} was not saved by POMP (it looks like a {algo} model): load it with the class "
-            "that saved it."
-        )
-
-
 class POMP(OffPolicyAlgorithm):
     """
     Policy Optimization with Model Planning (POMP) with the D3P planner.
