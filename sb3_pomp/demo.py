@@ -16,13 +16,15 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from sb3_pomp import POMP
 
 
-def evaluate_planner_vs_policy(model: POMP, env_id: str, n_episodes: int, seed: int) -> dict[str, tuple[float, float]]:
-    """Mean/std return of the agent with its planner and with the policy alone (same evaluation seeds)."""
+def evaluate_planner_vs_policy(
+    model: POMP, env_id: str, n_episodes: int, seed: int, max_steps: int
+) -> dict[str, tuple[float, float, float]]:
+    """Mean/std return (and seconds) of the agent with its planner and with the policy alone, same seeds."""
     results = {}
     planner, planner_kwargs = model.planner, dict(model.planner_kwargs)
     for label, name in (("policy only (MAAC)", None), (f"planner ({planner})", planner)):
         model.set_planner(name, **(planner_kwargs if name else {}))
-        eval_env = make_vec_env(env_id, n_envs=1, seed=seed)
+        eval_env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=dict(max_episode_steps=max_steps))
         start = time.perf_counter()
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
         results[label] = (float(mean), float(std), time.perf_counter() - start)
@@ -36,7 +38,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--learning-starts", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--eval-episodes", type=int, default=3)
+    parser.add_argument("--eval-max-steps", type=int, default=300, help="episode cap during the evaluation")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--save", default=None, help="where to save the trained agent (.zip)")
     args = parser.parse_args()
@@ -57,8 +60,13 @@ def main() -> None:
     if args.save:
         model.save(args.save)
         print(f"saved to {args.save}")
-    results = evaluate_planner_vs_policy(model, args.env, args.eval_episodes, seed=args.seed + 100)
-    print(f"\nEvaluation on {args.env}, {args.eval_episodes} episodes each (deterministic):")
+    results = evaluate_planner_vs_policy(
+        model, args.env, args.eval_episodes, seed=args.seed + 100, max_steps=args.eval_max_steps
+    )
+    print(
+        f"\nEvaluation on {args.env}, {args.eval_episodes} episodes each, capped at {args.eval_max_steps} steps "
+        "(deterministic):"
+    )
     print(f"{'decision rule':24s} {'mean return':>12s} {'std':>8s} {'eval s':>8s}")
     for label, (mean, std, seconds) in results.items():
         print(f"{label:24s} {mean:12.1f} {std:8.1f} {seconds:8.1f}")
