@@ -109,19 +109,24 @@ def fitted():
 
 
 # ------------------------------------------------------------------------------------------------ 1. resume
-def test_resume_is_exact_at_a_model_refit(tmp_path):
-    """learn(N + M) == learn(N), save, load, learn(M): bit for bit, when step N + 1 refits the model."""
-    n_first, n_second = 150, 50  # the resumed run's first train() (step 151) refits the model
-    kwargs = dict(TINY, **SMALL_D3P, rollout_length=SCHEDULE, device="cpu")  # CUDA kernels may not be deterministic
+def _uninterrupted_and_checkpointed(tmp_path, kwargs, n_first, n_second):
+    """Train one agent for n_first + n_second steps, and a twin for n_first steps saved (zip + replay buffer)
+    to tmp_path; return the uninterrupted agent and the twin's env (it continues its episode after a load
+    with force_reset=False)."""
     single = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
     single.learn(n_first + n_second)
-
     first = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
     first.learn(n_first)
     first.save(tmp_path / "agent.zip")
     first.save_replay_buffer(tmp_path / "replay.pkl")
-    env = first.get_env()  # the same env object continues its episode (force_reset=False below)
-    del first
+    return single, first.get_env()
+
+
+def test_resume_is_exact_at_a_model_refit(tmp_path):
+    """learn(N + M) == learn(N), save, load, learn(M): bit for bit, when step N + 1 refits the model."""
+    n_first, n_second = 150, 50  # the resumed run's first train() (step 151) refits the model
+    kwargs = dict(TINY, **SMALL_D3P, rollout_length=SCHEDULE, device="cpu")  # CUDA kernels may not be deterministic
+    single, env = _uninterrupted_and_checkpointed(tmp_path, kwargs, n_first, n_second)
     loaded = POMP.load(tmp_path / "agent.zip", env=env, force_reset=False, device="cpu")
     th.rand(100)  # draws between load and learn (e.g. a predict) do not matter,
     loaded.save(tmp_path / "again.zip")  # nor does saving again before training
@@ -146,13 +151,7 @@ def test_resume_between_refits_diverges_within_the_adam_bound(tmp_path):
     """
     n_first, n_second = 170, 30
     kwargs = dict(TINY, planner=None, device="cpu")
-    single = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
-    single.learn(n_first + n_second)
-    first = POMP("MlpPolicy", make_vec_env(ENV, n_envs=1, seed=0), seed=0, **kwargs)
-    first.learn(n_first)
-    first.save(tmp_path / "agent.zip")
-    first.save_replay_buffer(tmp_path / "replay.pkl")
-    env = first.get_env()
+    single, env = _uninterrupted_and_checkpointed(tmp_path, kwargs, n_first, n_second)
     resumed = POMP.load(tmp_path / "agent.zip", env=env, force_reset=False, device="cpu")
     resumed.load_replay_buffer(tmp_path / "replay.pkl")
     resumed.learn(n_second, reset_num_timesteps=False)
