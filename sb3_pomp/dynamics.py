@@ -369,7 +369,8 @@ class ProbabilisticEnsemble(nn.Module):
         members with the lowest holdout MSE. If the losses or the final predictions are not finite the
         previous model (weights, normalisers, elites and optimiser state) is kept and
         ``info.improved`` is False with a message saying why; a non-finite holdout loss mid-fit restores the
-        best snapshot and the optimiser state from before the fit. An exception escaping the fit (e.g. a
+        best snapshot and the optimiser state from before the fit, or, when no epoch had improved yet, the whole
+        previous model (``info.improved`` False). An exception escaping the fit (e.g. a
         ``KeyboardInterrupt``) also restores the previous model and optimiser state before propagating.
 
         :param obs: ``[N, obs_dim]`` observations.
@@ -433,7 +434,7 @@ class ProbabilisticEnsemble(nn.Module):
         best_loss, _ = self.holdout_errors(hold_in, hold_tg)
         best_loss = th.where(th.isfinite(best_loss), best_loss, th.full_like(best_loss, float("inf")))
         best = self._snapshot()
-        epochs_since_update, epoch = 0, 0
+        epochs_since_update, epoch, any_improved = 0, 0, False
         train_loss = th.zeros((), device=device)
         while True:
             order = th.argsort(th.rand(self.n_members, n_train, generator=generator, device="cpu"), dim=1).to(device)
@@ -453,6 +454,17 @@ class ProbabilisticEnsemble(nn.Module):
             train_loss = epoch_loss / n_batches
             hold_loss, _ = self.holdout_errors(hold_in, hold_tg)
             if not bool(th.isfinite(hold_loss).all()):
+                if not any_improved:
+                    # Nothing learnt in this fit: the old weights under the new normalisers would be a model
+                    # that nobody trained. Keep the previous model whole (weights, normalisers, elites, Adam).
+                    self._restore_state(model_before, optimizer_before)
+                    info.improved = False
+                    info.message = (
+                        f"non-finite holdout loss in epoch {epoch} of model training, before any epoch improved: "
+                        "kept the previous model"
+                    )
+                    logger.warning("Ensemble fit: %s. Check the data for huge values and the model lr.", info.message)
+                    return info
                 self._restore_all(best)
                 # The Adam moments may hold NaN/inf now: keep the ones from before this fit.
                 self.optimizer.load_state_dict(copy.deepcopy(optimizer_before))
@@ -461,6 +473,7 @@ class ProbabilisticEnsemble(nn.Module):
                 break
             improved = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8) > self.improvement_threshold
             if bool(improved.any()):
+                any_improved = True
                 best_loss = th.where(improved, hold_loss, best_loss)
                 fresh = self._snapshot()
                 best = {

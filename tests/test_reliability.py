@@ -4,23 +4,26 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
+import signal
+import subprocess
 import sys
+import threading
+import time
 import warnings
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
-import stable_baselines3.common.save_util as save_util
 import torch as th
 from settings import TINY_POMP_KWARGS
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 
-import sb3_pomp.pomp.pomp as pomp_module
 from sb3_pomp import POMP
-from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.pomp.pomp import rollout_length_at
 
 ENV = "InvertedPendulum-v5"
@@ -305,22 +308,21 @@ def _ensemble_state(ensemble: ProbabilisticEnsemble) -> dict[str, th.Tensor]:
     return state
 
 
-def test_ctrl_c_during_a_model_fit_keeps_the_previous_model(monkeypatch):
+def test_ctrl_c_during_a_model_fit_keeps_the_previous_model():
+    """A real Ctrl-C (SIGINT to this process) lands in the middle of a fit that would otherwise run for minutes."""
     ensemble = _ensemble()
     assert ensemble.fit(*_random_transitions(300, seed=0)).improved
     before = _ensemble_state(ensemble)
-    holdout_errors = ensemble.holdout_errors
-    calls = {"n": 0}
-
-    def interrupted(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:  # after two epochs on new data with refit normalisers
-            raise KeyboardInterrupt
-        return holdout_errors(*args, **kwargs)
-
-    monkeypatch.setattr(ensemble, "holdout_errors", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        ensemble.fit(*(2.0 * t for t in _random_transitions(300, seed=1)))
+    ensemble.max_epochs, ensemble.max_epochs_since_update = 10_000, 10_000
+    ctrl_c = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
+    start = time.perf_counter()
+    ctrl_c.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ensemble.fit(*(2.0 * t for t in _random_transitions(5000, seed=1)))  # new normalisers, many epochs
+    finally:
+        ctrl_c.cancel()
+    assert time.perf_counter() - start >= 0.5  # it was inside the fit, after the normalisers had been refit
     assert_same(_ensemble_state(ensemble), before)
 
 
@@ -348,25 +350,40 @@ def test_ctrl_c_inside_train_leaves_the_agent_consistent(tmp_path):
     assert all_finite(model) and model.num_timesteps > 100
 
 
-def test_save_is_atomic(fitted, tmp_path, monkeypatch):
+# Run in a child process: the file-size limit would also hit pytest's own capture files.
+_SAVE_WITH_A_FULL_DISK = """
+import errno, resource, signal, sys
+from sb3_pomp import POMP
+agent_zip, replay_pkl, new = sys.argv[1:4]
+model = POMP.load(agent_zip)
+model.load_replay_buffer(replay_pkl)
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
+soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, hard))  # every file stops at 4 KiB: a disk that fills up
+for save, target in ((model.save, agent_zip), (model.save, new), (model.save_replay_buffer, replay_pkl)):
+    try:
+        save(target)
+    except OSError as e:
+        print("failed", errno.errorcode.get(e.errno, e.errno))
+    else:
+        print("saved")
+"""
+
+
+def test_save_is_atomic(fitted, tmp_path):
+    """A real write failure (the OS refuses to grow any file past 4 KiB) in the middle of save and
+    save_replay_buffer leaves the previous files intact and no partial or temporary file behind."""
     path = tmp_path / "agent.zip"
     fitted.save(path)
     fitted.save_replay_buffer(tmp_path / "replay.pkl")
     good_zip, good_pkl = path.read_bytes(), (tmp_path / "replay.pkl").read_bytes()
-
-    def disk_full(obj, file, *args, **kwargs):
-        file.write(b"\0" * 4096)  # a part of the file, then the write fails
-        raise OSError(28, "No space left on device (simulated)")
-
-    monkeypatch.setattr(save_util.th, "save", disk_full)
-    monkeypatch.setattr(save_util.pickle, "dump", disk_full)
-    with pytest.raises(OSError, match="No space left"):
-        fitted.save(path)
-    with pytest.raises(OSError, match="No space left"):
-        fitted.save(tmp_path / "new")  # would be new.zip
-    with pytest.raises(OSError, match="No space left"):
-        fitted.save_replay_buffer(tmp_path / "replay.pkl")
-    monkeypatch.undo()
+    assert len(good_zip) > 4096 and len(good_pkl) > 4096
+    args = [str(path), str(tmp_path / "replay.pkl"), str(tmp_path / "new")]  # "new" would be new.zip
+    out = subprocess.run(
+        [sys.executable, "-c", _SAVE_WITH_A_FULL_DISK, *args], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:3] == ["failed EFBIG"] * 3, out.stdout
     assert path.read_bytes() == good_zip and (tmp_path / "replay.pkl").read_bytes() == good_pkl
     assert sorted(p.name for p in tmp_path.iterdir()) == ["agent.zip", "replay.pkl"]  # no partial or temp file
     assert POMP.load(path).dynamics.is_fitted
@@ -459,20 +476,23 @@ def test_far_out_of_distribution_observations_give_bounded_actions(fitted):
             assert single.shape == fitted.action_space.shape and in_bounds(fitted, single)
 
 
-def test_nonfinite_model_or_policy_outputs_never_reach_the_action(fitted, monkeypatch):
+def test_nonfinite_model_or_policy_outputs_never_reach_the_action(fitted):
     obs = real_obs(fitted, n=6, seed=3)
-    step = fitted.dynamics.step_elite_mean
-
-    def blows_up(o, a):
-        next_obs, reward = step(o, a)
-        bad = o[:, :1] > float(np.median(obs[:, 0]))
-        return th.where(bad, th.full_like(next_obs, math.nan), next_obs), reward
-
-    monkeypatch.setattr(fitted.dynamics, "step_elite_mean", blows_up)
-    fallbacks = fitted.policy.planner.n_fallback_total
-    actions, _ = fitted.predict(obs, deterministic=True)
-    assert in_bounds(fitted, actions) and fitted.policy.planner.n_fallback_total > fallbacks
-    monkeypatch.undo()
+    fitted.set_planner(None)
+    policy_actions, _ = fitted.predict(obs, deterministic=True)
+    fitted.set_planner(SMALL_D3P["planner"], **SMALL_D3P["planner_kwargs"])
+    bias = fitted.dynamics.output_layer.bias
+    good = bias.detach().clone()
+    try:
+        with th.no_grad():
+            bias[..., 1] = math.nan  # a broken model: every prediction is NaN in one observation dimension
+        fallbacks = fitted.policy.planner.n_fallback_total
+        actions, _ = fitted.predict(obs, deterministic=True)
+    finally:
+        with th.no_grad():
+            bias.copy_(good)
+    assert fitted.policy.planner.n_fallback_total == fallbacks + len(obs)
+    np.testing.assert_allclose(actions, policy_actions, atol=1e-6)  # every row fell back to the policy action
 
     weights = [p.detach().clone() for p in fitted.actor.parameters()]
     try:
@@ -537,28 +557,34 @@ def test_faulty_env_transitions_never_reach_training():
     assert th.isfinite(next_obs).all() and th.isfinite(reward).all()
 
 
-@pytest.mark.parametrize("fault", ["nan_actor_loss", "exploding_critic"])
-def test_a_faulty_policy_update_is_undone(fitted, monkeypatch, fault):
+@pytest.mark.parametrize("fault", ["blown_up_model", "exploding_critic"])
+def test_a_faulty_policy_update_is_undone(fitted, fault):
+    """Real faulty states, no patched code: a dynamics model whose output layer holds an inf (the MAAC actor loss
+    turns NaN), or a critic whose output layer is so large that its TD loss overflows float32."""
+
     def policy_state() -> dict[str, th.Tensor]:
         return {k: v for k, v in agent_state(fitted).items() if "dynamics" not in k}
 
-    if fault == "nan_actor_loss":
-        actor_loss = pomp_module.maac_actor_loss
-
-        def faulty(*args, **kwargs):
-            loss, log_prob = actor_loss(*args, **kwargs)
-            return loss * math.nan, log_prob
-
-        monkeypatch.setattr(pomp_module, "maac_actor_loss", faulty)
-    else:  # finite weights, but Adam's second moments overflow and would freeze the critic for good
-        critic_loss = pomp_module.sac_critic_loss
-        monkeypatch.setattr(pomp_module, "sac_critic_loss", lambda *a, **k: critic_loss(*a, **k) * 1e30)
-    before, n_updates, skipped = policy_state(), fitted._n_updates, fitted._n_skipped_train_calls
-    with pytest.warns(RuntimeWarning, match=r"non-finite values \(NaN/inf\) in the critic/actor updates.*Likely"):
-        fitted.train(gradient_steps=1)
-    assert_same(policy_state(), before)
-    assert fitted._n_updates == n_updates and fitted._n_skipped_train_calls == skipped + 1
-    monkeypatch.undo()
+    if fault == "blown_up_model":
+        corrupted, value = fitted.dynamics.output_layer.bias, math.inf
+    else:
+        corrupted, value = fitted.critic.layers[-1].weight, 1e25
+    good = corrupted.detach().clone()
+    with th.no_grad():
+        if fault == "blown_up_model":
+            corrupted[..., 1] = value  # the mean of the first observation change, in every member
+        else:
+            corrupted.mul_(value)
+    try:
+        before, n_updates, skipped = policy_state(), fitted._n_updates, fitted._n_skipped_train_calls
+        with pytest.warns(RuntimeWarning, match=r"non-finite values \(NaN/inf\) in the critic/actor updates.*Likely"):
+            fitted.train(gradient_steps=1)
+        assert_same(policy_state(), before)
+        assert fitted._n_updates == n_updates and fitted._n_skipped_train_calls == skipped + 1
+    finally:
+        with th.no_grad():
+            corrupted.copy_(good)
+    before = policy_state()
     fitted.train(gradient_steps=1)
     after = policy_state()
     assert fitted._n_updates == n_updates + TINY["n_policy_updates"]
@@ -566,39 +592,43 @@ def test_a_faulty_policy_update_is_undone(fitted, monkeypatch, fault):
     assert all(bool(th.isfinite(v).all()) for v in after.values())
 
 
-def test_a_nan_model_loss_leaves_a_trainable_model(monkeypatch):
+def _set_lr(optimizer: th.optim.Optimizer, lr: float) -> float:
+    old = optimizer.param_groups[0]["lr"]
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return old
+
+
+def test_a_nan_model_loss_leaves_a_trainable_model():
+    """A real fault, no patched code: a learning rate so large that the first step sends the weights to inf."""
     ensemble = _ensemble()
     data = _random_transitions(400, seed=0)
     assert ensemble.fit(*data).improved
-    nll = ProbabilisticEnsemble.gaussian_nll
-    calls = {"n": 0}
-
-    def nan_once(self, mean, logvar, target):
-        calls["n"] += 1
-        out = nll(self, mean, logvar, target)
-        return out * math.nan if calls["n"] == 3 else out  # the second minibatch of the next fit
-
-    monkeypatch.setattr(ProbabilisticEnsemble, "gaussian_nll", nan_once)
-    info = ensemble.fit(*data)
-    assert "non-finite holdout loss" in info.message
-    monkeypatch.undo()
-    moments = [v for st in ensemble.optimizer.state_dict()["state"].values() for k, v in st.items() if k != "step"]
-    assert all(bool(th.isfinite(v).all()) for v in moments)
+    before = _ensemble_state(ensemble)
+    lr = _set_lr(ensemble.optimizer, 1e35)
+    info = ensemble.fit(*(2.0 * t for t in data))  # new normalisers too
+    assert not info.improved and "non-finite holdout loss in epoch 1" in info.message
+    _set_lr(ensemble.optimizer, lr)
+    after = _ensemble_state(ensemble)
+    assert_same(after, before)  # weights, normalisers, elites, Adam moments
     # The next fit trains normally (with NaN Adam moments every later fit would stop after one epoch).
     info = ensemble.fit(*data)
     assert info.improved and info.message == "" and info.epochs == 5
     assert all(bool(th.isfinite(p).all()) for p in ensemble.parameters())
 
 
-def test_a_failed_model_retrain_keeps_the_previous_model(fitted, monkeypatch):
+def test_a_failed_model_retrain_keeps_the_previous_model(fitted):
     before = {k: v.clone() for k, v in fitted.dynamics.state_dict().items()}
     fits, failed = fitted._n_model_fits, fitted._n_failed_model_fits
-    failure = EnsembleFitInfo(improved=False, message="model training produced non-finite predictions")
-    monkeypatch.setattr(fitted.dynamics, "fit", lambda *args, **kwargs: failure)
-    with pytest.warns(RuntimeWarning, match="previous model is kept.*Likely causes: NaN/inf or unnormalised"):
-        fitted.train_dynamics()
+    lr = _set_lr(fitted.dynamics.optimizer, 1e35)  # a real failing fit: the first step overflows the weights
+    try:
+        with pytest.warns(RuntimeWarning, match="previous model is kept.*Likely causes: NaN/inf or unnormalised"):
+            fitted.train_dynamics()
+    finally:
+        _set_lr(fitted.dynamics.optimizer, lr)
     assert fitted._n_model_fits == fits and fitted._n_failed_model_fits == failed + 1
     assert_same({k: v for k, v in fitted.dynamics.state_dict().items()}, before)
+    assert fitted.train_dynamics().improved  # and the next refit works
 
 
 # ----------------------------------------------------------------------------------------------- 6. memory
