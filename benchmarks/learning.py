@@ -6,12 +6,14 @@ table and a learning-curve PNG.
     python benchmarks/learning.py --algo pomp --seed 0          # 15k steps on InvertedPendulum-v5
     python benchmarks/learning.py --algo sac --seed 0
     python benchmarks/learning.py --report
+    python benchmarks/learning.py --algo pomp --seed 0 --resume   # go on from the last evaluation
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import time
 from pathlib import Path
 
@@ -36,42 +38,90 @@ POMP_KWARGS = {
 class PeriodicEval(BaseCallback):
     """Evaluate every ``eval_freq`` steps on a separate env and append a CSV row."""
 
-    def __init__(self, eval_env, eval_freq: int, n_episodes: int, csv_path: Path, algo: str, seed: int) -> None:
+    def __init__(
+        self,
+        eval_env,
+        eval_freq: int,
+        n_episodes: int,
+        csv_path: Path,
+        algo: str,
+        seed: int,
+        resume_path: Path | None = None,
+        wall_offset: float = 0.0,
+    ) -> None:
         super().__init__()
         self.eval_env, self.eval_freq, self.n_episodes = eval_env, eval_freq, n_episodes
         self.csv_path, self.algo, self.seed = csv_path, algo, seed
+        self.resume_path, self.wall_offset = resume_path, wall_offset
         self.start = time.perf_counter()
 
     def _on_training_start(self) -> None:
-        with self.csv_path.open("w", newline="") as f:
-            csv.writer(f).writerow(["algo", "seed", "timestep", "mean_return", "std_return", "wall_s"])
+        if self.wall_offset == 0.0:  # a fresh run; a resumed one appends to its CSV
+            with self.csv_path.open("w", newline="") as f:
+                csv.writer(f).writerow(["algo", "seed", "timestep", "mean_return", "std_return", "wall_s"])
+
+    def _save_resume_point(self, wall_s: float) -> None:
+        """Model + replay buffer + wall clock so far, so a run cut off by the end of a session can go on."""
+        assert self.resume_path is not None
+        self.model.save(self.resume_path.with_suffix(".zip"))
+        self.model.save_replay_buffer(self.resume_path.with_suffix(".pkl"))
+        self.resume_path.with_suffix(".wall").write_text(f"{wall_s}\n")
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.eval_freq == 0:
             mean, std = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_episodes, deterministic=True)
+            wall_s = round(self.wall_offset + time.perf_counter() - self.start, 1)
             with self.csv_path.open("a", newline="") as f:
-                csv.writer(f).writerow(
-                    [self.algo, self.seed, self.num_timesteps, mean, std, round(time.perf_counter() - self.start, 1)]
-                )
+                csv.writer(f).writerow([self.algo, self.seed, self.num_timesteps, mean, std, wall_s])
             print(f"{self.algo} seed={self.seed} t={self.num_timesteps} return={mean:.1f}+-{std:.1f}", flush=True)
+            if self.resume_path is not None:
+                self._save_resume_point(wall_s)
         return True
 
 
-def run(algo: str, env_id: str, seed: int, steps: int, eval_freq: int, n_episodes: int, name: str = "learning") -> Path:
+def run(
+    algo: str,
+    env_id: str,
+    seed: int,
+    steps: int,
+    eval_freq: int,
+    n_episodes: int,
+    name: str = "learning",
+    resume: bool = False,
+    pomp_kwargs: dict | None = None,
+) -> Path:
+    """Train one (algo, seed) for ``steps`` env steps with periodic evaluation.
+
+    After every evaluation the agent and its replay buffer are saved under ``checkpoints/*_resume.*``; with
+    ``resume=True`` a run picks up from there (the exact-resume path of ``docs/reliability.md``), appending
+    to its CSV, so a run longer than one session can be finished in the next one.
+    """
     RESULTS.mkdir(parents=True, exist_ok=True)
     csv_path = RESULTS / f"{name}_{env_id}_{algo}_{seed}.csv"
-    env = make_vec_env(env_id, n_envs=1, seed=seed)
-    eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 1000)
-    if algo == "pomp":
-        model = POMP("MlpPolicy", env, seed=seed, planner=None, **POMP_KWARGS.get(env_id, {}))
-    elif algo == "sac":
-        model = SAC("MlpPolicy", env, seed=seed)
-    else:
-        raise ValueError(f"unknown algo {algo!r}")
-    model.learn(steps, callback=PeriodicEval(eval_env, eval_freq, n_episodes, csv_path, algo, seed))
     suffix = "" if name == "learning" else f"_{name}"
     ckpt = RESULTS / "checkpoints" / f"{algo}_{env_id}_{seed}{suffix}.zip"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
+    resume_path = ckpt.with_name(ckpt.stem + "_resume")
+    env = make_vec_env(env_id, n_envs=1, seed=seed)
+    eval_env = make_vec_env(env_id, n_envs=1, seed=seed + 1000)
+    algo_cls = {"pomp": POMP, "sac": SAC}.get(algo)
+    if algo_cls is None:
+        raise ValueError(f"unknown algo {algo!r}")
+    wall_offset = 0.0
+    if resume and resume_path.with_suffix(".zip").exists():
+        model = algo_cls.load(resume_path.with_suffix(".zip"), env=env)
+        model.load_replay_buffer(resume_path.with_suffix(".pkl"))
+        wall_offset = float(resume_path.with_suffix(".wall").read_text())
+        print(f"resuming {algo} seed={seed} from t={model.num_timesteps} ({wall_offset:.0f} s so far)", flush=True)
+    elif algo == "pomp":
+        kwargs = {**POMP_KWARGS.get(env_id, {}), **(pomp_kwargs or {})}
+        model = POMP("MlpPolicy", env, seed=seed, planner=None, **kwargs)
+    else:
+        model = SAC("MlpPolicy", env, seed=seed)
+    remaining = steps - model.num_timesteps
+    if remaining > 0:
+        callback = PeriodicEval(eval_env, eval_freq, n_episodes, csv_path, algo, seed, resume_path, wall_offset)
+        model.learn(remaining, callback=callback, reset_num_timesteps=not resume or wall_offset == 0.0)
     model.save(ckpt)
     return csv_path
 
@@ -124,6 +174,13 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report", action="store_true")
+    parser.add_argument("--resume", action="store_true", help="go on from the last evaluation's checkpoint")
+    parser.add_argument(
+        "--pomp-kwargs",
+        type=json.loads,
+        default=None,
+        help="JSON overrides of the POMP arguments, e.g. '{\"n_policy_updates\": 2}'",
+    )
     parser.add_argument(
         "--name", default="learning", help="output prefix; anything but 'learning' is left out of --report"
     )
@@ -134,7 +191,17 @@ def main() -> None:
         report(args.env)
         return
     write_machine_info("learning")
-    run(args.algo, args.env, args.seed, args.steps, args.eval_freq, args.eval_episodes, args.name)
+    run(
+        args.algo,
+        args.env,
+        args.seed,
+        args.steps,
+        args.eval_freq,
+        args.eval_episodes,
+        args.name,
+        args.resume,
+        args.pomp_kwargs,
+    )
 
 
 if __name__ == "__main__":
