@@ -26,6 +26,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from benchmarks.common import RESULTS, write_machine_info
 from sb3_pomp import POMP
+from sb3_pomp.planning import D3P_PAPER_SETTINGS
 
 PAPER_DELTA = {"InvertedPendulum-v5": 50.0, "Hopper-v5": 20.0, "Walker2d-v5": 10.0, "HalfCheetah-v5": 20.0}
 
@@ -52,13 +53,15 @@ def collect_states(model: POMP, env_id: str, n: int, seed: int) -> th.Tensor:
 
 
 def configs(delta: float, horizon: int) -> dict[str, tuple[str, dict[str, Any]]]:
-    """Planner configurations of the comparison; baselines get D3P's default budget."""
+    """Planner configurations of the comparison (D3P variants at the paper's settings unless named);
+    baselines get the budget of D3P at the paper's settings."""
     from sb3_pomp.planning import D3PPlanner
 
-    d3p = dict(max_improvement=delta, n_iterations=10, horizon=horizon)
+    d3p = {**D3P_PAPER_SETTINGS, "max_improvement": delta, "horizon": horizon}
     budget = D3PPlanner(**d3p).cost()
     return {
-        "D3P (backprop V_x, default)": ("d3p", d3p),
+        "D3P paper settings (backprop V_x)": ("d3p", d3p),
+        "D3P sb3_pomp default (fast)": ("d3p", {"max_improvement": delta, "horizon": horizon}),
         "D3P paper V_x (Eq. 9)": ("d3p", {**d3p, "value_gradient": "paper"}),
         "D3P + feedback": ("d3p", {**d3p, "feedback": True}),
         "D3P paper V_x + feedback (as published)": ("d3p", {**d3p, "value_gradient": "paper", "feedback": True}),
@@ -153,7 +156,7 @@ def quality(args: argparse.Namespace) -> None:
     record("planners", "policy alone (MAAC)", None, {})
     for label, (name, kwargs) in configs(delta, horizon).items():
         record("planners", label, name, kwargs)
-    base = dict(max_improvement=delta, horizon=horizon)
+    base = {**D3P_PAPER_SETTINGS, "max_improvement": delta, "horizon": horizon}
     for n_d in range(0, 11, 2 if args.quick else 1):
         record("N_d sweep", f"N_d={n_d}", "d3p", {**base, "n_iterations": n_d}, with_return=not args.quick)
     for coef in (0.0, 0.1):
@@ -223,58 +226,50 @@ def latency(args: argparse.Namespace) -> None:
     states = collect_states(model, env_id, max(args.states, 16), args.seed)
     one, batch = states[:1].numpy(), states[:16].numpy()
     horizon = args.horizon
-    rows = []
-    paper = dict(horizon=horizon, n_iterations=10, max_improvement=PAPER_DELTA.get(env_id, 20.0))
+    rows: list[dict[str, Any]] = []
+    paper = {**D3P_PAPER_SETTINGS, "horizon": horizon, "max_improvement": PAPER_DELTA.get(env_id, 20.0)}
     paper_imp, _ = improvement(model, states, "d3p", paper)
-    for label, (name, kwargs) in configs(paper["max_improvement"], horizon).items():
+
+    def measure(group: str, label: str, name: str, kwargs: dict[str, Any], with_batch: bool) -> None:
         model.set_planner(name, **kwargs)
         t1 = time_predict(model, one, args.repeats)
-        t16 = time_predict(model, batch, args.repeats)
+        t16 = time_predict(model, batch, args.repeats) if with_batch else float("nan")
         imp, _ = improvement(model, states, name, kwargs)
+        share = imp / paper_imp if paper_imp else 0.0
         rows.append(
             dict(
                 env=env_id,
-                group="planners",
+                group=group,
                 planner=label,
-                n_step_sizes="",
-                n_iterations="",
+                n_step_sizes=kwargs.get("n_step_sizes", "") if group != "planners" else "",
+                n_iterations=kwargs.get("n_iterations", "") if group != "planners" else "",
                 ms_1=t1,
                 ms_16=t16,
                 improvement=imp,
-                share_of_paper=imp / paper_imp if paper_imp else 0,
+                share_of_paper=share,
             )
         )
         print(
-            f"{label:42s} 1 obs {t1:7.1f} ms  16 obs {t16:8.1f} ms ({t16 / t1:4.1f}x)  improvement {imp:.4f}",
+            f"{group:16s} {label:42s} 1 obs {t1:7.1f} ms  16 obs {t16:8.1f} ms ({t16 / t1:4.1f}x)  "
+            f"improvement {imp:.4f} ({100 * share:5.1f}% of paper settings)",
             flush=True,
         )
+
+    for label, (name, kwargs) in configs(paper["max_improvement"], horizon).items():
+        measure("planners", label, name, kwargs, with_batch=True)
     for search in ("parallel", "line"):
         for n_s in (1, 2, 4, 8, 16, 32, 64):
             for n_it in (1, 3, 5, 10):
                 if search == "line" and n_s > 16:
                     continue
                 kwargs = {**paper, "n_step_sizes": n_s, "n_iterations": n_it, "search": search}
-                model.set_planner("d3p", **kwargs)
-                t1 = time_predict(model, one, args.repeats)
-                imp, _ = improvement(model, states, "d3p", kwargs)
-                rows.append(
-                    dict(
-                        env=env_id,
-                        group=f"d3p {search}",
-                        planner=f"D3P {search}",
-                        n_step_sizes=n_s,
-                        n_iterations=n_it,
-                        ms_1=t1,
-                        ms_16=float("nan"),
-                        improvement=imp,
-                        share_of_paper=imp / paper_imp if paper_imp else 0,
-                    )
-                )
-                print(
-                    f"D3P {search:8s} S={n_s:2d} N_d={n_it:2d}: 1 obs {t1:7.1f} ms, "
-                    f"{100 * rows[-1]['share_of_paper']:5.1f}% of paper-settings improvement",
-                    flush=True,
-                )
+                measure(f"d3p {search}", f"D3P {search} S={n_s} N_d={n_it}", "d3p", kwargs, with_batch=False)
+    # Fewer iterations with a proportionally larger per-iteration clip: the same total trust region
+    # (N_d * step_clip = 10 * 0.025) reached in fewer, cheaper iterations.
+    for n_it in (2, 3, 5):
+        for n_s in (2, 4, 8):
+            kwargs = {**paper, "n_step_sizes": n_s, "n_iterations": n_it, "step_clip": 0.025 * 10 / n_it}
+            measure("d3p scaled clip", f"D3P S={n_s} N_d={n_it} clip={0.25 / n_it:.3f}", "d3p", kwargs, True)
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_csv(RESULTS / f"planners_latency_{env_id}.csv", rows)
 
@@ -284,9 +279,9 @@ def latency(args: argparse.Namespace) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for search, marker in (("parallel", "o"), ("line", "s")):
-        pts = [r for r in rows if r["group"] == f"d3p {search}"]
-        ax.scatter([r["ms_1"] for r in pts], [r["share_of_paper"] for r in pts], marker=marker, label=f"D3P {search}")
+    for group, marker in (("d3p parallel", "o"), ("d3p line", "s"), ("d3p scaled clip", "^")):
+        pts = [r for r in rows if r["group"] == group]
+        ax.scatter([r["ms_1"] for r in pts], [r["share_of_paper"] for r in pts], marker=marker, label=group)
     ax.axhline(0.9, color="gray", ls=":")
     ax.axvline(25, color="gray", ls=":")
     ax.set_xscale("log")

@@ -2,13 +2,17 @@
 #
 # MuJoCo entries: the paper's Table 1 (steps, H = horizon, N_p = n_policy_updates, N_d = planner n_iterations,
 # Delta_max = planner max_improvement; for all tasks batch 256, lr 3e-4, model retrain every 250 steps,
-# ensemble of 7 with 5 elites) and the authors' per-env choices:
+# ensemble of 7 with 5 elites; the paper's 64 step sizes and the authors' 0.025 clip per D3P iteration) and the
+# authors' per-env choices:
 #   - Ant and Humanoid use MBPO's truncated observations (qpos[2:] + qvel: 27 and 45 dims), obtained from the
 #     gymnasium v5 envs through `env_kwargs` (the plugin also applies them to the evaluation env and to
 #     enjoy / record_video / push_to_hub, see docs/zoo.md);
 #   - MBPO's rollout-length schedules [epoch_start, epoch_end, min_len, max_len], converted to POMP's
 #     `rollout_length: [start_timestep, end_timestep, min_len, max_len]` in env steps (1 MBPO epoch = 1000
 #     steps; 250 for InvertedPendulum, whose schedule is a constant 1 anyway).
+# D3P at the paper's settings costs ~55x the model evaluations of sb3_pomp's default (3 iterations x 4 step
+# sizes, clip 0.25 / 3), which matched or beat it on our trained agents (docs/results.md); to use it, pass e.g.
+# `-params planner_kwargs:"dict(max_improvement=20.0)"`.
 # Everything not listed uses POMP's defaults (README "Hyper-parameters"): learning_starts 5000, real_ratio 0.05,
 # rollout_batch_size 100k per refit, model 4 x 200 SiLU, the D3P decision rule with conservative_coef 0.1 at
 # evaluation and N_d drawn in 0..n_iterations during data collection.
@@ -29,6 +33,8 @@ InvertedPendulum-v5:
   planner: d3p
   planner_kwargs:
     n_iterations: 10
+    n_step_sizes: 64
+    step_clip: 0.025
     max_improvement: 50.0
 
 Hopper-v5:
@@ -45,6 +51,8 @@ Hopper-v5:
   planner: d3p
   planner_kwargs:
     n_iterations: 10
+    n_step_sizes: 64
+    step_clip: 0.025
     max_improvement: 20.0
 
 Walker2d-v5:
@@ -61,6 +69,8 @@ Walker2d-v5:
   planner: d3p
   planner_kwargs:
     n_iterations: 10
+    n_step_sizes: 64
+    step_clip: 0.025
     max_improvement: 10.0
 
 HalfCheetah-v5:
@@ -77,6 +87,8 @@ HalfCheetah-v5:
   planner: d3p
   planner_kwargs:
     n_iterations: 10
+    n_step_sizes: 64
+    step_clip: 0.025
     max_improvement: 20.0
 
 Ant-v5:
@@ -95,6 +107,8 @@ Ant-v5:
   planner: d3p
   planner_kwargs:
     n_iterations: 10
+    n_step_sizes: 64
+    step_clip: 0.025
     max_improvement: 20.0
 
 Humanoid-v5:
@@ -116,6 +130,8 @@ Humanoid-v5:
   planner: d3p
   planner_kwargs:
     n_iterations: 10
+    n_step_sizes: 64
+    step_clip: 0.025
     max_improvement: 50.0
 
 # Small entry for quick demos (not from the paper): ~5 minutes on one CPU core, return about -170 at the end.
@@ -152,6 +168,5 @@ default:
   n_elites: 5
   rollout_length: 1
   planner: d3p
-  planner_kwargs:
-    n_iterations: 10
+  planner_kwargs:  # sb3_pomp's fast D3P default (3 iterations x 4 step sizes, clip 0.25 / 3)
     max_improvement: 20.0

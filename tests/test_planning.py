@@ -13,6 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from sb3_pomp.planning import (
+    D3P_PAPER_SETTINGS,
     PLANNERS,
     CEMPlanner,
     D3PPlanner,
@@ -299,6 +300,10 @@ def test_step_size_grid() -> None:
 
 
 # ------------------------------------------------------------------------------------------ LQ with optima
+PAPER = dict(D3P_PAPER_SETTINGS)  # the LQ study's measurements are at the paper's settings
+PAPER20 = {**PAPER, "n_iterations": 20}
+
+
 def gaps(planner: BasePlanner, problems: list) -> Tensor:
     return torch.cat([lq_bench.gap_closed(lq, planner, i)[0] for i, lq in enumerate(problems)])
 
@@ -326,12 +331,26 @@ def test_lq_optimum_is_interior_and_stationary(standard_lq: list) -> None:
 
 
 def test_d3p_backprop_closes_90_percent_of_the_gap(standard_lq: list) -> None:
-    """Default settings (value_gradient="backprop"), 10 iterations: median >= 90%; 20 iterations: more."""
-    at_10 = gaps(D3PPlanner(horizon=4), standard_lq)
-    at_20 = gaps(D3PPlanner(horizon=4, n_iterations=20), standard_lq)
+    """The paper's settings with value_gradient="backprop" (our choice), 10 iterations: median >= 90%;
+    20 iterations: more."""
+    at_10 = gaps(D3PPlanner(horizon=4, **PAPER), standard_lq)
+    at_20 = gaps(D3PPlanner(horizon=4, **PAPER20), standard_lq)
     assert at_10.median() >= 0.9
     assert at_20.median() > at_10.median() and at_20.median() >= 0.97
     assert (at_10 >= -1e-9).all()
+
+
+def test_fast_default_trades_lq_convergence_for_latency(standard_lq: list) -> None:
+    """
+    Measured (docs/planning.md): the constructor's fast default (3 iterations x 4 step sizes, clip 0.25 / 3)
+    closes about 76% of the LQ gap (the paper's settings: 94%). LQ keeps rewarding more iterations; on the
+    trained agents' models the fast default matched or beat the paper's settings (docs/results.md).
+    """
+    fast = gaps(D3PPlanner(horizon=4), standard_lq)
+    paper = gaps(D3PPlanner(horizon=4, **PAPER), standard_lq)
+    assert 0.7 <= fast.median() < paper.median() - 0.1
+    assert (fast >= -1e-9).all()
+    assert D3PPlanner(horizon=4).cost() < D3PPlanner(horizon=4, **PAPER).cost() / 20
 
 
 def test_corollary_1_feedback_is_slower_on_coupled_problems(coupled_lq: list) -> None:
@@ -340,22 +359,22 @@ def test_corollary_1_feedback_is_slower_on_coupled_problems(coupled_lq: list) ->
     problems, contrary to Corollary 1; with the paper's V_x it helps a little, from a low level.
     """
     for n_iter in (3, 10):
-        with_fb = gaps(D3PPlanner(horizon=4, n_iterations=n_iter, feedback=True), coupled_lq).median()
-        without = gaps(D3PPlanner(horizon=4, n_iterations=n_iter, feedback=False), coupled_lq).median()
+        with_fb = gaps(D3PPlanner(horizon=4, **{**PAPER, "n_iterations": n_iter}, feedback=True), coupled_lq).median()
+        without = gaps(D3PPlanner(horizon=4, **{**PAPER, "n_iterations": n_iter}, feedback=False), coupled_lq).median()
         assert with_fb < without - 0.1
-    paper_fb = gaps(D3PPlanner(horizon=4, value_gradient="paper", feedback=True), coupled_lq).median()
-    paper_no_fb = gaps(D3PPlanner(horizon=4, value_gradient="paper", feedback=False), coupled_lq).median()
+    paper_fb = gaps(D3PPlanner(horizon=4, **PAPER, value_gradient="paper", feedback=True), coupled_lq).median()
+    paper_no_fb = gaps(D3PPlanner(horizon=4, **PAPER, value_gradient="paper", feedback=False), coupled_lq).median()
     assert paper_no_fb < paper_fb < 0.5
 
 
 def test_paper_value_gradient_stalls_and_needs_the_never_worse_rule(standard_lq: list) -> None:
     """The paper's V_x stalls well short of the optimum; without never-worse some plans end below the proposal."""
-    backprop = gaps(D3PPlanner(horizon=4, n_iterations=20), standard_lq)
-    paper = gaps(D3PPlanner(horizon=4, n_iterations=20, value_gradient="paper", feedback=True), standard_lq)
+    backprop = gaps(D3PPlanner(horizon=4, **PAPER20), standard_lq)
+    paper = gaps(D3PPlanner(horizon=4, **PAPER20, value_gradient="paper", feedback=True), standard_lq)
     assert paper.median() < 0.7 < 0.95 < backprop.median()
     assert (paper >= -1e-9).all()  # never worse, thanks to the rule
     unguarded = gaps(
-        D3PPlanner(horizon=4, n_iterations=20, value_gradient="paper", feedback=True, never_worse=False), standard_lq
+        D3PPlanner(horizon=4, **PAPER20, value_gradient="paper", feedback=True, never_worse=False), standard_lq
     )
     assert (unguarded < -1e-6).float().mean() > 0.03  # measured: 6% of the observations
 
@@ -372,13 +391,13 @@ def test_conservative_term_keeps_the_plan_closer_to_the_proposal(standard_lq: li
         log_prob=lambda x, a: -50.0 * (a - lq.proposal(x)).square().sum(-1),
         conservative_coef=1.0,
     )
-    free = D3PPlanner(horizon=4).plan(lq.obs, plain).first_action
-    held = D3PPlanner(horizon=4).plan(lq.obs, conservative).first_action
+    free = D3PPlanner(horizon=4, **PAPER).plan(lq.obs, plain).first_action
+    held = D3PPlanner(horizon=4, **PAPER).plan(lq.obs, conservative).first_action
     assert (held - anchor).norm(dim=-1).mean() < 0.5 * (free - anchor).norm(dim=-1).mean()
 
 
 def test_baselines_improve_on_lq(standard_lq: list) -> None:
-    budget = D3PPlanner(horizon=4, n_iterations=3).cost()
+    budget = D3PPlanner(horizon=4, **{**PAPER, "n_iterations": 3}).cost()
     for cls in (GradientPlanner, CEMPlanner, MPPIPlanner):
         assert gaps(cls(horizon=4, budget=budget), standard_lq[:4]).median() > 0.5
 

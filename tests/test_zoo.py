@@ -326,7 +326,8 @@ def test_every_yaml_entry_builds_its_agent() -> None:
             steps, horizon, n_p, n_d, delta = TABLE_1[env_id]
             assert (n_timesteps, model.horizon, model.n_policy_updates) == (steps, horizon, n_p), env_id
             assert model.planner == "d3p"
-            assert model.planner_kwargs == {"n_iterations": n_d, "max_improvement": delta}, env_id
+            paper_d3p = {"n_iterations": n_d, "n_step_sizes": 64, "step_clip": 0.025, "max_improvement": delta}
+            assert model.planner_kwargs == paper_d3p, env_id
             assert (model.batch_size, model.learning_rate, model.model_train_freq) == (256, 3e-4, 250), env_id
             assert (model.n_ensemble, model.n_elites) == (7, 5), env_id
             assert model.rollout_length == MBPO_ROLLOUTS[env_id], env_id

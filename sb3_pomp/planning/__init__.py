@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from sb3_pomp.planning.base import BasePlanner, rollout_cost
-from sb3_pomp.planning.d3p import D3PPlanner, d3p_backward_pass, d3p_forward_pass
+from sb3_pomp.planning.d3p import D3P_PAPER_SETTINGS, D3PPlanner, d3p_backward_pass, d3p_forward_pass
 from sb3_pomp.planning.gradient import GradientPlanner
 from sb3_pomp.planning.problem import PlanningProblem, PlanResult, Trajectory
 from sb3_pomp.planning.sampling import CEMPlanner, MPPIPlanner, RandomShootingPlanner
@@ -35,6 +35,7 @@ def make_planner(name: str, **kwargs: Any) -> BasePlanner:
 
 
 __all__ = [
+    "D3P_PAPER_SETTINGS",
     "PLANNERS",
     "BasePlanner",
     "CEMPlanner",

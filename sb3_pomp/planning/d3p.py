@@ -41,6 +41,11 @@ from sb3_pomp.planning.problem import PlanningProblem, Trajectory
 
 VALUE_GRADIENTS = ("backprop", "paper")
 
+#: The paper's decision-time D3P settings (Table 1: N_d = 10; App. C.1: 64 step sizes; the authors' code:
+#: a 0.025 per-dimension clip per iteration). ``D3PPlanner(**D3P_PAPER_SETTINGS)`` plans as the paper does;
+#: the constructor's defaults are sb3_pomp's faster ones (see ``docs/planning.md``, "Defaults and why").
+D3P_PAPER_SETTINGS: dict[str, float | int] = {"n_iterations": 10, "n_step_sizes": 64, "step_clip": 0.025}
+
 
 @dataclass
 class BackwardPass:
@@ -235,13 +240,20 @@ class D3PPlanner(BasePlanner):
     argmax of the objective; stochastic calls draw from ``softmax(improvement / temperature)`` as in the
     authors' code (improvement = objective - initial objective). ``search="line"`` always keeps the best.
 
+    The defaults are sb3_pomp's faster settings, ``N_d = 3`` iterations over 4 step sizes with a per-iteration
+    clip of ``0.25 / 3``: the paper's total trust region (10 iterations x 0.025) reached in 3 iterations.
+    Measured on trained agents they keep at least the paper-settings improvement at a small fraction of the
+    time (``docs/results.md``); ``D3PPlanner(**D3P_PAPER_SETTINGS)`` gives the paper's 10 x 64 x 0.025.
+
     :param horizon: Plan length ``H``.
-    :param n_iterations: ``N_d``, the number of backward/forward iterations.
+    :param n_iterations: ``N_d``, the number of backward/forward iterations (the paper: 10).
     :param n_step_sizes: Size of the ``Delta`` grid (the paper: 64).
     :param min_improvement: Smallest ``Delta`` of the grid.
     :param max_improvement: Largest ``Delta`` of the grid (the paper's "maximum expected improvement").
-    :param step_clip: Per-dimension clip of each part of the action update, in the ``[-1, 1]`` action units
-        (the authors clip to ``0.025 * action_scale`` with ``action_scale = (high - low) / 2``, which is 1 here).
+    :param step_clip: Per-dimension clip of each part of the action update per iteration, in the ``[-1, 1]``
+        action units (the authors clip to ``0.025 * action_scale`` with ``action_scale = (high - low) / 2``,
+        which is 1 here; they run 10 iterations). Keep ``n_iterations * step_clip`` in mind when changing
+        ``n_iterations``: it bounds how far the plan can move from the initial plan.
     :param decay: ``Delta`` decay factor.
     :param decay_mode: ``"step"`` (decay after every time step, the authors' default) or ``"iteration"``.
     :param decay_floor: Lower bound of the decayed ``Delta``.
@@ -262,11 +274,11 @@ class D3PPlanner(BasePlanner):
     def __init__(
         self,
         horizon: int = 4,
-        n_iterations: int = 10,
-        n_step_sizes: int = 64,
+        n_iterations: int = 3,
+        n_step_sizes: int = 4,
         min_improvement: float = 0.01,
         max_improvement: float = 20.0,
-        step_clip: float = 0.025,
+        step_clip: float = 0.25 / 3,
         decay: float = 0.9,
         decay_mode: str = "step",
         decay_floor: float = 0.01,
