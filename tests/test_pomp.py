@@ -7,6 +7,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_pomp import POMP
@@ -14,23 +15,42 @@ from sb3_pomp.pomp.losses import maac_actor_loss
 from sb3_pomp.pomp.pomp import rollout_length_at
 
 
+class KeyRecorder(KVWriter):
+    """A logger output that remembers every key written in any dump (``name_to_value`` only holds the keys
+    recorded since the last dump, which depends on where the episodes ended)."""
+
+    def __init__(self) -> None:
+        self.keys: set[str] = set()
+
+    def write(self, key_values, key_excluded, step=0) -> None:
+        self.keys.update(key_values)
+
+
 @pytest.fixture(scope="module")
-def trained_hopper(tiny_pomp_config):
+def trained_hopper_run(tiny_pomp_config) -> tuple[POMP, set[str]]:
+    """A tiny agent trained 220 steps on Hopper-v5, and every logger key it wrote."""
     kwargs = tiny_pomp_config()
     model = POMP("MlpPolicy", "Hopper-v5", seed=1, **kwargs)
+    recorder = KeyRecorder()
+    model.set_logger(Logger(folder=None, output_formats=[recorder]))
     model.learn(220)
-    return model
+    model.logger.dump(model.num_timesteps)  # what was recorded after the last episode's dump
+    return model, recorder.keys
 
 
-def test_learn_fits_model_fills_buffer_and_logs(trained_hopper):
-    model = trained_hopper
+@pytest.fixture(scope="module")
+def trained_hopper(trained_hopper_run) -> POMP:
+    return trained_hopper_run[0]
+
+
+def test_learn_fits_model_fills_buffer_and_logs(trained_hopper_run):
+    model, logged_keys = trained_hopper_run
     assert model.dynamics.is_fitted
     assert model._n_model_fits >= 2  # at 101 and at >=151, >=201
     assert model.model_buffer.size() > 0
     assert model._n_updates == (220 - 100) * 2
-    logged = model.logger.name_to_value
     for key in ("train/actor_loss", "train/critic_loss", "train/ent_coef", "model/holdout_mse", "model/buffer_size"):
-        assert key in logged
+        assert key in logged_keys
     for p in model.policy.parameters():
         assert th.isfinite(p).all()
     assert "Hopper" in repr(model.termination_fn)
