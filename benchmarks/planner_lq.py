@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from sb3_pomp.planning import (
+    D3P_PAPER_SETTINGS,
     CEMPlanner,
     D3PPlanner,
     GradientPlanner,
@@ -279,7 +280,7 @@ def gap_closed(case: LQProblem | NonlinearCase, planner: BasePlanner, generator_
 
 
 D3P_VARIANTS: dict[str, dict] = {
-    "d3p backprop no-fb (default)": {"value_gradient": "backprop", "feedback": False},
+    "d3p backprop no-fb (paper settings)": {"value_gradient": "backprop", "feedback": False},
     "d3p backprop fb": {"value_gradient": "backprop", "feedback": True},
     "d3p paper fb": {"value_gradient": "paper", "feedback": True},
     "d3p paper no-fb": {"value_gradient": "paper", "feedback": False},
@@ -288,7 +289,7 @@ D3P_VARIANTS: dict[str, dict] = {
     "d3p backprop no-fb line S=8": {"n_step_sizes": 8, "search": "line"},
     "d3p backprop no-fb clip=0.1": {"step_clip": 0.1},
 }
-#: Baselines get the default D3P's budget at the same iteration count (equal model evaluations).
+#: Baselines get the budget of D3P at the paper's settings and the same iteration count (equal model evaluations).
 BASELINES: dict[str, type[BasePlanner]] = {
     "gradient (adam)": GradientPlanner,
     "cem": CEMPlanner,
@@ -307,11 +308,17 @@ def run(n_problems: int, iterations: list[int], settings: dict[str, dict]) -> li
             problems = [make_lq(seed, **lq_kwargs) for seed in range(n_problems)]
         horizon = problems[0].horizon
         for n_iter in iterations:
-            reference = D3PPlanner(horizon=horizon, n_iterations=n_iter)
+            # The study is at the paper's D3P settings (64 step sizes, 0.025 clip), N_d = n_iter.
+            paper = {**D3P_PAPER_SETTINGS, "n_iterations": n_iter}
+            reference = D3PPlanner(horizon=horizon, **paper)
             budget = reference.cost()
             planners: dict[str, BasePlanner] = {
-                name: D3PPlanner(horizon=horizon, n_iterations=n_iter, **kw) for name, kw in D3P_VARIANTS.items()
+                name: D3PPlanner(horizon=horizon, **{**paper, **kw}) for name, kw in D3P_VARIANTS.items()
             }
+            # sb3_pomp's default scheme: 4 step sizes, the paper's trust region spread over N_d (the default is N_d=3).
+            planners["d3p S=4 clip=0.25/N"] = D3PPlanner(
+                horizon=horizon, n_iterations=n_iter, step_clip=0.25 / max(n_iter, 1)
+            )
             for name, cls in BASELINES.items():
                 planners[name] = cls(horizon=horizon, budget=budget)
             # Equal iterations instead of equal budget: far fewer model evaluations.
