@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from collections.abc import Callable
-from pathlib import Path
 
 import pytest
 import torch
+from settings import load_benchmark
 from torch import Tensor, nn
 
 from sb3_pomp.planning import (
@@ -32,18 +30,7 @@ from sb3_pomp.planning.d3p import StepSchedule
 torch.set_num_threads(1)
 
 
-def _load_lq_module():
-    """The LQ problem generator lives in the benchmark script; load it by path."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "planner_lq.py"
-    spec = importlib.util.spec_from_file_location("planner_lq", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["planner_lq"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-lq_bench = _load_lq_module()
+lq_bench = load_benchmark("planner_lq")  # the LQ problem generator lives in the benchmark
 
 
 # --------------------------------------------------------------------------------------------- test problems

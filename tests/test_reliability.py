@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import signal
@@ -17,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from settings import TINY_POMP_KWARGS
+from settings import TINY_POMP_KWARGS, load_benchmark
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -30,16 +29,6 @@ ENV = "InvertedPendulum-v5"
 TINY = TINY_POMP_KWARGS  # refits at steps 101, 151, 201, ...
 SMALL_D3P = dict(planner="d3p", planner_kwargs=dict(n_iterations=3, n_step_sizes=8))
 SCHEDULE = (100, 300, 1, 3)  # rollout length 1 -> 3 between steps 100 and 300
-
-
-def _load_soak_module():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "soak.py"
-    spec = importlib.util.spec_from_file_location("pomp_soak", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["pomp_soak"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -634,7 +623,7 @@ def test_a_failed_model_retrain_keeps_the_previous_model(fitted):
 # ----------------------------------------------------------------------------------------------- 6. memory
 def test_short_soak_memory_is_flat():
     """CI-sized version of benchmarks/soak.py: RSS must not grow once the buffers are full."""
-    soak = _load_soak_module()
+    soak = load_benchmark("soak")
     buffer_size = 300
     kwargs = soak.soak_kwargs(
         buffer_size=buffer_size,
