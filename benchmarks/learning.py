@@ -48,15 +48,16 @@ class PeriodicEval(BaseCallback):
         seed: int,
         resume_path: Path | None = None,
         wall_offset: float = 0.0,
+        append: bool = False,
     ) -> None:
         super().__init__()
         self.eval_env, self.eval_freq, self.n_episodes = eval_env, eval_freq, n_episodes
         self.csv_path, self.algo, self.seed = csv_path, algo, seed
-        self.resume_path, self.wall_offset = resume_path, wall_offset
+        self.resume_path, self.wall_offset, self.append = resume_path, wall_offset, append
         self.start = time.perf_counter()
 
     def _on_training_start(self) -> None:
-        if self.wall_offset == 0.0:  # a fresh run; a resumed one appends to its CSV
+        if not self.append:  # a fresh run; a resumed one appends to its CSV
             with self.csv_path.open("w", newline="") as f:
                 csv.writer(f).writerow(["algo", "seed", "timestep", "mean_return", "std_return", "wall_s"])
 
@@ -108,7 +109,8 @@ def run(
     if algo_cls is None:
         raise ValueError(f"unknown algo {algo!r}")
     wall_offset = 0.0
-    if resume and resume_path.with_suffix(".zip").exists():
+    resumed = resume and resume_path.with_suffix(".zip").exists()
+    if resumed:
         model = algo_cls.load(resume_path.with_suffix(".zip"), env=env)
         model.load_replay_buffer(resume_path.with_suffix(".pkl"))
         wall_offset = float(resume_path.with_suffix(".wall").read_text())
@@ -120,8 +122,10 @@ def run(
         model = SAC("MlpPolicy", env, seed=seed)
     remaining = steps - model.num_timesteps
     if remaining > 0:
-        callback = PeriodicEval(eval_env, eval_freq, n_episodes, csv_path, algo, seed, resume_path, wall_offset)
-        model.learn(remaining, callback=callback, reset_num_timesteps=not resume or wall_offset == 0.0)
+        callback = PeriodicEval(
+            eval_env, eval_freq, n_episodes, csv_path, algo, seed, resume_path, wall_offset, append=resumed
+        )
+        model.learn(remaining, callback=callback, reset_num_timesteps=not resumed)
     model.save(ckpt)
     return csv_path
 
