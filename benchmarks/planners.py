@@ -257,6 +257,11 @@ def latency(args: argparse.Namespace) -> None:
 
     for label, (name, kwargs) in configs(paper["max_improvement"], horizon).items():
         measure("planners", label, name, kwargs, with_batch=True)
+    out = RESULTS / f"planners_latency_{env_id}{args.tag}"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    if args.no_sweep:
+        write_csv(out.with_suffix(".csv"), rows)
+        return
     for search in ("parallel", "line"):
         for n_s in (1, 2, 4, 8, 16, 32, 64):
             for n_it in (1, 3, 5, 10):
@@ -270,8 +275,7 @@ def latency(args: argparse.Namespace) -> None:
         for n_s in (2, 4, 8):
             kwargs = {**paper, "n_step_sizes": n_s, "n_iterations": n_it, "step_clip": 0.025 * 10 / n_it}
             measure("d3p scaled clip", f"D3P S={n_s} N_d={n_it} clip={0.25 / n_it:.3f}", "d3p", kwargs, True)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    write_csv(RESULTS / f"planners_latency_{env_id}.csv", rows)
+    write_csv(out.with_suffix(".csv"), rows)
 
     import matplotlib
 
@@ -290,7 +294,7 @@ def latency(args: argparse.Namespace) -> None:
     ax.set_title(f"{env_id}: D3P quality vs latency (H={horizon})")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(RESULTS / f"planners_latency_{env_id}.png", dpi=120)
+    fig.savefig(out.with_suffix(".png"), dpi=120)
 
 
 def main() -> None:
@@ -308,9 +312,11 @@ def main() -> None:
     parser.add_argument(
         "--quick", action="store_true", help="N_d sweep on even values; sweep and conservative rows: objective only"
     )
+    parser.add_argument("--no-sweep", action="store_true", help="latency: the planner rows only, no D3P sweeps")
+    parser.add_argument("--tag", default="", help="suffix of the result file names (e.g. _2threads)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    write_machine_info(f"planners_{args.what}")
+    write_machine_info(f"planners_{args.what}{args.tag}")
     quality(args) if args.what == "quality" else latency(args)
 
 

@@ -111,9 +111,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--real-transitions", type=int, default=20_000)
     parser.add_argument("--window", type=int, default=100, help="env steps of learn() timed per repeat")
+    parser.add_argument("--tag", default="", help="suffix of the result file names (e.g. _1thread)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    write_machine_info("speed")
+    write_machine_info(f"speed{args.tag}")
 
     n_real = args.real_transitions
     # Paper settings for Hopper: N_p=10, H=3, ensemble 7 / 5 elites, 4x200 model, batch 256, model every 250
@@ -137,6 +138,10 @@ def main() -> None:
         parts = pomp_breakdown(pomp, 20)
         row = {"repeat": r, "sac_step_ms": sac_step, "pomp_step_ms": pomp_step, "sac_train_ms": sac_train, **parts}
         row["ratio"] = pomp_step / sac_step
+        # The median step above never contains a refit (1 step in 250 does): the all-in cost adds it back.
+        all_in = pomp_step + parts["model training (amortised)"] + parts["model rollouts (amortised)"]
+        row["pomp_all_in_ms"] = all_in
+        row["ratio_all_in"] = all_in / sac_step
         rows.append(row)
         print(
             f"repeat {r}: SAC {sac_step:.1f} ms/step, POMP {pomp_step:.1f} ms/step, ratio {row['ratio']:.1f}x, "
@@ -146,7 +151,7 @@ def main() -> None:
 
     keys = list(rows[0])
     RESULTS.mkdir(parents=True, exist_ok=True)
-    with (RESULTS / f"speed_{args.env}.csv").open("w", newline="") as f:
+    with (RESULTS / f"speed_{args.env}{args.tag}.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys)
         writer.writeheader()
         writer.writerows(rows)
@@ -162,6 +167,8 @@ def main() -> None:
     print(f"{'SB3 SAC env step':34s} {med['sac_step_ms']:8.1f} ms")
     print(f"{'POMP env step (end to end)':34s} {med['pomp_step_ms']:8.1f} ms")
     print(f"{'ratio POMP / SAC':34s} {statistics.median(r['ratio'] for r in rows):8.1f} x")
+    print(f"{'POMP all-in (+ amortised refit)':34s} {med['pomp_all_in_ms']:8.1f} ms")
+    print(f"{'ratio all-in POMP / SAC':34s} {statistics.median(r['ratio_all_in'] for r in rows):8.1f} x")
     for k in breakdown:
         print(f"  {k:32s} {med[k]:8.1f} ms")
     print(f"{'ensemble refit on real buffer':34s} {med['_refit_s']:8.1f} s")
@@ -178,10 +185,11 @@ def main() -> None:
         left += med[k]
     ax.barh(["SAC"], [med["sac_step_ms"]], color="gray", label="SAC env step")
     ax.set_xlabel("ms per environment step (median)")
-    ax.set_title(f"{args.env}: POMP/SAC = {statistics.median(r['ratio'] for r in rows):.1f}x")
+    ratio = statistics.median(r["ratio"] for r in rows)
+    ax.set_title(f"{args.env}: POMP/SAC = {ratio:.1f}x ({args.threads} torch threads)")
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    fig.savefig(RESULTS / f"speed_{args.env}.png", dpi=120)
+    fig.savefig(RESULTS / f"speed_{args.env}{args.tag}.png", dpi=120)
     np.set_printoptions(precision=2)
 
 

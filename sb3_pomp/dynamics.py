@@ -21,6 +21,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch as th
@@ -89,6 +90,22 @@ class EnsembleFitInfo:
     seconds: float = 0.0
     improved: bool = True
     message: str = ""
+
+
+class EliteWeights(NamedTuple):
+    """
+    The elites' weights, gathered (``[n_elites, ...]``) and arranged for fast prediction: the output layer is
+    split into its mean head, with the target de-standardisation folded in, and its log-variance head.
+    """
+
+    hidden: list[tuple[th.Tensor, th.Tensor]]
+    mean_weight: th.Tensor
+    mean_bias: th.Tensor
+    logvar_weight: th.Tensor
+    logvar_bias: th.Tensor
+    max_logvar: th.Tensor
+    min_logvar: th.Tensor
+    log_target_std: th.Tensor
 
 
 class ProbabilisticEnsemble(nn.Module):
@@ -176,7 +193,7 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("target_std", th.ones(self.output_dim))
         self.register_buffer("elites", th.arange(n_elites, dtype=th.long))
         self.register_buffer("n_fits", th.zeros((), dtype=th.long))
-        self._frozen_elites: list[tuple[th.Tensor, th.Tensor]] | None = None
+        self._frozen_elites: EliteWeights | None = None
         self.optimizer = th.optim.Adam(self.parameters(), lr=learning_rate, fused=True)
 
     # ------------------------------------------------------------------ forward
@@ -198,25 +215,69 @@ class ProbabilisticEnsemble(nn.Module):
             x = self.activation(layer(x, members))
         return self._head(self.output_layer(x, members))
 
-    def _head(self, out: th.Tensor, frozen: bool = False) -> tuple[th.Tensor, th.Tensor]:
+    def _head(self, out: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         mean, logvar = out.split(self.output_dim, dim=-1)
-        max_logvar, min_logvar = self.max_logvar, self.min_logvar
-        if frozen:
-            max_logvar, min_logvar = max_logvar.detach(), min_logvar.detach()
-        logvar = max_logvar - F.softplus(max_logvar - logvar)
-        logvar = min_logvar + F.softplus(logvar - min_logvar)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
         return mean, logvar
 
-    def _elite_forward(self, inputs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Forward pass of the elites (``inputs`` is ``[n_elites, N, input_dim]``), frozen weights if cached."""
-        if self._frozen_elites is None:
-            return self(inputs, self.elites)
+    def _elite_weights(self) -> EliteWeights:
+        """The elites' weights in prediction form (see :class:`EliteWeights`), cached inside :meth:`frozen_elites`."""
+        if self._frozen_elites is not None:
+            return self._frozen_elites
+        return self._gather_elite_weights(detach=False)
+
+    def _gather_elite_weights(self, detach: bool) -> EliteWeights:
+        def take(t: th.Tensor) -> th.Tensor:
+            t = t.index_select(0, self.elites)
+            return t.detach() if detach else t
+
+        hidden = [(take(layer.weight), take(layer.bias)) for layer in self.hidden_layers]
+        weight, bias = take(self.output_layer.weight), take(self.output_layer.bias)
+        d = self.output_dim
+        # (h W + b) * std + mean == h (W * std) + (b * std + mean): the target de-standardisation is folded
+        # into the mean head, so predictions come out in env units with no extra elementwise pass.
+        mean_weight = weight[..., :d] * self.target_std
+        mean_bias = bias[..., :d] * self.target_std + self.target_mean
+        max_logvar, min_logvar = self.max_logvar, self.min_logvar
+        if detach:
+            max_logvar, min_logvar = max_logvar.detach(), min_logvar.detach()
+        return EliteWeights(
+            hidden=hidden,
+            mean_weight=mean_weight,
+            mean_bias=mean_bias,
+            logvar_weight=weight[..., d:],
+            logvar_bias=bias[..., d:],
+            max_logvar=max_logvar,
+            min_logvar=min_logvar,
+            log_target_std=self.target_std.log(),
+        )
+
+    def _elite_predict(self, inputs: th.Tensor, sample: bool, gather: th.Tensor | None = None) -> th.Tensor:
+        """
+        The elites' predictions in env units, ``[reward, delta_obs]``.
+
+        :param inputs: Standardised inputs ``[n_elites, N, input_dim]`` (row ``e`` goes through elite ``e``).
+        :param sample: Add reparameterised Gaussian noise (the log-variance head is skipped when False).
+        :param gather: Optional flat indices into the ``n_elites * N`` outputs to keep (``[K]``).
+        :return: ``[n_elites, N, output_dim]``, or ``[K, output_dim]`` with ``gather``.
+        """
+        w = self._elite_weights()
         x = inputs
-        layers = self._frozen_elites
-        for weight, bias in layers[:-1]:
+        for weight, bias in w.hidden:
             x = self.activation(th.baddbmm(bias, x, weight))
-        weight, bias = layers[-1]
-        return self._head(th.baddbmm(bias, x, weight), frozen=True)
+        mean = th.baddbmm(w.mean_bias, x, w.mean_weight)
+        if gather is not None:
+            mean = mean.reshape(-1, self.output_dim).index_select(0, gather)
+        if not sample:
+            return mean
+        logvar = th.baddbmm(w.logvar_bias, x, w.logvar_weight)
+        logvar = w.max_logvar - F.softplus(w.max_logvar - logvar)
+        logvar = w.min_logvar + F.softplus(logvar - w.min_logvar)
+        if gather is not None:
+            logvar = logvar.reshape(-1, self.output_dim).index_select(0, gather)
+        # Noise std in env units: exp(logvar / 2) * target_std.
+        return mean + th.randn_like(mean) * th.exp(0.5 * logvar + w.log_target_std)
 
     @contextmanager
     def frozen_elites(self) -> Iterator[None]:
@@ -226,11 +287,7 @@ class ProbabilisticEnsemble(nn.Module):
         per-call gather. Used by the actor loss, model rollouts and planning, where the model is fixed.
         """
         previous = self._frozen_elites
-        layers = [*self.hidden_layers, self.output_layer]
-        self._frozen_elites = [
-            (layer.weight.detach().index_select(0, self.elites), layer.bias.detach().index_select(0, self.elites))
-            for layer in layers
-        ]
+        self._frozen_elites = self._gather_elite_weights(detach=True)
         try:
             yield
         finally:
@@ -266,8 +323,8 @@ class ProbabilisticEnsemble(nn.Module):
         :return: ``next_obs [N, obs_dim]`` and ``reward [N]``.
         """
         x = self._normalize_inputs(obs, actions).unsqueeze(0).expand(self.n_elites, -1, -1)
-        mean, _ = self._elite_forward(x)
-        return self._denormalize(mean.mean(dim=0), obs)
+        out = self._elite_predict(x, sample=False).mean(dim=0)
+        return obs + out[..., 1:], out[..., 0]
 
     def step_member(
         self, obs: th.Tensor, actions: th.Tensor, member: int, sample: bool = False
@@ -307,12 +364,8 @@ class ProbabilisticEnsemble(nn.Module):
         slots = th.randperm(group * self.n_elites, device=obs.device)[:n]
         x = self._normalize_inputs(obs, actions)
         grid = x.new_zeros(group * self.n_elites, self.input_dim).index_copy(0, slots, x)
-        mean, logvar = self._elite_forward(grid.view(self.n_elites, group, self.input_dim))
-        mean = mean.reshape(-1, self.output_dim).index_select(0, slots)
-        if sample:
-            logvar = logvar.reshape(-1, self.output_dim).index_select(0, slots)
-            mean = mean + th.randn_like(mean) * th.exp(0.5 * logvar)
-        return self._denormalize(mean, obs)
+        out = self._elite_predict(grid.view(self.n_elites, group, self.input_dim), sample, gather=slots)
+        return obs + out[..., 1:], out[..., 0]
 
     # ------------------------------------------------------------------ training
     def _weight_decay_loss(self) -> th.Tensor:

@@ -9,9 +9,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.losses import maac_actor_loss
+from sb3_pomp.pomp.policies import SquashedGaussianActor
 from sb3_pomp.pomp.pomp import rollout_length_at
 
 
@@ -94,6 +96,25 @@ def test_maac_gradient_reaches_actor_not_model_and_termination_stops(trained_hop
     next_obs, r0 = model.dynamics.step_random_elite(obs, a0, sample=True)
     th.testing.assert_close(done_loss, -r0.mean(), rtol=1e-5, atol=1e-5)
     assert not th.isclose(done_loss, one_step)
+
+
+def test_lean_actor_matches_sb3_actor_values_and_gradients(trained_hopper):
+    """POMP's actor writes SB3's squashed-Gaussian sample and log-density out directly: same numbers."""
+    actor = trained_hopper.actor
+    assert isinstance(actor, SquashedGaussianActor)
+    obs = th.as_tensor(np.random.default_rng(0).normal(size=(64, actor.observation_space.shape[0])), dtype=th.float32)
+    params = list(actor.parameters())
+    results = []
+    for impl in (actor.action_log_prob, lambda o: Actor.action_log_prob(actor, o)):
+        th.manual_seed(3)
+        actions, log_prob = impl(obs)
+        grads = th.autograd.grad((log_prob * th.arange(64.0)).sum() + actions.square().sum(), params)
+        results.append((actions, log_prob, grads))
+    (a1, l1, g1), (a2, l2, g2) = results
+    th.testing.assert_close(a1, a2)
+    th.testing.assert_close(l1, l2, rtol=1e-5, atol=1e-4)
+    for u, v in zip(g1, g2):
+        th.testing.assert_close(u, v, rtol=1e-4, atol=1e-4)
 
 
 def test_save_load_round_trip(trained_hopper, tmp_path):
@@ -196,6 +217,7 @@ def test_unsupported_spaces():
         (dict(rollout_length=(10, 5, 1, 3)), "rollout_length"),
         (dict(horizon=0), "horizon"),
         (dict(ent_coef="auto_0"), "ent_coef"),
+        (dict(model_kwargs=dict(max_epochs=2)), r"model_kwargs sets \['max_epochs'\].*model_max_epochs="),
     ],
 )
 def test_bad_hyperparameters(kwargs, match):

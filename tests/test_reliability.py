@@ -304,6 +304,8 @@ def test_ctrl_c_during_a_model_fit_keeps_the_previous_model():
     before = _ensemble_state(ensemble)
     ensemble.max_epochs, ensemble.max_epochs_since_update = 10_000, 10_000
     ctrl_c = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
+    # A shell starts background jobs with SIGINT ignored; make Ctrl-C raise KeyboardInterrupt as in a terminal.
+    previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     start = time.perf_counter()
     ctrl_c.start()
     try:
@@ -311,6 +313,7 @@ def test_ctrl_c_during_a_model_fit_keeps_the_previous_model():
             ensemble.fit(*(2.0 * t for t in _random_transitions(5000, seed=1)))  # new normalisers, many epochs
     finally:
         ctrl_c.cancel()
+        signal.signal(signal.SIGINT, previous_handler)
     assert time.perf_counter() - start >= 0.5  # it was inside the fit, after the normalisers had been refit
     assert_same(_ensemble_state(ensemble), before)
 

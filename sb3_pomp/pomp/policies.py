@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,7 +17,7 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import is_vectorized_observation, obs_as_tensor
-from stable_baselines3.sac.policies import SACPolicy
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
@@ -104,6 +105,39 @@ class BatchedContinuousCritic(BaseModel):
             return self.q_values(obs, actions)[0].unsqueeze(-1)
 
 
+class SquashedGaussianActor(Actor):
+    """
+    SB3's SAC :class:`~stable_baselines3.sac.policies.Actor` (same networks, parameters and state dict) with
+    a leaner :meth:`action_log_prob`, the call POMP makes ~40 times per environment step.
+
+    SB3 builds a ``torch.distributions.Normal`` per call and recovers the noise from the sample; here the
+    reparameterised sample and its log-density are written out directly (about half the tensor ops, forward
+    and backward). The math is SB3's, including its ``1e-6`` in the tanh correction:
+
+    ::
+
+        u = mu + sigma * eps,   a = tanh(u),
+        log pi(a) = sum_i [ -eps_i^2 / 2 - log sigma_i - log(2 pi) / 2 - log(1 - a_i^2 + 1e-6) ]
+
+    ``-(u - mu)^2 / (2 sigma^2)`` equals ``-epsilon^2 / 2`` and has zero total derivative in both cases, so the
+    gradients are SB3's as well. gSDE (``use_sde=True``) goes through SB3's implementation unchanged.
+    """
+
+    _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+    _SQUASH_EPS = 1e-6
+
+    def action_log_prob(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        if self.use_sde:
+            return super().action_log_prob(obs)
+        latent = self.latent_pi(self.extract_features(obs, self.features_extractor))
+        mean = self.mu(latent)
+        log_std = th.clamp(self.log_std(latent), LOG_STD_MIN, LOG_STD_MAX)
+        noise = th.randn_like(mean)
+        actions = th.tanh(th.addcmul(mean, noise, log_std.exp()))
+        log_prob = -(0.5 * noise.square() + log_std + th.log(1.0 - actions.square() + self._SQUASH_EPS)).sum(dim=1)
+        return actions, log_prob - self._HALF_LOG_2PI * mean.shape[1]
+
+
 class POMPPolicy(SACPolicy):
     """
     Policy for POMP: a squashed-Gaussian actor, a batched twin Q critic with its target, and the probabilistic
@@ -159,6 +193,10 @@ class POMPPolicy(SACPolicy):
         obs_dim = int(self.observation_space.shape[0])
         action_dim = int(self.action_space.shape[0])  # type: ignore[index]
         self.dynamics = ProbabilisticEnsemble(obs_dim, action_dim, **self.dynamics_kwargs).to(self.device)
+
+    def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> SquashedGaussianActor:
+        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
+        return SquashedGaussianActor(**actor_kwargs).to(self.device)
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> BatchedContinuousCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)

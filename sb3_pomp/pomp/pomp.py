@@ -80,6 +80,19 @@ def _check_observation_space(space: spaces.Space) -> None:
 
 
 # ---------------------------------------------------------------------- reliability helpers (docs/reliability.md)
+#: ProbabilisticEnsemble arguments that POMP sets from its own constructor arguments (ensemble arg -> POMP arg).
+_MODEL_ARGUMENTS = {
+    "n_members": "n_ensemble",
+    "n_elites": "n_elites",
+    "hidden_sizes": "model_hidden_sizes",
+    "learning_rate": "model_learning_rate",
+    "batch_size": "model_batch_size",
+    "holdout_ratio": "model_holdout_ratio",
+    "max_holdout": "model_max_holdout",
+    "max_epochs": "model_max_epochs",
+}
+
+
 class POMP(OffPolicyAlgorithm):
     """
     Policy Optimization with Model Planning (POMP) with the D3P planner.
@@ -305,7 +318,7 @@ class POMP(OffPolicyAlgorithm):
         _check_observation_space(self.observation_space)
 
     def _dynamics_kwargs(self) -> dict[str, Any]:
-        return dict(
+        explicit = dict(
             n_members=int(self.n_ensemble),
             n_elites=int(self.n_elites),
             hidden_sizes=tuple(self.model_hidden_sizes),
@@ -314,8 +327,15 @@ class POMP(OffPolicyAlgorithm):
             holdout_ratio=float(self.model_holdout_ratio),
             max_holdout=int(self.model_max_holdout),
             max_epochs=self.model_max_epochs,
-            **self.model_kwargs,
         )
+        clash = sorted(set(explicit) & set(self.model_kwargs))
+        if clash:
+            hint = ", ".join(f"{k!r} -> POMP(..., {_MODEL_ARGUMENTS[k]}=...)" for k in clash)
+            raise ValueError(
+                f"model_kwargs sets {clash}, which POMP already passes to the ensemble from its own arguments: "
+                f"use those instead ({hint})."
+            )
+        return {**explicit, **self.model_kwargs}
 
     def _setup_model(self) -> None:
         self._check_hyperparameters()
