@@ -32,12 +32,12 @@ PAPER_DELTA = {"InvertedPendulum-v5": 50.0, "Hopper-v5": 20.0, "Walker2d-v5": 10
 
 
 def env_id_of(checkpoint: str) -> str:
-    """``pomp_<env>_<seed>.zip`` (the learning benchmark's naming) -> ``<env>``."""
-    stem = Path(checkpoint).stem
-    parts = stem.split("_")
-    if len(parts) < 3:
+    """``pomp_<env>_<seed>[_<suffix>].zip`` (the learning benchmark's naming, e.g. ``..._0_ckpt``) -> ``<env>``."""
+    parts = Path(checkpoint).stem.split("_")
+    seeds = [i for i, p in enumerate(parts) if p.isdigit() and i >= 2]
+    if len(parts) < 3 or not seeds:
         raise SystemExit(f"cannot tell the env from {checkpoint!r}: pass --env")
-    return "_".join(parts[1:-1])
+    return "_".join(parts[1 : seeds[-1]])
 
 
 def collect_states(model: POMP, env_id: str, n: int, seed: int) -> th.Tensor:
@@ -219,6 +219,22 @@ def time_predict(model: POMP, obs: np.ndarray, repeats: int) -> float:
     return 1000 * statistics.median(samples)
 
 
+MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+
+
+def matmul_ms_per_predict(model: POMP, obs: np.ndarray, repeats: int = 5) -> float:
+    """CPU time spent inside matrix-multiply kernels per ``predict`` (torch profiler, self time): the
+    arithmetic floor of a decision on this machine, whatever the per-op overhead around it."""
+    from torch.profiler import ProfilerActivity, profile
+
+    model.predict(obs, deterministic=True)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(repeats):
+            model.predict(obs, deterministic=True)
+    total_us = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS)
+    return total_us / 1000.0 / repeats
+
+
 def latency(args: argparse.Namespace) -> None:
     model = POMP.load(args.checkpoint, device="cpu")
     env_id = args.env or env_id_of(args.checkpoint)
@@ -234,6 +250,7 @@ def latency(args: argparse.Namespace) -> None:
         model.set_planner(name, **kwargs)
         t1 = time_predict(model, one, args.repeats)
         t16 = time_predict(model, batch, args.repeats) if with_batch else float("nan")
+        matmul = matmul_ms_per_predict(model, one) if group == "planners" else float("nan")
         imp, _ = improvement(model, states, name, kwargs)
         share = imp / paper_imp if paper_imp else 0.0
         rows.append(
@@ -245,12 +262,14 @@ def latency(args: argparse.Namespace) -> None:
                 n_iterations=kwargs.get("n_iterations", "") if group != "planners" else "",
                 ms_1=t1,
                 ms_16=t16,
+                matmul_ms_1=matmul,
                 improvement=imp,
                 share_of_paper=share,
             )
         )
         print(
-            f"{group:16s} {label:42s} 1 obs {t1:7.1f} ms  16 obs {t16:8.1f} ms ({t16 / t1:4.1f}x)  "
+            f"{group:16s} {label:42s} 1 obs {t1:7.1f} ms (matmuls {matmul:5.1f})  16 obs {t16:8.1f} ms "
+            f"({t16 / t1:4.1f}x)  "
             f"improvement {imp:.4f} ({100 * share:5.1f}% of paper settings)",
             flush=True,
         )
