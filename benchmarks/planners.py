@@ -235,6 +235,36 @@ def matmul_ms_per_predict(model: POMP, obs: np.ndarray, repeats: int = 5) -> flo
     return total_us / 1000.0 / repeats
 
 
+def distinct_copies(model: POMP, states: th.Tensor, kwargs: dict[str, Any]) -> np.ndarray:
+    """
+    How many of D3P's ``n_step_sizes`` parallel copies hold distinct plans after each iteration
+    (``[n_states, n_iterations]``). Copies with equal plans would have equal backward and forward passes, so
+    this is what de-duplicating them could save. Runs the parallel search's iterations (Algorithm 1 with
+    the step-size grid) from the public backward/forward functions, without the final selection.
+    """
+    from sb3_pomp.planning import D3PPlanner
+    from sb3_pomp.planning.d3p import StepSchedule, d3p_backward_pass, d3p_forward_pass
+
+    planner = D3PPlanner(**kwargs)
+    s = planner.n_step_sizes
+    model.set_planner("d3p", **kwargs)
+    problem = model.policy.planner.problem(model.policy, deterministic=True)
+    obs = states.repeat_interleave(s, dim=0)
+    base = planner.step_size_grid(states).repeat(states.shape[0])
+    counts = []
+    with model.dynamics.frozen_elites():
+        reference = problem.proposal_plan(obs, planner.horizon, graph="per_step")
+        for i in range(planner.n_iterations):
+            backward = d3p_backward_pass(reference, problem.gamma, planner.value_gradient, planner.reg)
+            schedule = StepSchedule(base, i, planner.horizon, planner.decay, planner.decay_mode, planner.decay_floor)
+            reference = d3p_forward_pass(
+                problem, obs, reference, backward, schedule, planner.step_clip, planner.feedback
+            )
+            plans = reference.stacked_actions().reshape(states.shape[0], s, -1)
+            counts.append([len(th.unique(p, dim=0)) for p in plans])
+    return np.array(counts).T
+
+
 def latency(args: argparse.Namespace) -> None:
     model = POMP.load(args.checkpoint, device="cpu")
     env_id = args.env or env_id_of(args.checkpoint)
@@ -245,6 +275,11 @@ def latency(args: argparse.Namespace) -> None:
     rows: list[dict[str, Any]] = []
     paper = {**D3P_PAPER_SETTINGS, "horizon": horizon, "max_improvement": PAPER_DELTA.get(env_id, 20.0)}
     paper_imp, _ = improvement(model, states, "d3p", paper)
+    copies = distinct_copies(model, states[:16], paper)
+    print("distinct plans among the 64 copies after each iteration (paper settings, median over 16 states):")
+    print("  " + " ".join(f"{int(c)}" for c in np.median(copies, axis=0)))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    np.savetxt(RESULTS / f"planners_d3p_copies_{env_id}{args.tag}.csv", copies, fmt="%d", delimiter=",")
 
     def measure(group: str, label: str, name: str, kwargs: dict[str, Any], with_batch: bool) -> None:
         model.set_planner(name, **kwargs)

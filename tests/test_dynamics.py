@@ -124,3 +124,30 @@ def test_bad_arguments():
         ProbabilisticEnsemble(3, 1, n_members=2, n_elites=3)
     with pytest.raises(ValueError, match="weight_decays"):
         ProbabilisticEnsemble(3, 1, hidden_sizes=(8, 8), weight_decays=(0.1,))
+
+
+def test_weight_decay_gradient_equals_the_l2_term_gradient():
+    """Fit adds ``wd_l W_l`` to the weight gradients after backward: the gradient of ``sum wd_l / 2 ||W_l||^2``."""
+    th.manual_seed(0)
+    model = ProbabilisticEnsemble(3, 1, n_members=3, n_elites=2, hidden_sizes=(16, 16), weight_decays=(0.1, 0.2, 0.3))
+    obs, act, rew, next_obs, _ = _toy_data(64, noise=0.05)
+    x = th.cat([obs, act], dim=1).expand(3, -1, -1)
+    target = th.cat([rew[:, None], next_obs - obs], dim=1)
+
+    def grads(l2_in_graph: bool) -> list[th.Tensor]:
+        model.zero_grad(set_to_none=True)
+        mean, logvar = model(x)
+        loss = model.gaussian_nll(mean, logvar, target).sum()
+        if l2_in_graph:
+            layers = [*model.hidden_layers, model.output_layer]
+            loss = loss + sum(0.5 * wd * layer.weight.pow(2).sum() for wd, layer in zip(model.weight_decays, layers))
+        loss.backward()
+        if not l2_in_graph:
+            model._add_weight_decay_grads()
+        return [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+    for reference, fused in zip(grads(True), grads(False)):
+        th.testing.assert_close(fused, reference)
+    weights = [layer.weight.detach() for layer in [*model.hidden_layers, model.output_layer]]
+    expected = sum(0.5 * wd * w.pow(2).sum() for wd, w in zip(model.weight_decays, weights))
+    th.testing.assert_close(model._weight_decay_loss(), expected)
