@@ -163,7 +163,10 @@ def report(env_id: str) -> None:
         print(f"{algo:8s} {t:7d} {mean:11.1f} {std:7.1f} {n:5d} {wall:13.0f}")
     # Equal-steps comparison: mean over the seeds that reached each evaluation step.
     table = df.groupby(["timestep", "algo"])["mean_return"].agg(["mean", "count"]).unstack("algo")
-    table.to_csv(RESULTS / f"learning_{env_id}_by_step.csv")
+    flat = table.copy()
+    flat.columns = [f"{algo}_{stat}" for stat, algo in flat.columns]  # e.g. pomp_mean, sac_count
+    flat.index = flat.index.astype(int)
+    flat.to_csv(RESULTS / f"learning_{env_id}_by_step.csv")
     print("\nmean return (seeds) at equal environment steps")
     print(table.to_string(float_format=lambda v: f"{v:.1f}"))
 
@@ -194,7 +197,7 @@ def main() -> None:
     if args.report:
         report(args.env)
         return
-    write_machine_info("learning")
+    write_machine_info(args.name)
     run(
         args.algo,
         args.env,
