@@ -222,7 +222,7 @@ def time_predict(model: POMP, obs: np.ndarray, repeats: int) -> float:
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 
 
-def matmul_ms_per_predict(model: POMP, obs: np.ndarray, repeats: int = 5) -> float:
+def matmul_ms_per_predict(model: POMP, obs: np.ndarray, repeats: int = 3) -> float:
     """CPU time spent inside matrix-multiply kernels per ``predict`` (torch profiler, self time): the
     arithmetic floor of a decision on this machine, whatever the per-op overhead around it."""
     from torch.profiler import ProfilerActivity, profile
@@ -285,7 +285,10 @@ def latency(args: argparse.Namespace) -> None:
         model.set_planner(name, **kwargs)
         t1 = time_predict(model, one, args.repeats)
         t16 = time_predict(model, batch, args.repeats) if with_batch else float("nan")
-        matmul = matmul_ms_per_predict(model, one) if group == "planners" else float("nan")
+        # Profiled for the D3P rows only: the profiler keeps every op event, and the equal-budget baselines run
+        # hundreds of thousands of ops per decision (enough events to exhaust the memory).
+        profiled = group == "planners" and name == "d3p"
+        matmul = matmul_ms_per_predict(model, one) if profiled else float("nan")
         imp, _ = improvement(model, states, name, kwargs)
         share = imp / paper_imp if paper_imp else 0.0
         rows.append(
