@@ -240,14 +240,11 @@ def distinct_copies(model: POMP, states: th.Tensor, kwargs: dict[str, Any]) -> n
     How many of D3P's ``n_step_sizes`` parallel copies hold distinct plans after each iteration
     (``[n_states, n_iterations]``). Copies with equal plans would have equal backward and forward passes, so
     this is what de-duplicating them could save. Runs the parallel search's iterations (Algorithm 1 with
-    the step-size grid) from the public backward/forward functions, without the final selection.
+    the step-size grid) with the planner's own backward and forward steps, without the final selection.
     """
-    from sb3_pomp.planning import D3PPlanner
-    from sb3_pomp.planning.d3p import StepSchedule, d3p_backward_pass, d3p_forward_pass
-
-    planner = D3PPlanner(**kwargs)
-    s = planner.n_step_sizes
     model.set_planner("d3p", **kwargs)
+    planner = model.policy.planner.planner
+    s = planner.n_step_sizes
     problem = model.policy.planner.problem(model.policy, deterministic=True)
     obs = states.repeat_interleave(s, dim=0)
     base = planner.step_size_grid(states).repeat(states.shape[0])
@@ -255,11 +252,8 @@ def distinct_copies(model: POMP, states: th.Tensor, kwargs: dict[str, Any]) -> n
     with model.dynamics.frozen_elites():
         reference = problem.proposal_plan(obs, planner.horizon, graph="per_step")
         for i in range(planner.n_iterations):
-            backward = d3p_backward_pass(reference, problem.gamma, planner.value_gradient, planner.reg)
-            schedule = StepSchedule(base, i, planner.horizon, planner.decay, planner.decay_mode, planner.decay_floor)
-            reference = d3p_forward_pass(
-                problem, obs, reference, backward, schedule, planner.step_clip, planner.feedback
-            )
+            backward = planner._backward(reference, problem)
+            reference = planner._forward(problem, obs, reference, backward, planner._schedule(base, i), "per_step")
             plans = reference.stacked_actions().reshape(states.shape[0], s, -1)
             counts.append([len(th.unique(p, dim=0)) for p in plans])
     return np.array(counts).T
@@ -315,7 +309,6 @@ def latency(args: argparse.Namespace) -> None:
     for label, (name, kwargs) in configs(paper["max_improvement"], horizon).items():
         measure("planners", label, name, kwargs, with_batch=True)
     out = RESULTS / f"planners_latency_{env_id}{args.tag}"
-    RESULTS.mkdir(parents=True, exist_ok=True)
     if args.no_sweep:
         write_csv(out.with_suffix(".csv"), rows)
         return

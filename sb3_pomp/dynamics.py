@@ -92,6 +92,17 @@ class EnsembleFitInfo:
     message: str = ""
 
 
+def _bound_logvar(logvar: th.Tensor, max_logvar: th.Tensor, min_logvar: th.Tensor) -> th.Tensor:
+    """Soft-clamp a log-variance into the learned ``[min_logvar, max_logvar]`` (PETS)."""
+    logvar = max_logvar - F.softplus(max_logvar - logvar)
+    return min_logvar + F.softplus(logvar - min_logvar)
+
+
+def _to_step(out: th.Tensor, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """``[reward, delta_obs]`` in env units -> ``(next_obs, reward)``."""
+    return obs + out[..., 1:], out[..., 0]
+
+
 class EliteWeights(NamedTuple):
     """
     The elites' weights, gathered (``[n_elites, ...]``) and arranged for fast prediction: the output layer is
@@ -217,9 +228,7 @@ class ProbabilisticEnsemble(nn.Module):
 
     def _head(self, out: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         mean, logvar = out.split(self.output_dim, dim=-1)
-        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
-        return mean, logvar
+        return mean, _bound_logvar(logvar, self.max_logvar, self.min_logvar)
 
     def _elite_weights(self) -> EliteWeights:
         """The elites' weights in prediction form (see :class:`EliteWeights`), cached inside :meth:`frozen_elites`."""
@@ -271,9 +280,7 @@ class ProbabilisticEnsemble(nn.Module):
             mean = mean.reshape(-1, self.output_dim).index_select(0, gather)
         if not sample:
             return mean
-        logvar = th.baddbmm(w.logvar_bias, x, w.logvar_weight)
-        logvar = w.max_logvar - F.softplus(w.max_logvar - logvar)
-        logvar = w.min_logvar + F.softplus(logvar - w.min_logvar)
+        logvar = _bound_logvar(th.baddbmm(w.logvar_bias, x, w.logvar_weight), w.max_logvar, w.min_logvar)
         if gather is not None:
             logvar = logvar.reshape(-1, self.output_dim).index_select(0, gather)
         # Noise std in env units: exp(logvar / 2) * target_std.
@@ -298,8 +305,7 @@ class ProbabilisticEnsemble(nn.Module):
 
     def _denormalize(self, mean: th.Tensor, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Standardised ``[reward, delta_obs]`` -> ``(next_obs, reward)``."""
-        out = mean * self.target_std + self.target_mean
-        return obs + out[..., 1:], out[..., 0]
+        return _to_step(mean * self.target_std + self.target_mean, obs)
 
     def predict_all(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """
@@ -323,8 +329,7 @@ class ProbabilisticEnsemble(nn.Module):
         :return: ``next_obs [N, obs_dim]`` and ``reward [N]``.
         """
         x = self._normalize_inputs(obs, actions).unsqueeze(0).expand(self.n_elites, -1, -1)
-        out = self._elite_predict(x, sample=False).mean(dim=0)
-        return obs + out[..., 1:], out[..., 0]
+        return _to_step(self._elite_predict(x, sample=False).mean(dim=0), obs)
 
     def step_member(
         self, obs: th.Tensor, actions: th.Tensor, member: int, sample: bool = False
@@ -364,21 +369,23 @@ class ProbabilisticEnsemble(nn.Module):
         slots = th.randperm(group * self.n_elites, device=obs.device)[:n]
         x = self._normalize_inputs(obs, actions)
         grid = x.new_zeros(group * self.n_elites, self.input_dim).index_copy(0, slots, x)
-        out = self._elite_predict(grid.view(self.n_elites, group, self.input_dim), sample, gather=slots)
-        return obs + out[..., 1:], out[..., 0]
+        return _to_step(self._elite_predict(grid.view(self.n_elites, group, self.input_dim), sample, slots), obs)
 
     # ------------------------------------------------------------------ training
+    def _decayed_weights(self) -> list[nn.Parameter]:
+        """The weight matrices under weight decay, one per layer, in the order of ``weight_decays``."""
+        return [layer.weight for layer in [*self.hidden_layers, self.output_layer]]
+
     def _weight_decay_loss(self) -> th.Tensor:
         """The per-layer L2 term ``sum_l wd_l / 2 ||W_l||^2`` (its value; :meth:`_add_weight_decay_grads` adds
         its gradient)."""
-        layers = [*self.hidden_layers, self.output_layer]
-        return sum(0.5 * wd * layer.weight.detach().pow(2).sum() for wd, layer in zip(self.weight_decays, layers))
+        return sum(0.5 * wd * w.detach().pow(2).sum() for wd, w in zip(self.weight_decays, self._decayed_weights()))
 
     @th.no_grad()
     def _add_weight_decay_grads(self) -> None:
         """``grad W_l += wd_l W_l``: the gradient of the L2 term, added in two fused ops after ``backward``
-        instead of building the term into every minibatch's graph (the same update, ~10% less time per batch)."""
-        weights = [layer.weight for layer in [*self.hidden_layers, self.output_layer]]
+        instead of building the term into every minibatch's graph (the same update, 5-7% less time per batch)."""
+        weights = self._decayed_weights()
         th._foreach_add_([w.grad for w in weights], th._foreach_mul(weights, list(self.weight_decays)))
 
     def gaussian_nll(self, mean: th.Tensor, logvar: th.Tensor, target: th.Tensor) -> th.Tensor:

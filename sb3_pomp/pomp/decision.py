@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 from typing import TYPE_CHECKING, Any
 
 import torch as th
@@ -11,15 +10,13 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp.planning import PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.losses import min_q
+from sb3_pomp.pomp.policies import HALF_LOG_2PI, SQUASH_EPS
 
 if TYPE_CHECKING:
     from sb3_pomp.pomp.policies import POMPPolicy
     from sb3_pomp.pomp.pomp import POMP
 
 logger = logging.getLogger(__name__)
-
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
-_EPS = 1e-6  # same epsilon as SB3's squashed Gaussian
 
 
 def squashed_gaussian_log_prob(actor: Actor, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -32,10 +29,10 @@ def squashed_gaussian_log_prob(actor: Actor, obs: th.Tensor, actions: th.Tensor)
     :return: ``[B]``.
     """
     mean, log_std, _ = actor.get_action_dist_params(obs)
-    a = actions.clamp(-1.0 + _EPS, 1.0 - _EPS)
+    a = actions.clamp(-1.0 + SQUASH_EPS, 1.0 - SQUASH_EPS)
     u = th.atanh(a)
-    gauss = -0.5 * ((u - mean) * th.exp(-log_std)) ** 2 - log_std - _LOG_SQRT_2PI
-    return (gauss - th.log(1.0 - a.pow(2) + _EPS)).sum(dim=-1)
+    gauss = -0.5 * ((u - mean) * th.exp(-log_std)) ** 2 - log_std - HALF_LOG_2PI
+    return (gauss - th.log(1.0 - a.pow(2) + SQUASH_EPS)).sum(dim=-1)
 
 
 class PlannedDecision:

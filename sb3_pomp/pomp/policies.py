@@ -24,6 +24,11 @@ from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
 
 logger = logging.getLogger(__name__)
 
+#: ``log(2 pi) / 2``, the Gaussian log-density's constant per dimension.
+HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+#: SB3's epsilon in the tanh correction ``log(1 - a^2 + eps)`` of the squashed Gaussian.
+SQUASH_EPS = 1e-6
+
 #: What ``predict`` may do with observation rows that hold NaN/inf (see :attr:`POMPPolicy.nonfinite_obs`).
 NONFINITE_OBS_MODES = ("fallback", "raise")
 
@@ -123,9 +128,6 @@ class SquashedGaussianActor(Actor):
     gradients are SB3's as well. gSDE (``use_sde=True``) goes through SB3's implementation unchanged.
     """
 
-    _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-    _SQUASH_EPS = 1e-6
-
     def action_log_prob(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         if self.use_sde:
             return super().action_log_prob(obs)
@@ -134,8 +136,8 @@ class SquashedGaussianActor(Actor):
         log_std = th.clamp(self.log_std(latent), LOG_STD_MIN, LOG_STD_MAX)
         noise = th.randn_like(mean)
         actions = th.tanh(th.addcmul(mean, noise, log_std.exp()))
-        log_prob = -(0.5 * noise.square() + log_std + th.log(1.0 - actions.square() + self._SQUASH_EPS)).sum(dim=1)
-        return actions, log_prob - self._HALF_LOG_2PI * mean.shape[1]
+        log_prob = -(0.5 * noise.square() + log_std + th.log(1.0 - actions.square() + SQUASH_EPS)).sum(dim=1)
+        return actions, log_prob - HALF_LOG_2PI * mean.shape[1]
 
 
 class POMPPolicy(SACPolicy):

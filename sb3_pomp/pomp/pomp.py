@@ -79,20 +79,21 @@ def _check_observation_space(space: spaces.Space) -> None:
         )
 
 
-# ---------------------------------------------------------------------- reliability helpers (docs/reliability.md)
-#: ProbabilisticEnsemble arguments that POMP sets from its own constructor arguments (ensemble arg -> POMP arg).
-_MODEL_ARGUMENTS = {
-    "n_members": "n_ensemble",
-    "n_elites": "n_elites",
-    "hidden_sizes": "model_hidden_sizes",
-    "learning_rate": "model_learning_rate",
-    "batch_size": "model_batch_size",
-    "holdout_ratio": "model_holdout_ratio",
-    "max_holdout": "model_max_holdout",
-    "max_epochs": "model_max_epochs",
+#: ProbabilisticEnsemble arguments that POMP sets from its own constructor arguments: ensemble argument ->
+#: (POMP attribute, conversion).
+_MODEL_ARGUMENTS: dict[str, tuple[str, Any]] = {
+    "n_members": ("n_ensemble", int),
+    "n_elites": ("n_elites", int),
+    "hidden_sizes": ("model_hidden_sizes", tuple),
+    "learning_rate": ("model_learning_rate", float),
+    "batch_size": ("model_batch_size", int),
+    "holdout_ratio": ("model_holdout_ratio", float),
+    "max_holdout": ("model_max_holdout", int),
+    "max_epochs": ("model_max_epochs", None),
 }
 
 
+# ---------------------------------------------------------------------- reliability helpers (docs/reliability.md)
 class POMP(OffPolicyAlgorithm):
     """
     Policy Optimization with Model Planning (POMP) with the D3P planner.
@@ -318,19 +319,13 @@ class POMP(OffPolicyAlgorithm):
         _check_observation_space(self.observation_space)
 
     def _dynamics_kwargs(self) -> dict[str, Any]:
-        explicit = dict(
-            n_members=int(self.n_ensemble),
-            n_elites=int(self.n_elites),
-            hidden_sizes=tuple(self.model_hidden_sizes),
-            learning_rate=float(self.model_learning_rate),
-            batch_size=int(self.model_batch_size),
-            holdout_ratio=float(self.model_holdout_ratio),
-            max_holdout=int(self.model_max_holdout),
-            max_epochs=self.model_max_epochs,
-        )
+        explicit = {}
+        for arg, (attr, convert) in _MODEL_ARGUMENTS.items():
+            value = getattr(self, attr)
+            explicit[arg] = value if convert is None else convert(value)
         clash = sorted(set(explicit) & set(self.model_kwargs))
         if clash:
-            hint = ", ".join(f"{k!r} -> POMP(..., {_MODEL_ARGUMENTS[k]}=...)" for k in clash)
+            hint = ", ".join(f"{k!r} -> POMP(..., {_MODEL_ARGUMENTS[k][0]}=...)" for k in clash)
             raise ValueError(
                 f"model_kwargs sets {clash}, which POMP already passes to the ensemble from its own arguments: "
                 f"use those instead ({hint})."
