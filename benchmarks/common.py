@@ -26,6 +26,12 @@ def machine_info() -> dict[str, str]:
         pass
     try:
         commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+        # Uncommitted changes to the code (results and docs excluded) make the commit alone misleading.
+        changed = subprocess.check_output(
+            ["git", "status", "--porcelain", "--", "sb3_pomp", "benchmarks/*.py", "hyperparams"], text=True
+        ).strip()
+        if changed:
+            commit += "+uncommitted"
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
     return {

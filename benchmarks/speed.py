@@ -7,7 +7,9 @@ Measures, in the same process and interleaved (so machine noise hits both alike)
 * SAC: wall time of one env step of ``learn`` (collection + one gradient step), median over windows;
 * POMP: the same end-to-end, plus a breakdown: critic updates, actor (MAAC) updates, model training
   (amortised over ``model_train_freq``), model rollouts (amortised) and action selection;
-* the ensemble refit time on 20k real transitions (from scratch and warm-started).
+* the ensemble refit time on 20k real transitions (from scratch and warm-started);
+* POMP with ``compile_updates=True`` (torch.compile'd losses), started from the same saved agent and replay
+  buffer as the eager POMP and timed in the same interleaved windows (``--no-compiled`` skips it).
 Writes ``benchmarks/results/speed_<env>.csv`` and ``.png`` and prints a table with the POMP/SAC ratio.
 """
 
@@ -16,8 +18,10 @@ from __future__ import annotations
 import argparse
 import csv
 import statistics
+import tempfile
 import time
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
@@ -25,7 +29,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarks.common import RESULTS, write_machine_info
 from sb3_pomp import POMP
-from sb3_pomp.pomp.losses import maac_actor_loss, sac_critic_loss
 
 
 class StepTimer(BaseCallback):
@@ -54,21 +57,21 @@ def median_ms(fn, n: int) -> float:
     return 1000 * statistics.median(samples)
 
 
-def pomp_breakdown(model: POMP, n: int) -> dict[str, float]:
-    """Per-env-step cost of each part of POMP training (ms)."""
+def pomp_breakdown(model: POMP, n: int, with_model_work: bool = True) -> dict[str, float]:
+    """Per-env-step cost of each part of POMP training (ms), through the model's own (eager or compiled) losses."""
     n_p = model.n_policy_updates
     batch = model._sample_critic_batches(1)[0]
     starts = model._real_view().sample(model.batch_size).observations
 
     def critic_update() -> None:
-        loss = sac_critic_loss(batch, model.actor, model.critic, model.critic_target, model._ent_coef(), model.gamma)
+        loss = model._critic_loss(batch, model.actor, model.critic, model.critic_target, model._ent_coef(), model.gamma)
         model.critic.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         model.critic.optimizer.step()
 
     def actor_update() -> None:
         with model.dynamics.frozen_elites():
-            loss, _ = maac_actor_loss(
+            loss, _ = model._actor_loss(
                 starts,
                 model.actor,
                 model.critic,
@@ -86,6 +89,8 @@ def pomp_breakdown(model: POMP, n: int) -> dict[str, float]:
         "actor updates": n_p * median_ms(actor_update, n),
         "action selection": median_ms(lambda: model.predict(obs, deterministic=False), n),
     }
+    if not with_model_work:
+        return out
     start = time.perf_counter()
     model.generate_model_rollouts()
     out["model rollouts (amortised)"] = 1000 * (time.perf_counter() - start) / model.model_train_freq
@@ -96,6 +101,19 @@ def pomp_breakdown(model: POMP, n: int) -> dict[str, float]:
     out["_refit_epochs"] = info.epochs
     out["train(1) total"] = median_ms(lambda: model.train(1, model.batch_size), max(3, n // 5))
     return out
+
+
+def compiled_copy(pomp: POMP, env_id: str) -> POMP:
+    """The same agent and replay buffer (saved and reloaded) training with ``compile_updates=True``."""
+    with tempfile.TemporaryDirectory() as folder:
+        pomp.save(f"{folder}/agent.zip")
+        pomp.save_replay_buffer(f"{folder}/buffer.pkl")
+        compiled = POMP.load(f"{folder}/agent.zip", env=gym.make(env_id), compile_updates=True)
+        compiled.load_replay_buffer(f"{folder}/buffer.pkl")
+    start = time.perf_counter()
+    compiled.learn(5, reset_num_timesteps=False)
+    print(f"compile_updates=True: first updates (compilation) took {time.perf_counter() - start:.1f} s", flush=True)
+    return compiled
 
 
 def end_to_end(model, steps: int) -> float:
@@ -112,6 +130,7 @@ def main() -> None:
     parser.add_argument("--real-transitions", type=int, default=20_000)
     parser.add_argument("--window", type=int, default=100, help="env steps of learn() timed per repeat")
     parser.add_argument("--tag", default="", help="suffix of the result file names (e.g. _1thread)")
+    parser.add_argument("--no-compiled", action="store_true", help="skip POMP with compile_updates=True")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     write_machine_info(f"speed{args.tag}")
@@ -130,10 +149,22 @@ def main() -> None:
         f"{pomp._last_fit_info.epochs} epochs, fit alone {pomp._last_fit_info.seconds:.1f} s"
     )
 
+    compiled = None if args.no_compiled else compiled_copy(pomp, args.env)
+
     rows = []
     for r in range(args.repeats):
         sac_step = end_to_end(sac, args.window)
         pomp_step = end_to_end(pomp, args.window)
+        compiled_row = {}
+        if compiled is not None:
+            compiled_step = end_to_end(compiled, args.window)
+            compiled_parts = pomp_breakdown(compiled, 20, with_model_work=False)
+            compiled_row = {
+                "compiled_pomp_step_ms": compiled_step,
+                "compiled_ratio": compiled_step / sac_step,
+                "compiled critic updates": compiled_parts["critic updates"],
+                "compiled actor updates": compiled_parts["actor updates"],
+            }
         sac_train = median_ms(lambda: sac.train(1, sac.batch_size), 20)
         parts = pomp_breakdown(pomp, 20)
         row = {"repeat": r, "sac_step_ms": sac_step, "pomp_step_ms": pomp_step, "sac_train_ms": sac_train, **parts}
@@ -142,10 +173,19 @@ def main() -> None:
         all_in = pomp_step + parts["model training (amortised)"] + parts["model rollouts (amortised)"]
         row["pomp_all_in_ms"] = all_in
         row["ratio_all_in"] = all_in / sac_step
+        if compiled_row:
+            amortised = parts["model training (amortised)"] + parts["model rollouts (amortised)"]
+            compiled_row["compiled_ratio_all_in"] = (compiled_row["compiled_pomp_step_ms"] + amortised) / sac_step
+        row.update(compiled_row)
         rows.append(row)
         print(
             f"repeat {r}: SAC {sac_step:.1f} ms/step, POMP {pomp_step:.1f} ms/step, ratio {row['ratio']:.1f}x, "
-            f"refit {parts['_refit_s']:.1f} s ({parts['_refit_epochs']} epochs)",
+            f"refit {parts['_refit_s']:.1f} s ({parts['_refit_epochs']} epochs)"
+            + (
+                f", compiled POMP {row['compiled_pomp_step_ms']:.1f} ms/step ({row['compiled_ratio']:.1f}x)"
+                if compiled
+                else ""
+            ),
             flush=True,
         )
 
@@ -171,6 +211,13 @@ def main() -> None:
     print(f"{'ratio all-in POMP / SAC':34s} {statistics.median(r['ratio_all_in'] for r in rows):8.1f} x")
     for k in breakdown:
         print(f"  {k:32s} {med[k]:8.1f} ms")
+    if compiled is not None:
+        print(f"{'POMP compile_updates=True step':34s} {med['compiled_pomp_step_ms']:8.1f} ms")
+        print(f"{'ratio compiled POMP / SAC':34s} {statistics.median(r['compiled_ratio'] for r in rows):8.1f} x")
+        all_in_ratio = statistics.median(r["compiled_ratio_all_in"] for r in rows)
+        print(f"{'ratio all-in compiled POMP / SAC':34s} {all_in_ratio:8.1f} x")
+        print(f"  {'compiled critic updates':32s} {med['compiled critic updates']:8.1f} ms")
+        print(f"  {'compiled actor updates':32s} {med['compiled actor updates']:8.1f} ms")
     print(f"{'ensemble refit on real buffer':34s} {med['_refit_s']:8.1f} s")
 
     import matplotlib
@@ -178,16 +225,26 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig, ax = plt.subplots(figsize=(9, 3.4))
     left = 0.0
     for k in breakdown:
         ax.barh(["POMP"], [med[k]], left=left, label=k)
         left += med[k]
+    if compiled is not None:
+        left = 0.0
+        for k in ("critic updates", "actor updates"):
+            ax.barh(["POMP compiled"], [med[f"compiled {k}"]], left=left, color=f"C{breakdown.index(k)}")
+            left += med[f"compiled {k}"]
+        rest = med["compiled_pomp_step_ms"] - left
+        ax.barh(["POMP compiled"], [max(rest, 0.0)], left=left, color="lightgray", label="rest of the env step")
     ax.barh(["SAC"], [med["sac_step_ms"]], color="gray", label="SAC env step")
     ax.set_xlabel("ms per environment step (median)")
     ratio = statistics.median(r["ratio"] for r in rows)
-    ax.set_title(f"{args.env}: POMP/SAC = {ratio:.1f}x ({args.threads} torch threads)")
-    ax.legend(fontsize=7, loc="lower right")
+    title = f"{args.env}: POMP/SAC = {ratio:.1f}x"
+    if compiled is not None:
+        title += f", compiled {statistics.median(r['compiled_ratio'] for r in rows):.1f}x"
+    ax.set_title(f"{title} ({args.threads} torch threads, medians of {args.repeats} repeats)", fontsize=10)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(RESULTS / f"speed_{args.env}{args.tag}.png", dpi=120)
     np.set_printoptions(precision=2)

@@ -353,7 +353,7 @@ class ProbabilisticEnsemble(nn.Module):
         """
         Differentiable prediction where each sample goes through its own uniformly random elite.
 
-        The ``N`` samples are scattered into distinct random slots of an ``[n_elites, ceil(N / n_elites)]``
+        The ``N`` samples are scattered into distinct random slots of an ``[n_elites, N // n_elites + 1]``
         grid, one row of slots per elite, so the whole batch costs one member's worth of compute in a
         single batched matmul (instead of running every member on every sample and gathering). Every sample
         sees each elite with probability exactly ``1 / n_elites``; the groups are balanced (sampling without
@@ -365,7 +365,9 @@ class ProbabilisticEnsemble(nn.Module):
         :return: ``next_obs [N, obs_dim]`` and ``reward [N]``.
         """
         n = obs.shape[0]
-        group = -(-n // self.n_elites)  # ceil
+        # At least one spare slot (ceil(N / n_elites) unless n_elites divides N): torch.compile's inductor
+        # (torch 2.13) crashes on the randperm -> gather pattern when the permutation is not sliced.
+        group = n // self.n_elites + 1
         slots = th.randperm(group * self.n_elites, device=obs.device)[:n]
         x = self._normalize_inputs(obs, actions)
         grid = x.new_zeros(group * self.n_elites, self.input_dim).index_copy(0, slots, x)

@@ -8,13 +8,14 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.losses import maac_actor_loss
 from sb3_pomp.pomp.policies import SquashedGaussianActor
-from sb3_pomp.pomp.pomp import rollout_length_at
+from sb3_pomp.pomp.pomp import _soft_update, rollout_length_at
 
 
 class KeyRecorder(KVWriter):
@@ -117,6 +118,37 @@ def test_lean_actor_matches_sb3_actor_values_and_gradients(trained_hopper):
         th.testing.assert_close(u, v, rtol=1e-4, atol=1e-4)
 
 
+def test_temperature_step_matches_autograd_of_sac_loss(tiny_pomp_kwargs):
+    """The temperature gradient written in closed form equals autograd's on SAC's loss, and so do the steps."""
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, **tiny_pomp_kwargs)
+    log_prob = th.as_tensor(np.random.default_rng(1).normal(-2.0, 1.0, size=64), dtype=th.float32)
+    reference = model.log_ent_coef.detach().clone().requires_grad_(True)
+    reference_opt = th.optim.Adam([reference], lr=model.lr_schedule(1))
+    for _ in range(3):
+        ref_loss = -(reference * (log_prob + model.target_entropy)).mean()
+        reference_opt.zero_grad()
+        ref_loss.backward()
+        ref_grad = reference.grad.clone()
+        reference_opt.step()
+        loss = model._temperature_step(log_prob)
+        th.testing.assert_close(model.log_ent_coef.grad, ref_grad)
+        th.testing.assert_close(loss, ref_loss.detach())
+        th.testing.assert_close(model.log_ent_coef.detach(), reference.detach())
+        log_prob = log_prob + 0.5  # the temperature moves in both directions
+    assert not th.equal(model.log_ent_coef.detach(), th.zeros(1))
+
+
+def test_soft_update_matches_sb3_polyak(trained_hopper):
+    source = [p.detach().clone() for p in trained_hopper.critic.parameters()]
+    target = [p.detach().clone() + 0.1 for p in trained_hopper.critic.parameters()]
+    expected = [t.clone() for t in target]
+    polyak_update(source, expected, 0.005)
+    _soft_update(target, source, 0.005)
+    for t, e in zip(target, expected):
+        th.testing.assert_close(t, e, rtol=0, atol=1e-6)
+    assert not th.equal(target[0], source[0] + 0.1)
+
+
 def test_save_load_round_trip(trained_hopper, tmp_path):
     model = trained_hopper
     obs = np.stack([model.observation_space.sample() for _ in range(5)]).astype(np.float32)
@@ -217,6 +249,7 @@ def test_unsupported_spaces():
         (dict(rollout_length=(10, 5, 1, 3)), "rollout_length"),
         (dict(horizon=0), "horizon"),
         (dict(ent_coef="auto_0"), "ent_coef"),
+        (dict(compile_updates="yes"), "compile_updates must be True or False"),
         (dict(model_kwargs=dict(max_epochs=2)), r"model_kwargs sets \['max_epochs'\].*model_max_epochs="),
     ],
 )

@@ -329,11 +329,17 @@ def test_ctrl_c_inside_train_leaves_the_agent_consistent(tmp_path):
         return th.zeros(obs.shape[0], dtype=th.bool, device=obs.device)
 
     model = POMP("MlpPolicy", ENV, seed=0, termination_fn=termination, **TINY, **SMALL_D3P)
-    with pytest.raises(KeyboardInterrupt):
-        model.learn(300)
+    # torch's default is True, but torch.compile (tests/test_compile.py) switches it off process-wide.
+    previous = th.distributions.Distribution._validate_args
+    th.distributions.Distribution.set_default_validate_args(True)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            model.learn(300)
+        assert th.distributions.Distribution._validate_args is True  # restored by the interrupted learn
+    finally:
+        th.distributions.Distribution.set_default_validate_args(previous)
     assert model.dynamics._frozen_elites is None
     assert model.policy.planner.planner.n_iterations == model.policy.planner.eval_iterations
-    assert th.distributions.Distribution._validate_args is True
     assert all_finite(model)
     model.save(tmp_path / "agent.zip")
     loaded = POMP.load(tmp_path / "agent.zip", env=make_vec_env(ENV, n_envs=1), termination_fn=termination)

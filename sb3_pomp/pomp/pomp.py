@@ -19,11 +19,11 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wrapper
 
 from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.pomp.compilation import update_losses
 from sb3_pomp.pomp.losses import TerminationFn, maac_actor_loss, sac_critic_loss
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES, MlpPolicy, POMPPolicy, no_distribution_validation
 from sb3_pomp.pomp.safety import (
@@ -69,6 +69,13 @@ def _validate_rollout_length(schedule: Any) -> RolloutLength:
         f"rollout_length must be an int >= 1 or (start_timestep, end_timestep, min_length, max_length) with "
         f"end >= start >= 0 and max >= min >= 1, got {schedule!r}."
     )
+
+
+@th.no_grad()
+def _soft_update(target: list[th.Tensor], source: list[th.Tensor], tau: float) -> None:
+    """Polyak update ``target <- (1 - tau) target + tau source`` of all tensors in one fused op (SB3's
+    ``polyak_update`` runs two ops per tensor)."""
+    th._foreach_lerp_(target, source, float(tau))
 
 
 def _check_observation_space(space: spaces.Space) -> None:
@@ -126,6 +133,11 @@ class POMP(OffPolicyAlgorithm):
     :param actor_batch_size: Real start states per MAAC actor update (``None``: ``batch_size``).
     :param actor_grad_clip_value: Clip actor gradients by value (5.0 in the authors' code, ``None`` to disable).
     :param actor_max_grad_norm: Also clip actor gradients by global norm (``None`` to disable).
+    :param compile_updates: Compile the critic loss and the MAAC actor loss (forward and backward) with
+        ``torch.compile``: a one-off 10-30 s at the first update, then faster updates (about 10-20% per
+        update on CPU, see ``docs/results.md``), same results as eager mode up to float rounding (eager random
+        streams). Needs a C++ compiler on CPU (Triton on CUDA); a failure raises an error, never a silent
+        fallback. Off by default.
     :param model_train_freq: Refit the dynamics ensemble every this many environment steps (250).
     :param n_ensemble: Ensemble members (7).
     :param n_elites: Elite members (5).
@@ -188,6 +200,7 @@ class POMP(OffPolicyAlgorithm):
         actor_batch_size: int | None = None,
         actor_grad_clip_value: float | None = 5.0,
         actor_max_grad_norm: float | None = None,
+        compile_updates: bool = False,
         model_train_freq: int = 250,
         n_ensemble: int = 7,
         n_elites: int = 5,
@@ -249,6 +262,7 @@ class POMP(OffPolicyAlgorithm):
         self.actor_batch_size = actor_batch_size
         self.actor_grad_clip_value = actor_grad_clip_value
         self.actor_max_grad_norm = actor_max_grad_norm
+        self.compile_updates = compile_updates
         self.model_train_freq = model_train_freq
         self.n_ensemble = n_ensemble
         self.n_elites = n_elites
@@ -306,6 +320,10 @@ class POMP(OffPolicyAlgorithm):
         )
         need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}.")
         need(
+            isinstance(self.compile_updates, (bool, np.bool_)),
+            f"compile_updates must be True or False, got {self.compile_updates!r}.",
+        )
+        need(
             self.nonfinite_obs in NONFINITE_OBS_MODES,
             f"nonfinite_obs must be one of {NONFINITE_OBS_MODES}, got {self.nonfinite_obs!r}.",
         )
@@ -355,6 +373,7 @@ class POMP(OffPolicyAlgorithm):
             self._model_buffer_capacity(), self._obs_dim, self._action_dim, self.device
         )
         self._resolve_termination_fn()
+        self._critic_loss, self._actor_loss = update_losses(sac_critic_loss, maac_actor_loss, self.compile_updates)
         self.set_planner(self.planner, **self.planner_kwargs)
         self.policy.nonfinite_obs = self.nonfinite_obs
 
@@ -559,6 +578,23 @@ class POMP(OffPolicyAlgorithm):
             th.nn.utils.clip_grad_norm_(params, self.actor_max_grad_norm)
         self.actor.optimizer.step()
 
+    def _temperature_step(self, log_prob: th.Tensor) -> th.Tensor:
+        """
+        One Adam step on SAC's temperature loss ``J(alpha) = -E[log alpha (log pi + target_entropy)]``.
+
+        Its gradient with respect to ``log alpha`` is ``-(E[log pi] + target_entropy)``: written into ``.grad``
+        directly, which is what autograd would compute, without building and running a graph per update.
+
+        :param log_prob: Log-probabilities of the actor's actions (any shape; detached here).
+        :return: The loss value (before the step), for logging.
+        """
+        assert self.log_ent_coef is not None and self.ent_coef_optimizer is not None
+        grad = -(log_prob.detach().mean() + self.target_entropy)
+        loss = (self.log_ent_coef.detach() * grad).sum()
+        self.log_ent_coef.grad = grad.reshape_as(self.log_ent_coef)
+        self.ent_coef_optimizer.step()
+        return loss
+
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """One POMP training phase: refit the model when due, then N_p critic and actor updates per env step."""
         # NaN from a blown-up model state must reach the finite check of _policy_updates, not raise in torch.
@@ -606,12 +642,13 @@ class POMP(OffPolicyAlgorithm):
         """
         tensors, optimizers = self._policy_tensors()
         snapshot = _TensorSnapshot(tensors, optimizers)
+        critic_params, target_params = list(self.critic.parameters()), list(self.critic_target.parameters())
         n_updates = len(critic_batches)
         critic_losses, actor_losses, ent_coefs, ent_coef_losses = [], [], [], []
         for step in range(n_updates):
             ent_coef = self._ent_coef()
             ent_coefs.append(ent_coef)
-            critic_loss = sac_critic_loss(
+            critic_loss = self._critic_loss(
                 critic_batches[step], self.actor, self.critic, self.critic_target, ent_coef, self.gamma
             )
             self.critic.optimizer.zero_grad(set_to_none=True)
@@ -619,7 +656,7 @@ class POMP(OffPolicyAlgorithm):
             self.critic.optimizer.step()
             critic_losses.append(critic_loss.detach())
 
-            actor_loss, log_prob = maac_actor_loss(
+            actor_loss, log_prob = self._actor_loss(
                 actor_starts[step],
                 self.actor,
                 self.critic,
@@ -633,14 +670,10 @@ class POMP(OffPolicyAlgorithm):
             actor_losses.append(actor_loss.detach())
 
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
-                self.ent_coef_optimizer.zero_grad(set_to_none=True)
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
-                ent_coef_losses.append(ent_coef_loss.detach())
+                ent_coef_losses.append(self._temperature_step(log_prob))
 
             if step % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                _soft_update(target_params, critic_params, self.tau)
 
         losses = [*critic_losses, *actor_losses, *ent_coef_losses]
         if not _all_finite([*losses, *snapshot.current_tensors()]):
@@ -797,6 +830,8 @@ class POMP(OffPolicyAlgorithm):
             "dynamics",
             "model_buffer",
             "_pending_rng_state",
+            "_critic_loss",
+            "_actor_loss",
         ]
 
     def save(
