@@ -47,7 +47,7 @@ class CompiledLoss:
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if self._n_calls == 0:
-            logger.info("POMP: compiling the %s with torch.compile (one-off cost, ~10-30 s on CPU).", self.name)
+            logger.info("POMP: compiling the %s with torch.compile (one-off cost, 10-40 s on CPU).", self.name)
         self._n_calls += 1
         try:
             return self._compiled(*args, **kwargs)

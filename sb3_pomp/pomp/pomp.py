@@ -134,9 +134,9 @@ class POMP(OffPolicyAlgorithm):
     :param actor_grad_clip_value: Clip actor gradients by value (5.0 in the authors' code, ``None`` to disable).
     :param actor_max_grad_norm: Also clip actor gradients by global norm (``None`` to disable).
     :param compile_updates: Compile the critic loss and the MAAC actor loss (forward and backward) with
-        ``torch.compile``: a one-off 10-30 s at the first update, then faster updates (about 10-20% per
-        update on CPU, see ``docs/results.md``), same results as eager mode up to float rounding (eager random
-        streams). Needs a C++ compiler on CPU (Triton on CUDA); a failure raises an error, never a silent
+        ``torch.compile``: a one-off 10-40 s at the first update, then faster training (15-19% less time
+        per env step on CPU, see ``docs/results.md``), same results as eager mode up to float rounding (eager
+        random streams). Needs a C++ compiler on CPU (Triton on CUDA); a failure raises an error, never a silent
         fallback. Off by default.
     :param model_train_freq: Refit the dynamics ensemble every this many environment steps (250).
     :param n_ensemble: Ensemble members (7).
