@@ -170,11 +170,10 @@ def main() -> None:
         row = {"repeat": r, "sac_step_ms": sac_step, "pomp_step_ms": pomp_step, "sac_train_ms": sac_train, **parts}
         row["ratio"] = pomp_step / sac_step
         # The median step above never contains a refit (1 step in 250 does): the all-in cost adds it back.
-        all_in = pomp_step + parts["model training (amortised)"] + parts["model rollouts (amortised)"]
-        row["pomp_all_in_ms"] = all_in
-        row["ratio_all_in"] = all_in / sac_step
+        amortised = parts["model training (amortised)"] + parts["model rollouts (amortised)"]
+        row["pomp_all_in_ms"] = pomp_step + amortised
+        row["ratio_all_in"] = row["pomp_all_in_ms"] / sac_step
         if compiled_row:
-            amortised = parts["model training (amortised)"] + parts["model rollouts (amortised)"]
             compiled_row["compiled_ratio_all_in"] = (compiled_row["compiled_pomp_step_ms"] + amortised) / sac_step
         row.update(compiled_row)
         rows.append(row)

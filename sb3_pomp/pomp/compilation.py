@@ -40,7 +40,6 @@ class CompiledLoss:
     """
 
     def __init__(self, fn: Callable[..., Any], name: str) -> None:
-        self.fn = fn
         self.name = name
         self._compiled = th.compile(fn, options=dict(INDUCTOR_OPTIONS))
         self._n_calls = 0
