@@ -1,0 +1,615 @@
+"""
+Learning studies that outlive a session: several arms x seeds on one task, run in the background from a fixed
+commit, checkpointed after every evaluation, resumed with one command, reported with another.
+
+    python -m benchmarks.study start  --study hopper --jobs 2   # worktree at HEAD, one nice'd lane per core
+    python -m benchmarks.study resume --study hopper --jobs 2   # go on, from the commit the study started on
+    python -m benchmarks.study resume --study hopper --jobs 1 --runs sac_0   # a lane for some runs only
+    python -m benchmarks.study status --study hopper            # steps, last evaluations, s per 1k, time left
+    python -m benchmarks.study stop   --study hopper            # stop the lanes (resumable at once)
+    python -m benchmarks.study report --study hopper            # PNG, table every 10k steps, wall cost
+    python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # one run, foreground
+
+Arms (all at the same evaluation protocol):
+
+* ``pomp``: POMP as ``hyperparams/pomp.yml`` configures it for the task (what ``rl_zoo3.train --algo pomp``
+  trains, D3P in the data-collection loop);
+* ``maac``: the same agent with ``planner=None``;
+* ``sac``: SB3 SAC with the RL Zoo's hyper-parameters for the task (its ``-v4`` entry);
+* ``crossq``: sb3-contrib CrossQ with the RL Zoo's hyper-parameters.
+
+Protocol: every ``eval_freq`` (1000) env steps, ``n_eval`` (10) deterministic full-length episodes of the
+policy alone on a separate env; the ``pomp`` arm also every 5000 steps 5 episodes of its full decision rule
+(the planner at evaluation settings). Each evaluation re-seeds the evaluation env from (seed, step), so the
+evaluation episodes do not depend on what ran before (a resumed run evaluates the same episodes). Training
+wall time (``wall_s``, cumulative, evaluations and checkpoints excluded) and evaluation time (``eval_s``) are
+recorded apart.
+
+Exact resume: training advances in ``learn()`` calls of ``eval_freq`` steps; between two calls the agent,
+its replay buffer, the RNG states and the training env's simulator state (:mod:`sb3_pomp.envstate`) are
+saved, so a run killed at any moment loses at most one evaluation interval and continues in a new process
+as if it had never stopped (POMP's model buffer is regenerated at the next refit, which is the step after
+every checkpoint with the default schedule: ``docs/reliability.md``).
+
+A study runs from the commit it was started on (a ``git worktree`` outside the repository, recreated from
+the recorded commit when missing), so code changed meanwhile does not change it. CSVs and the study's
+machine file go to ``benchmarks/results/``; checkpoints and logs to ``$SB3_POMP_STUDY_DIR`` (default
+``benchmarks/results/checkpoints/``, not tracked by git).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import csv
+import fcntl
+import json
+import os
+import pickle
+import random
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = REPO / "benchmarks" / "results"
+CSV_COLUMNS = ["algo", "seed", "timestep", "mean_return", "std_return", "wall_s", "decision", "eval_s"]
+ARMS = ("pomp", "maac", "sac", "crossq")
+# Every arm's replay buffer holds the paper's whole budget (no run here is longer), so no buffer ever
+# wraps and the pickled checkpoint holds no empty capacity. The zoo's 1M default never wraps either.
+BUFFER_SIZE = 100_000
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One (arm, seed) of a study and its env-step budget."""
+
+    arm: str
+    seed: int
+    steps: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.arm}_{self.seed}"
+
+
+@dataclass(frozen=True)
+class Study:
+    """A task and its runs, in the order the lanes take them up."""
+
+    name: str
+    env_id: str
+    runs: tuple[RunSpec, ...]
+
+
+def _interleave(env_steps: dict[str, int], seeds: dict[str, tuple[int, ...]], order: list[tuple[str, int]]) -> tuple:
+    return tuple(RunSpec(arm, seed, env_steps[arm]) for arm, seed in order if seed in seeds[arm])
+
+
+# Issue 11's plan: POMP and MAAC 3 seeds to 30k, SAC 3 seeds to 100k, CrossQ one seed to 30k (a reference:
+# its zoo config costs ~30x a SAC step). SAC seed 0 first: its checkpoints and replay buffer also feed the
+# fixed-policy planning study (benchmarks/offline_planning.py).
+_ORDER = [("sac", 0), ("pomp", 0), ("maac", 0), ("pomp", 1), ("maac", 1), ("sac", 1), ("pomp", 2), ("maac", 2)]
+_ORDER += [("sac", 2), ("crossq", 0)]
+_SEEDS = {"pomp": (0, 1, 2), "maac": (0, 1, 2), "sac": (0, 1, 2), "crossq": (0,)}
+_STEPS = {"pomp": 30_000, "maac": 30_000, "sac": 100_000, "crossq": 30_000}
+STUDIES = {
+    "hopper": Study("hopper", "Hopper-v5", _interleave(_STEPS, _SEEDS, _ORDER)),
+    "halfcheetah": Study("halfcheetah", "HalfCheetah-v5", _interleave(_STEPS, _SEEDS, _ORDER)),
+}
+
+
+# ---------------------------------------------------------------------------------------------- configuration
+def _yaml_entry(path: Path, env_id: str) -> dict[str, Any]:
+    import yaml
+
+    with path.open() as f:
+        config = yaml.safe_load(f)
+    for key in (env_id, env_id.replace("-v5", "-v4"), "default"):
+        if key in config:
+            return dict(config[key])
+    raise KeyError(f"{path} has no entry for {env_id} (nor its -v4 entry, nor 'default').")
+
+
+def _zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """The RL Zoo's hyper-parameters of ``algo`` for ``env_id`` (the zoo has only ``-v4`` MuJoCo entries)."""
+    import rl_zoo3
+
+    entry = _yaml_entry(Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml", env_id)
+    if isinstance(entry.get("policy_kwargs"), str):
+        entry["policy_kwargs"] = eval(entry["policy_kwargs"], {"dict": dict})  # the zoo's own convention
+    return entry
+
+
+def pomp_hyperparams(env_id: str) -> dict[str, Any]:
+    """POMP's arguments for ``env_id`` from this checkout's ``hyperparams/pomp.yml`` (as the zoo reads it)."""
+    entry = _yaml_entry(REPO / "hyperparams" / "pomp.yml", env_id)
+    if isinstance(entry.get("rollout_length"), list):
+        entry["rollout_length"] = tuple(entry["rollout_length"])
+    for key in ("planner_kwargs", "policy_kwargs", "model_hidden_sizes"):
+        if isinstance(entry.get(key), str):
+            entry[key] = ast.literal_eval(entry[key]) if key == "model_hidden_sizes" else eval(entry[key])
+    return entry
+
+
+def make_agent(arm: str, env_id: str, env: Any, seed: int) -> Any:
+    """A fresh agent of ``arm`` on ``env`` (see the module docstring)."""
+    if arm in ("pomp", "maac"):
+        from sb3_pomp import POMP
+
+        kwargs = pomp_hyperparams(env_id)
+        if arm == "maac":
+            kwargs["planner"], kwargs["planner_kwargs"] = None, None
+        kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None)
+        policy = kwargs.pop("policy", "MlpPolicy")
+        return POMP(policy, env, seed=seed, **{**kwargs, "buffer_size": BUFFER_SIZE})
+    if arm in ("sac", "crossq"):
+        if arm == "sac":
+            from stable_baselines3 import SAC as cls  # noqa: N813
+        else:
+            from sb3_contrib import CrossQ as cls  # noqa: N813
+        kwargs = _zoo_hyperparams(arm, env_id)
+        kwargs.pop("n_timesteps", None)
+        unsupported = sorted(set(kwargs) & {"normalize", "env_wrapper", "n_envs", "frame_stack", "callback"})
+        if unsupported:
+            raise ValueError(f"the zoo's {arm} entry for {env_id} sets {unsupported}, which this runner does not apply")
+        policy = kwargs.pop("policy", "MlpPolicy")
+        return cls(policy, env, seed=seed, **{**kwargs, "buffer_size": BUFFER_SIZE})
+    raise ValueError(f"unknown arm {arm!r}; choose from {ARMS}")
+
+
+def _agent_class(arm: str) -> Any:
+    if arm in ("pomp", "maac"):
+        from sb3_pomp import POMP
+
+        return POMP
+    if arm == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC
+    from sb3_contrib import CrossQ
+
+    return CrossQ
+
+
+# ---------------------------------------------------------------------------------------------- one run
+def _capture_rng(action_space: Any) -> dict[str, Any]:
+    import numpy as np
+    import torch as th
+
+    return {
+        "torch": th.get_rng_state(),
+        "numpy": np.random.get_state(),  # noqa: NPY002 (SB3 seeds the legacy global RNG)
+        "random": random.getstate(),
+        "action_space": action_space.np_random.bit_generator.state if action_space.np_random is not None else None,
+    }
+
+
+def _restore_rng(state: dict[str, Any], action_space: Any) -> None:
+    import numpy as np
+    import torch as th
+
+    th.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002
+    random.setstate(state["random"])
+    if state["action_space"] is not None:
+        action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Write ``rows`` as the run's CSV (atomically: the file always matches a checkpoint)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner: bool) -> tuple[float, float, float]:
+    """Deterministic return of the policy alone (``planner=False``) or of POMP's full decision rule."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    policy = model.policy
+    saved_planner = getattr(policy, "planner", None)
+    rng = _capture_rng(model.action_space)
+    if not planner and saved_planner is not None:
+        policy.planner = None
+    start = time.perf_counter()
+    try:
+        eval_env.seed(eval_seed)
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
+    finally:
+        if saved_planner is not None:
+            policy.planner = saved_planner
+        _restore_rng(rng, model.action_space)  # evaluation never changes the training streams
+    return float(mean), float(std), time.perf_counter() - start
+
+
+@dataclass
+class RunPaths:
+    """Files of one run: its CSV under ``results``, checkpoints, snapshots and log under ``checkpoints``."""
+
+    results: Path
+    checkpoints: Path
+    env_id: str
+    run: RunSpec
+
+    @property
+    def stem(self) -> str:
+        return f"{self.env_id}_{self.run.arm}_{self.run.seed}"
+
+    @property
+    def csv(self) -> Path:
+        return self.results / f"learning_{self.stem}.csv"
+
+    @property
+    def meta(self) -> Path:
+        return self.checkpoints / f"{self.stem}_resume.json"
+
+    def at(self, timestep: int, suffix: str) -> Path:
+        return self.checkpoints / f"{self.stem}_resume_{timestep}{suffix}"
+
+    def snapshot(self, timestep: int) -> Path:
+        return self.checkpoints / f"{self.stem}_{timestep}_steps.zip"
+
+    @property
+    def log(self) -> Path:
+        return self.checkpoints / f"{self.stem}.log"
+
+    @property
+    def lock(self) -> Path:
+        return self.checkpoints / f"{self.stem}.lock"
+
+
+def read_meta(paths: RunPaths) -> dict[str, Any] | None:
+    if not paths.meta.exists():
+        return None
+    return json.loads(paths.meta.read_text())
+
+
+def _save_checkpoint(model: Any, env: Any, paths: RunPaths, meta: dict[str, Any], rng: dict[str, Any]) -> None:
+    """Agent, replay buffer, RNG and env state at ``meta['timestep']``, then the meta file that points at them."""
+    from sb3_pomp.envstate import capture_env_state
+
+    t = int(meta["timestep"])
+    model.save(paths.at(t, ".zip"))
+    model.save_replay_buffer(paths.at(t, ".pkl"))
+    extra = {"rng": rng, "env": capture_env_state(env)}
+    _atomic_write_bytes(paths.at(t, ".state.pkl"), pickle.dumps(extra))
+    previous = read_meta(paths)
+    _atomic_write_bytes(paths.meta, (json.dumps(meta, indent=1) + "\n").encode())
+    if previous is not None and int(previous["timestep"]) != t:
+        for suffix in (".zip", ".pkl", ".state.pkl"):
+            paths.at(int(previous["timestep"]), suffix).unlink(missing_ok=True)
+
+
+def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any) -> Any:
+    from sb3_pomp.envstate import restore_env_state
+
+    t = int(meta["timestep"])
+    cls = _agent_class(paths.run.arm)
+    model = cls.load(paths.at(t, ".zip"), env=env, device="cpu", force_reset=False)
+    model.load_replay_buffer(paths.at(t, ".pkl"))
+    extra = pickle.loads(paths.at(t, ".state.pkl").read_bytes())
+    restore_env_state(model.get_env(), extra["env"])
+    _restore_rng(extra["rng"], model.action_space)
+    return model
+
+
+def run(
+    env_id: str,
+    spec: RunSpec,
+    results: Path = RESULTS,
+    checkpoints: Path | None = None,
+    eval_freq: int = 1000,
+    n_eval: int = 10,
+    planner_eval_freq: int = 5000,
+    n_planner_eval: int = 5,
+    snapshot_freq: int = 10_000,
+    make: Any = None,
+) -> Path:
+    """
+    Train one run to ``spec.steps`` env steps, resuming from its checkpoint when there is one.
+
+    :param make: ``(arm, env_id, env, seed) -> agent`` (default :func:`make_agent`; tests pass small agents).
+    :return: The run's CSV.
+    """
+    import torch as th
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import sb3_pomp
+
+    checkpoints = checkpoints or default_checkpoints()
+    paths = RunPaths(results, checkpoints, env_id, spec)
+    results.mkdir(parents=True, exist_ok=True)
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    env = make_vec_env(env_id, n_envs=1, seed=spec.seed)
+    eval_env = make_vec_env(env_id, n_envs=1, seed=spec.seed + 1000)
+    meta = read_meta(paths)
+    if meta is not None:
+        model = _load_checkpoint(paths, meta, env)
+        print(f"resumed {paths.stem} at t={meta['timestep']} ({meta['train_wall_s']:.0f} s of training)", flush=True)
+    else:
+        model = (make or make_agent)(spec.arm, env_id, env, spec.seed)
+        meta = {"timestep": 0, "train_wall_s": 0.0, "eval_wall_s": 0.0, "rows": [], "steps": spec.steps}
+        print(f"started {paths.stem}", flush=True)
+    print(f"code: sb3_pomp from {Path(sb3_pomp.__file__).parent}, torch threads {th.get_num_threads()}", flush=True)
+    planner_arm = getattr(model.policy, "planner", None) is not None
+    while int(meta["timestep"]) < spec.steps:
+        start = time.perf_counter()
+        chunk = min(eval_freq, spec.steps - int(meta["timestep"]))
+        model.learn(chunk, reset_num_timesteps=False)
+        meta["train_wall_s"] += time.perf_counter() - start
+        t = int(meta["timestep"]) + chunk
+        assert model.num_timesteps == t, (model.num_timesteps, t)
+        meta["timestep"] = t
+        rng = _capture_rng(model.action_space)
+        evals = [("policy", n_eval)]
+        if planner_arm and t % planner_eval_freq == 0:
+            evals.append(("planner", n_planner_eval))
+        for decision, n in evals:
+            mean, std, eval_s = evaluate(model, eval_env, n, 1_000_000 * (spec.seed + 1) + t, decision == "planner")
+            meta["eval_wall_s"] += eval_s
+            row = dict(zip(CSV_COLUMNS, [spec.arm, spec.seed, t, mean, std, round(meta["train_wall_s"], 1)]))
+            meta["rows"].append({**row, "decision": decision, "eval_s": round(eval_s, 1)})
+            print(f"{paths.stem} t={t} {decision}: {mean:.1f} +- {std:.1f} (eval {eval_s:.0f} s)", flush=True)
+        if snapshot_freq and t % snapshot_freq == 0:
+            model.save(paths.snapshot(t))
+        _save_checkpoint(model, env, paths, meta, rng)
+        write_csv(paths.csv, meta["rows"])
+    return paths.csv
+
+
+# ---------------------------------------------------------------------------------------------- lanes
+def default_checkpoints() -> Path:
+    return Path(os.environ.get("SB3_POMP_STUDY_DIR", RESULTS / "checkpoints")).resolve()
+
+
+def machine_file(study: Study, results: Path = RESULTS) -> Path:
+    return results / f"study_{study.name}_machine.json"
+
+
+def worktree_for(commit: str) -> Path:
+    """A git worktree of ``commit`` beside the repository (created when missing)."""
+    path = REPO.parent / f"sb3_pomp_study_{commit[:10]}"
+    if not (path / "benchmarks" / "study.py").exists():
+        subprocess.run(["git", "-C", str(REPO), "worktree", "prune"], check=True)
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), commit], check=True)
+    return path
+
+
+def _run_is_done(paths: RunPaths) -> bool:
+    meta = read_meta(paths)
+    return meta is not None and int(meta["timestep"]) >= paths.run.steps
+
+
+def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: list[str] | None = None) -> None:
+    """Take up the study's unfinished runs one after the other; a run held by another lane is skipped."""
+    for spec in study.runs:
+        if only and spec.name not in only:
+            continue
+        paths = RunPaths(results, checkpoints, study.env_id, spec)
+        if _run_is_done(paths):
+            continue
+        with paths.lock.open("w") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                continue
+            lock.write(f"{os.getpid()}\n")
+            lock.flush()
+            if _run_is_done(paths):
+                continue
+            command = [sys.executable, "-m", "benchmarks.study", "run", "--env", study.env_id, "--arm", spec.arm]
+            command += ["--seed", str(spec.seed), "--steps", str(spec.steps), "--threads", str(threads)]
+            command += ["--results", str(results), "--checkpoints", str(checkpoints)]
+            with paths.log.open("a") as log:
+                log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
+                log.flush()
+                code = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, cwd=Path.cwd())
+            if code != 0:
+                print(f"{paths.stem} exited with {code}; see {paths.log}", flush=True)
+
+
+def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] | None = None) -> None:
+    """Start (``start=True``: at HEAD) or resume the study's lanes in the background, ``nice``d."""
+    from benchmarks.common import machine_info
+
+    mf = machine_file(study)
+    if start or not mf.exists():
+        info = machine_info()
+        if info["commit"].endswith("+uncommitted"):
+            raise SystemExit("commit the code first: a study runs from a fixed commit")
+        commit = subprocess.check_output(["git", "-C", str(REPO), "rev-parse", "HEAD"], text=True).strip()
+        info.update(study=study.name, env=study.env_id, commit=commit, started=time.strftime("%Y-%m-%d %H:%M"))
+        info["torch_threads"] = str(threads)
+        info["runs"] = [f"{s.arm} seed {s.seed} to {s.steps}" for s in study.runs]
+        mf.write_text(json.dumps(info, indent=2) + "\n")
+    commit = json.loads(mf.read_text())["commit"]
+    tree = worktree_for(commit)
+    checkpoints = default_checkpoints()
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    first = len(list(checkpoints.glob(f"lane_{study.name}_*.pid")))
+    for i in range(first, first + jobs):
+        command = ["nice", "-n", "10", sys.executable, "-m", "benchmarks.study", "lane", "--study", study.name]
+        command += ["--threads", str(threads), "--results", str(RESULTS), "--checkpoints", str(checkpoints)]
+        command += ["--runs", ",".join(only)] if only else []
+        log = (checkpoints / f"lane_{study.name}_{i}.log").open("a")
+        proc = subprocess.Popen(command, cwd=tree, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        (checkpoints / f"lane_{study.name}_{i}.pid").write_text(f"{proc.pid}\n")
+        print(f"lane {i}: pid {proc.pid}, code at {tree} ({commit[:10]}), log {log.name}")
+
+
+def stop(study: Study) -> None:
+    """Stop the study's lanes and their runs (they resume from their last checkpoint)."""
+    for pid_file in default_checkpoints().glob(f"lane_{study.name}_*.pid"):
+        pid = int(pid_file.read_text())
+        try:
+            os.killpg(pid, signal.SIGTERM)
+            print(f"stopped lane pid {pid}")
+        except ProcessLookupError:
+            pass
+        pid_file.unlink()
+
+
+def _is_running(paths: RunPaths) -> bool:
+    if not paths.lock.exists():
+        return False
+    with paths.lock.open("r") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    return False
+
+
+def status(study: Study, results: Path = RESULTS, checkpoints: Path | None = None) -> list[dict[str, Any]]:
+    """Print and return, per run: steps done, last evaluations, s of training per 1k steps, time left."""
+    checkpoints = checkpoints or default_checkpoints()
+    lines = []
+    header = f"{'run':12s} {'state':8s} {'steps':>13s} {'policy':>8s} {'planner':>8s} {'s/1k':>7s} {'left h':>7s}"
+    print(f"study {study.name} ({study.env_id})\n{header}")
+    for spec in study.runs:
+        paths = RunPaths(results, checkpoints, study.env_id, spec)
+        meta = read_meta(paths)
+        rows = meta["rows"] if meta else _csv_rows(paths.csv)
+        t = int(meta["timestep"]) if meta else (int(rows[-1]["timestep"]) if rows else 0)
+        last = {r["decision"]: float(r["mean_return"]) for r in rows}
+        per_k = _seconds_per_1k(rows)
+        left = (spec.steps - t) / 1000 * per_k / 3600 if per_k else float("nan")
+        state = "running" if _is_running(paths) else ("done" if t >= spec.steps else ("stopped" if t else "queued"))
+        info = dict(run=spec.name, state=state, timestep=t, steps=spec.steps, s_per_1k=per_k, hours_left=left)
+        info.update({f"last_{k}": v for k, v in last.items()})
+        lines.append(info)
+        pol, pla = last.get("policy", float("nan")), last.get("planner", float("nan"))
+        print(f"{spec.name:12s} {state:8s} {t:6d}/{spec.steps:6d} {pol:8.1f} {pla:8.1f} {per_k:7.0f} {left:7.1f}")
+    return lines
+
+
+def _csv_rows(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _seconds_per_1k(rows: list[dict[str, Any]], window: int = 5) -> float:
+    """Training seconds per 1000 env steps over the last ``window`` evaluations (all-in, refits included)."""
+    pts = sorted({int(r["timestep"]): float(r["wall_s"]) for r in rows}.items())
+    if len(pts) < 2:
+        return float("nan")
+    (t0, w0), (t1, w1) = pts[max(0, len(pts) - 1 - window)], pts[-1]
+    return (w1 - w0) / (t1 - t0) * 1000
+
+
+# ---------------------------------------------------------------------------------------------- report
+def report(study: Study, results: Path = RESULTS) -> Path:
+    """Curves (mean and spread over seeds), a table every 10k steps and the training cost per env step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    frames = [pd.read_csv(p) for p in sorted(results.glob(f"learning_{study.env_id}_*_*.csv"))]
+    frames = [f for f in frames if "decision" in f.columns and len(f)]
+    if not frames:
+        raise SystemExit(f"no study CSVs for {study.env_id} in {results}")
+    df = pd.concat(frames)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for (algo, decision), group in df.groupby(["algo", "decision"]):
+        curve = group.groupby("timestep")["mean_return"].agg(["mean", "min", "max", "count"])
+        label = f"{algo}{' + planner' if decision == 'planner' else ''} ({int(curve['count'].max())} seeds)"
+        style = dict(marker="o", linestyle="--") if decision == "planner" else {}
+        (line,) = ax.plot(curve.index, curve["mean"], label=label, **style)
+        ax.fill_between(curve.index, curve["min"], curve["max"], alpha=0.15, color=line.get_color())
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("evaluation return (deterministic)")
+    ax.set_title(f"{study.env_id}: mean over seeds, band = min..max")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    png = results / f"learning_{study.env_id}.png"
+    fig.savefig(png, dpi=120)
+    at_10k = df[df["timestep"] % 10_000 == 0]
+    table = at_10k.groupby(["timestep", "algo", "decision"])["mean_return"].agg(["mean", "std", "count"])
+    table.to_csv(results / f"learning_{study.env_id}_by_10k.csv", float_format="%.1f")
+    print(table.to_string(float_format=lambda v: f"{v:.1f}"))
+    cost = _cost_table(df)
+    cost.to_csv(results / f"learning_{study.env_id}_cost.csv", float_format="%.1f")
+    print("\ntraining seconds per 1000 env steps (all-in: refits, rollouts, in-loop planning), per 10k segment")
+    print(cost.to_string(float_format=lambda v: f"{v:.0f}"))
+    return png
+
+
+def _cost_table(df: Any) -> Any:
+    import pandas as pd
+
+    rows = []
+    for (algo, seed), group in df[df["decision"] == "policy"].groupby(["algo", "seed"]):
+        wall = group.set_index("timestep")["wall_s"].sort_index()
+        for start in range(0, int(wall.index.max()), 10_000):
+            inside = wall[(wall.index > start) & (wall.index <= start + 10_000)]
+            before = wall[wall.index <= start]
+            w0, t0 = (before.iloc[-1], before.index[-1]) if len(before) else (0.0, 0)
+            if len(inside):
+                span = f"{start // 1000}-{inside.index[-1] // 1000}k"
+                rows.append(
+                    dict(
+                        algo=algo,
+                        seed=seed,
+                        segment=span,
+                        s_per_1k=(inside.iloc[-1] - w0) / (inside.index[-1] - t0) * 1000,
+                    )
+                )
+    return pd.DataFrame(rows).pivot_table(index="segment", columns="algo", values="s_per_1k", aggfunc="median")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", choices=["start", "resume", "status", "stop", "report", "run", "lane"])
+    parser.add_argument("--study", choices=sorted(STUDIES), default="hopper")
+    parser.add_argument("--jobs", type=int, default=2, help="lanes (background processes), one per core")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--env", help="run: env id")
+    parser.add_argument("--arm", choices=ARMS, help="run: arm")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, help="run: env-step budget")
+    parser.add_argument("--runs", help="start/resume/lane: only these runs, e.g. 'sac_0,pomp_0' (default: all)")
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--checkpoints", type=Path, default=None)
+    args = parser.parse_args(argv)
+    study = STUDIES[args.study]
+    only = args.runs.split(",") if args.runs else None
+    if args.command in ("start", "resume"):
+        launch(study, args.jobs, args.threads, start=args.command == "start", only=only)
+    elif args.command == "status":
+        status(study, args.results, args.checkpoints)
+    elif args.command == "stop":
+        stop(study)
+    elif args.command == "report":
+        report(study, args.results)
+    elif args.command == "lane":
+        lane(study, args.results, args.checkpoints or default_checkpoints(), args.threads, only)
+    else:
+        if args.env is None or args.arm is None or args.steps is None:
+            parser.error("run needs --env, --arm and --steps")
+        import torch as th
+
+        th.set_num_threads(args.threads)
+        run(args.env, RunSpec(args.arm, args.seed, args.steps), args.results, args.checkpoints)
+
+
+if __name__ == "__main__":
+    main()
