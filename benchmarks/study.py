@@ -116,10 +116,19 @@ def _yaml_entry(path: Path, env_id: str) -> dict[str, Any]:
 
 
 def _zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
-    """The RL Zoo's hyper-parameters of ``algo`` for ``env_id`` (the zoo has only ``-v4`` MuJoCo entries)."""
-    import rl_zoo3
+    """
+    The RL Zoo's hyper-parameters of ``algo`` for ``env_id`` (the zoo has only ``-v4`` MuJoCo entries).
 
-    entry = _yaml_entry(Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml", env_id)
+    The file is read without importing ``rl_zoo3``, which would replace gymnasium's ``TimeLimit`` with its own
+    subclass and so give this arm a slightly different env from the POMP arms.
+    """
+    import importlib.util
+
+    found = importlib.util.find_spec("rl_zoo3")
+    if found is None or not found.submodule_search_locations:
+        raise ModuleNotFoundError("rl_zoo3 is needed for the zoo's hyper-parameters: pip install -e '.[zoo]'")
+    zoo_dir = Path(list(found.submodule_search_locations)[0])
+    entry = _yaml_entry(zoo_dir / "hyperparams" / f"{algo}.yml", env_id)
     if isinstance(entry.get("policy_kwargs"), str):
         entry["policy_kwargs"] = eval(entry["policy_kwargs"], {"dict": dict})  # the zoo's own convention
     return entry

@@ -25,7 +25,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 #: Wrappers whose state is either captured below or is not needed to continue an episode.
 _MONITOR_FIELDS = ("rewards", "needs_reset", "episode_returns", "episode_lengths", "episode_times", "total_steps")
-_STATELESS = (gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker)
+_STATELESS = ("OrderEnforcing", "PassiveEnvChecker")
+
+
+def _is(layer: gym.Env, name: str) -> bool:
+    """``layer`` is (a subclass of) gymnasium's wrapper ``name``: by name, since rl_zoo3 replaces
+    ``gymnasium.wrappers.TimeLimit`` by a subclass when imported, so the class seen here may be either."""
+    return any(cls.__name__ == name and cls.__module__.startswith("gymnasium") for cls in type(layer).__mro__)
 
 
 def _chain(env: gym.Env) -> list[gym.Env]:
@@ -49,7 +55,7 @@ def _capture_one(env: gym.Env) -> dict[str, Any]:
 
     state: dict[str, Any] = {"wrappers": []}
     for layer in _chain(env):
-        if isinstance(layer, gym.wrappers.TimeLimit):
+        if _is(layer, "TimeLimit"):
             state["wrappers"].append(("TimeLimit", {"_elapsed_steps": layer._elapsed_steps}))
         elif isinstance(layer, Monitor):
             state["wrappers"].append(("Monitor", {k: copy.deepcopy(getattr(layer, k)) for k in _MONITOR_FIELDS}))
@@ -57,7 +63,7 @@ def _capture_one(env: gym.Env) -> dict[str, Any]:
             rng = layer._np_random
             state["mujoco"] = _mujoco_state(layer)
             state["np_random"] = None if rng is None else copy.deepcopy(rng.bit_generator.state)
-        elif not isinstance(layer, _STATELESS):
+        elif not any(_is(layer, name) for name in _STATELESS):
             raise TypeError(
                 f"capture_env_state: no exact snapshot for {type(layer).__name__}; only gymnasium MuJoCo envs with "
                 "the standard wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker, SB3's Monitor) are supported."
@@ -73,7 +79,7 @@ def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:
 
     wrappers = iter(state["wrappers"])
     for layer in _chain(env):
-        if isinstance(layer, gym.wrappers.TimeLimit | Monitor):
+        if isinstance(layer, Monitor) or _is(layer, "TimeLimit"):
             name, fields = next(wrappers, (None, {}))
             expected = "Monitor" if isinstance(layer, Monitor) else "TimeLimit"
             if name != expected:
@@ -90,9 +96,9 @@ def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:
                 bit_generator = getattr(np.random, state["np_random"]["bit_generator"])()
                 bit_generator.state = copy.deepcopy(state["np_random"])
                 layer._np_random = np.random.Generator(bit_generator)
-        elif isinstance(layer, gym.wrappers.OrderEnforcing):
+        elif _is(layer, "OrderEnforcing"):
             layer._has_reset = True
-        elif isinstance(layer, gym.wrappers.PassiveEnvChecker):
+        elif _is(layer, "PassiveEnvChecker"):
             # Its one-off checks of the first reset/step have nothing to compare with in a restored env.
             layer.checked_reset = layer.checked_step = layer.checked_data_reuse = True
 
