@@ -1,6 +1,7 @@
 """sb3_pomp: POMP (Policy Optimization with Model Planning) and the D3P planner for Stable-Baselines3."""
 
+from sb3_pomp.planned import PlannedAgent
 from sb3_pomp.pomp import POMP, MlpPolicy, POMPPolicy
 from sb3_pomp.version import __version__
 
-__all__ = ["POMP", "MlpPolicy", "POMPPolicy", "__version__"]
+__all__ = ["POMP", "MlpPolicy", "POMPPolicy", "PlannedAgent", "__version__"]

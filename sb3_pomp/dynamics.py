@@ -18,7 +18,7 @@ import copy
 import logging
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -331,6 +331,33 @@ class ProbabilisticEnsemble(nn.Module):
         x = self._normalize_inputs(obs, actions).unsqueeze(0).expand(self.n_elites, -1, -1)
         return _to_step(self._elite_predict(x, sample=False).mean(dim=0), obs)
 
+    def step_elite_mean_with_disagreement(
+        self, obs: th.Tensor, actions: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        :meth:`step_elite_mean` plus the elites' disagreement, from the same single forward pass.
+
+        The disagreement is the epistemic-uncertainty ("pessimism") signal of MOPO-style methods: with
+        ``mu_e`` elite ``e``'s predicted mean of ``[reward, delta_obs]`` and ``sigma`` the targets' std
+        (``target_std``), it is ``|| std_e(mu_e / sigma) ||_2``, the norm over output dimensions of the
+        (population) standard deviation over elites, in standardised target units so that every dimension
+        counts equally whatever its scale. It is 0 when the elites agree and differentiable everywhere
+        (a safe square root gives zero gradients where they agree exactly). Use it as the ``dynamics`` of a
+        :class:`sb3_pomp.planning.PlanningProblem` with ``uncertainty_coef > 0``.
+
+        :param obs: ``[N, obs_dim]``.
+        :param actions: ``[N, action_dim]``.
+        :return: ``next_obs [N, obs_dim]`` and ``reward [N]`` (bit-identical to :meth:`step_elite_mean`) and
+            ``disagreement [N]`` (``>= 0``).
+        """
+        x = self._normalize_inputs(obs, actions).unsqueeze(0).expand(self.n_elites, -1, -1)
+        means = self._elite_predict(x, sample=False)
+        next_obs, reward = _to_step(means.mean(dim=0), obs)
+        # ||std_e||_2 = sqrt(sum_d var_d); the square root is kept off 0, where its gradient is infinite.
+        variance = (means / self.target_std).var(dim=0, correction=0).sum(dim=-1)
+        disagreement = th.where(variance > 0, variance.clamp_min(th.finfo(variance.dtype).tiny).sqrt(), 0.0)
+        return next_obs, reward, disagreement
+
     def step_member(
         self, obs: th.Tensor, actions: th.Tensor, member: int, sample: bool = False
     ) -> tuple[th.Tensor, th.Tensor]:
@@ -431,6 +458,7 @@ class ProbabilisticEnsemble(nn.Module):
         rewards: th.Tensor,
         next_obs: th.Tensor,
         generator: th.Generator | None = None,
+        epoch_callback: Callable[[int, float], None] | None = None,
     ) -> EnsembleFitInfo:
         """
         Train the ensemble on real transitions until the MBPO early-stopping rule fires.
@@ -449,13 +477,15 @@ class ProbabilisticEnsemble(nn.Module):
         :param rewards: ``[N]`` rewards.
         :param next_obs: ``[N, obs_dim]`` next observations.
         :param generator: Optional torch generator for the split and the minibatch orders.
+        :param epoch_callback: Called after every epoch as ``(epoch, mean holdout MSE over members)`` (for a
+            progress bar; it costs one host sync per epoch).
         :return: What the fit did.
         """
         # Anything that escapes the fit (Ctrl-C, an error) leaves the previous model and optimiser untouched.
         model_before = {k: v.detach().clone() for k, v in self.state_dict().items()}
         optimizer_before = copy.deepcopy(self.optimizer.state_dict())
         try:
-            return self._fit(obs, actions, rewards, next_obs, generator, model_before, optimizer_before)
+            return self._fit(obs, actions, rewards, next_obs, generator, model_before, optimizer_before, epoch_callback)
         except BaseException:
             self._restore_state(model_before, optimizer_before)
             raise
@@ -473,6 +503,7 @@ class ProbabilisticEnsemble(nn.Module):
         generator: th.Generator | None,
         model_before: dict[str, th.Tensor],
         optimizer_before: dict,
+        epoch_callback: Callable[[int, float], None] | None = None,
     ) -> EnsembleFitInfo:
         start = time.perf_counter()
         info = EnsembleFitInfo()
@@ -523,7 +554,9 @@ class ProbabilisticEnsemble(nn.Module):
                 epoch_loss = epoch_loss + loss.detach()
             epoch += 1
             train_loss = epoch_loss / n_batches + self._weight_decay_loss()
-            hold_loss, _ = self.holdout_errors(hold_in, hold_tg)
+            hold_loss, hold_epoch_mse = self.holdout_errors(hold_in, hold_tg)
+            if epoch_callback is not None:
+                epoch_callback(epoch, float(hold_epoch_mse.mean()))
             if not bool(th.isfinite(hold_loss).all()):
                 if not any_improved:
                     # Nothing learnt in this fit: the old weights under the new normalisers would be a model

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-DynamicsFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+#: ``(obs, act) -> (next_obs, reward)``, or ``(next_obs, reward, disagreement)`` with an uncertainty penalty.
+DynamicsFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]]
 ValueFn = Callable[[Tensor, Tensor], Tensor]
 ProposalFn = Callable[[Tensor], Tensor]
 TerminationFn = Callable[[Tensor, Tensor, Tensor], Tensor]
@@ -50,8 +51,8 @@ class Trajectory:
 
     :param states: ``x_0 .. x_{H-1}``, each ``[B, n]``.
     :param actions: ``a_0 .. a_{H-1}``, each ``[B, m]``.
-    :param terms: The per-step objective terms (reward plus bonuses for ``h < H-1``, terminal value plus
-        bonuses at ``h = H-1``), unmasked and undiscounted, each ``[B]``.
+    :param terms: The per-step objective terms (reward plus bonuses, minus the uncertainty penalty, for
+        ``h < H-1``; terminal value plus bonuses at ``h = H-1``), unmasked and undiscounted, each ``[B]``.
     :param next_states: The dynamics outputs ``f(x_h, a_h)`` for ``h < H-1``, each ``[B, n]`` (kept with
         their graph so that ``f_x`` and ``f_a`` products can be taken).
     :param alive: ``m_0 .. m_{H-1}``, float masks ``[B]``: 1 while no termination happened before step h.
@@ -77,15 +78,23 @@ class PlanningProblem:
 
     For a plan ``a_0 .. a_{H-1}`` from ``x_0``, with ``x_{h+1} = f(x_h, a_h)``::
 
-        J = sum_{h < H-1} gamma^h m_h (r(x_h, a_h) + e_h) + gamma^{H-1} m_{H-1} (Q(x_{H-1}, a_{H-1}) + e_{H-1})
+        J = sum_{h < H-1} gamma^h m_h (r(x_h, a_h) - uncertainty_coef * u(x_h, a_h) + e_h)
+            + gamma^{H-1} m_{H-1} (Q(x_{H-1}, a_{H-1}) + e_{H-1})
             + conservative_coef * log_prob(x_0, a_0)
 
     where ``m_h`` is 1 until a transition before step ``h`` terminated (the terminal transition's own reward
     still counts; later rewards and the terminal value are masked out) and ``e_h = -entropy_coef *
     log_prob(x_h, a_h)`` is the entropy bonus of the authors' training-mode objective (off by default).
     The conservative term (Sec. 4.2 of the paper) is only added when ``conservative_coef != 0``.
+    ``u(x_h, a_h) >= 0`` is the model's disagreement on the transition of step ``h`` (e.g. the spread of the
+    ensemble's elites, :meth:`sb3_pomp.dynamics.ProbabilisticEnsemble.step_elite_mean_with_disagreement`):
+    the uncertainty-aware planning that the paper leaves to future work (Sec. 6). The penalty is off by
+    default (``uncertainty_coef = 0``); it is part of the step's term, so gradient planners (D3P's per-step
+    vector-Jacobian products included) differentiate through it, and it steers the plan away from where the
+    model is unsure. The terminal step has no transition, hence no penalty.
 
-    :param dynamics: ``(obs [B, n], act [B, m]) -> (next_obs [B, n], reward [B])``, differentiable.
+    :param dynamics: ``(obs [B, n], act [B, m]) -> (next_obs [B, n], reward [B])``, differentiable; with
+        ``uncertainty_coef > 0`` it must return ``(next_obs [B, n], reward [B], disagreement [B])``.
     :param terminal_value: ``(obs [B, n], act [B, m]) -> value [B]`` (the critic at the last step).
         ``[B, 1]`` outputs are accepted and flattened.
     :param proposal: ``obs [B, n] -> act [B, m]`` in ``[-1, 1]`` (the policy; its outputs are clamped to
@@ -97,6 +106,8 @@ class PlanningProblem:
         if it inverts a tanh), otherwise the observation falls back to the proposal.
     :param conservative_coef: Weight ``c`` of the conservative term ``c * log_prob(x_0, a_0)``.
     :param entropy_coef: Weight ``alpha`` of the per-step entropy bonus ``-alpha * log_prob(x_h, a_h)``.
+    :param uncertainty_coef: Weight ``beta >= 0`` of the per-step uncertainty penalty
+        ``-beta * u(x_h, a_h)`` (``0``: off, and the dynamics returns the usual 2-tuple).
     """
 
     def __init__(
@@ -109,11 +120,14 @@ class PlanningProblem:
         log_prob: LogProbFn | None = None,
         conservative_coef: float = 0.0,
         entropy_coef: float = 0.0,
+        uncertainty_coef: float = 0.0,
     ) -> None:
         if (conservative_coef != 0.0 or entropy_coef != 0.0) and log_prob is None:
             raise ValueError("conservative_coef and entropy_coef need a log_prob function")
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
+        if not uncertainty_coef >= 0.0:  # also rejects NaN
+            raise ValueError(f"uncertainty_coef must be >= 0, got {uncertainty_coef}")
         self.dynamics = dynamics
         self.terminal_value = terminal_value
         self.proposal = proposal
@@ -122,6 +136,7 @@ class PlanningProblem:
         self.log_prob = log_prob
         self.conservative_coef = float(conservative_coef)
         self.entropy_coef = float(entropy_coef)
+        self.uncertainty_coef = float(uncertainty_coef)
 
     def propose(self, obs: Tensor) -> Tensor:
         """One proposal action per row, clamped to ``[-1, 1]``."""
@@ -137,14 +152,19 @@ class PlanningProblem:
         :param act: ``a_h``, shape ``[B, m]``.
         :return: ``(term [B], next_obs [B, n] or None, done [B] bool or None)``; the transition is None at
             the last step (where the term is the terminal value), ``done`` is None without a termination
-            function.
+            function. Before the last step the term is the reward, minus ``uncertainty_coef`` times the
+            dynamics' disagreement when the penalty is on, plus the bonuses.
         """
         batch = obs.shape[0]
         next_obs: Tensor | None = None
         done: Tensor | None = None
         if step < horizon - 1:
-            next_obs, reward = self.dynamics(obs, act)
-            term = reward.reshape(batch)
+            if self.uncertainty_coef == 0.0:
+                next_obs, reward = self.dynamics(obs, act)
+                term = reward.reshape(batch)
+            else:
+                next_obs, reward, disagreement = self._step_with_disagreement(obs, act)
+                term = reward.reshape(batch) - self.uncertainty_coef * disagreement.reshape(batch)
             if self.termination is not None:
                 done = self.termination(obs, act, next_obs).reshape(batch).to(torch.bool)
         else:
@@ -157,6 +177,17 @@ class PlanningProblem:
             if step == 0 and self.conservative_coef != 0.0:
                 term = term + self.conservative_coef * log_p
         return term, next_obs, done
+
+    def _step_with_disagreement(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The dynamics' ``(next_obs, reward, disagreement)``; a clear error if it returns no disagreement."""
+        out = self.dynamics(obs, act)
+        if len(out) != 3:
+            raise ValueError(
+                f"uncertainty_coef={self.uncertainty_coef} > 0 needs a dynamics that returns the disagreement "
+                f"too, (next_obs, reward, disagreement), e.g. ProbabilisticEnsemble.step_elite_mean_with_disagreement;"
+                f" got {len(out)} values"
+            )
+        return out
 
     def rollout(self, obs: Tensor, horizon: int, action_fn: ActionFn, graph: str = "auto") -> Trajectory:
         """

@@ -1,0 +1,322 @@
+"""
+The paper's Fig. 4 study with real returns: D3P on top of fixed SB3 SAC policies on Hopper-v5.
+
+The policies are snapshots of one SAC run (the learning study's ``sac`` seed 0, ``benchmarks/study.py``),
+picked by their evaluation return; the models are ensembles fitted on the first 10k, 30k and 100k
+transitions of that run's replay buffer (Fig. 4a's "model ik"). Every row plays the same episode seeds with
+the policy alone and with the planner, so the improvement is paired by seed.
+
+    python -m benchmarks.offline_planning fit        # fit (and keep) the three models
+    python -m benchmarks.offline_planning run --grid a    # Fig. 4a: every policy x model, D3P default, 20 episodes
+    python -m benchmarks.offline_planning run --grid b    # Fig. 4b/c + baselines: best policy, paper settings
+    python -m benchmarks.offline_planning report
+
+Rows are resumable: each finished episode is appended to the CSV at once, and a restarted run skips the
+(row, seed) pairs already there. Results: ``benchmarks/results/offline_planning_Hopper-v5.csv`` (+ PNG,
+``_summary.csv`` and ``offline_planning_machine.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import RESULTS, machine_info
+
+ENV_ID = "Hopper-v5"
+STUDY_STEM = f"{ENV_ID}_sac_0"
+MODEL_SIZES = (10_000, 30_000, 100_000)
+COLUMNS = ["row", "policy_step", "policy_train_return", "model", "planner", "seed", "policy", "planned", "planner_s"]
+#: The paper's D3P (Table 1, Hopper): 10 iterations x 64 step sizes, clip 0.025, Delta_max 20.
+PAPER = dict(n_iterations=10, n_step_sizes=64, step_clip=0.025, max_improvement=20.0)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One configuration: a policy snapshot, a model, a planner and its settings."""
+
+    name: str
+    policy_step: int
+    model: int
+    planner: str = "d3p"
+    planner_kwargs: dict[str, Any] = field(default_factory=dict)
+    conservative_coef: float = 0.1
+    uncertainty_coef: float = 0.0
+    n_episodes: int = 20
+
+
+def checkpoints_dir() -> Path:
+    from benchmarks.study import default_checkpoints
+
+    return default_checkpoints()
+
+
+def policy_snapshots() -> dict[int, float]:
+    """Snapshot step -> the study's 10-episode evaluation return at that step (policy alone)."""
+    rows = list(csv.DictReader((RESULTS / f"learning_{STUDY_STEM}.csv").open()))
+    returns = {int(r["timestep"]): float(r["mean_return"]) for r in rows if r["decision"] == "policy"}
+    return {
+        int(p.name.split("_")[-2]): returns.get(int(p.name.split("_")[-2]), math.nan)
+        for p in checkpoints_dir().glob(f"{STUDY_STEM}_*_steps.zip")
+    }
+
+
+def pick_policies(snapshots: dict[int, float], targets: tuple[float, ...] = (1000.0, 2000.0)) -> list[int]:
+    """The snapshots closest to each target return, then the best one (Fig. 4a's three policy clusters)."""
+    chosen: list[int] = []
+    for target in targets:
+        step = min(snapshots, key=lambda s: abs(snapshots[s] - target))
+        if step not in chosen:
+            chosen.append(step)
+    best = max(snapshots, key=lambda s: snapshots[s])
+    if best not in chosen:
+        chosen.append(best)
+    return chosen
+
+
+def model_path(n: int) -> Path:
+    return checkpoints_dir() / f"offline_model_{ENV_ID}_{n // 1000}k.zip"
+
+
+def _buffer_path() -> Path:
+    meta = json.loads((checkpoints_dir() / f"{STUDY_STEM}_resume.json").read_text())
+    return checkpoints_dir() / f"{STUDY_STEM}_resume_{meta['timestep']}.pkl"
+
+
+def fit_models(sizes: tuple[int, ...] = MODEL_SIZES, seed: int = 0) -> list[dict[str, Any]]:
+    """Fit one ensemble per size on the first ``n`` transitions of the SAC run's buffer and save it."""
+    from stable_baselines3 import SAC
+
+    from sb3_pomp.planned import PlannedAgent
+
+    out = []
+    snapshots = policy_snapshots()
+    agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{max(snapshots)}_steps.zip"
+    agent = SAC.load(agent_zip, device="cpu")
+    agent.load_replay_buffer(_buffer_path())
+    for n in sizes:
+        if model_path(n).exists():
+            continue
+        if agent.replay_buffer.size() < n:
+            print(f"model {n}: the buffer holds only {agent.replay_buffer.size()} transitions, skipped")
+            continue
+        start = time.perf_counter()
+        planned = PlannedAgent(agent, env=ENV_ID, n_transitions=n, seed=seed)
+        info = planned.fit_info
+        planned.save(model_path(n), agent_path=agent_zip)
+        record = dict(model=n, epochs=info.epochs, holdout_mse=info.holdout_mse, seconds=time.perf_counter() - start)
+        print(record, flush=True)
+        out.append(record)
+        with (RESULTS / f"offline_planning_{ENV_ID}_models.csv").open("a") as f:
+            f.write(",".join(str(v) for v in record.values()) + "\n")
+    return out
+
+
+def grid_a(policies: list[int]) -> list[Row]:
+    return [
+        Row(f"a_p{p // 1000}k_m{m // 1000}k", p, m) for p in policies for m in MODEL_SIZES if model_path(m).exists()
+    ]
+
+
+def grid_b(best: int, models: tuple[int, ...] = (30_000, 100_000)) -> list[Row]:
+    rows = []
+    for m in models:
+        tag = f"p{best // 1000}k_m{m // 1000}k"
+        for n_d in (0, 2, 4, 6, 8, 10):
+            rows.append(Row(f"b_nd{n_d}_{tag}", best, m, "d3p", {**PAPER, "n_iterations": n_d}, n_episodes=10))
+        rows.append(Row(f"c_noconservative_{tag}", best, m, "d3p", PAPER, conservative_coef=0.0, n_episodes=10))
+        rows.append(Row(f"u_uncertainty_{tag}", best, m, "d3p", PAPER, uncertainty_coef=1.0, n_episodes=10))
+        rows.append(Row(f"cem_{tag}", best, m, "cem", {"budget": "d3p_paper"}, n_episodes=10))
+        rows.append(Row(f"mppi_{tag}", best, m, "mppi", {"budget": "d3p_paper"}, n_episodes=10))
+    return rows
+
+
+def _done(csv_path: Path) -> set[tuple[str, int]]:
+    if not csv_path.exists():
+        return set()
+    return {(r["row"], int(r["seed"])) for r in csv.DictReader(csv_path.open())}
+
+
+def _planner_kwargs(row: Row) -> dict[str, Any]:
+    kwargs = dict(row.planner_kwargs)
+    if kwargs.get("budget") == "d3p_paper":
+        from sb3_pomp.planning import D3PPlanner
+
+        # Equal budget: as many model evaluations as the paper's D3P spends on one decision.
+        kwargs["budget"] = D3PPlanner(horizon=3, **PAPER).cost()
+    return kwargs
+
+
+def _deterministic(agent: Any) -> Any:
+    return lambda obs: agent.predict(obs, deterministic=True)[0]
+
+
+def run_rows(rows: list[Row], seed0: int = 0) -> Path:
+    """Play every row's episodes (same seeds for every row), appending each finished episode to the CSV."""
+    from stable_baselines3 import SAC
+
+    from sb3_pomp.plan import episode_return
+    from sb3_pomp.planned import PlannedAgent
+
+    csv_path = RESULTS / f"offline_planning_{ENV_ID}.csv"
+    done = _done(csv_path)
+    snapshots = policy_snapshots()
+    alone_cache: dict[tuple[int, int], float] = {}
+    if csv_path.exists():
+        for r in csv.DictReader(csv_path.open()):
+            alone_cache[(int(r["policy_step"]), int(r["seed"]))] = float(r["policy"])
+    else:
+        csv_path.write_text(",".join(COLUMNS) + "\n")
+    for row in rows:
+        seeds = [s for s in range(seed0, seed0 + row.n_episodes) if (row.name, s) not in done]
+        if not seeds:
+            continue
+        agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{row.policy_step}_steps.zip"
+        agent = SAC.load(agent_zip, device="cpu")
+        kwargs = dict(conservative_coef=row.conservative_coef, uncertainty_coef=row.uncertainty_coef)
+        kwargs.update(planner=row.planner, planner_kwargs=_planner_kwargs(row), env=ENV_ID)
+        planned = PlannedAgent.load(model_path(row.model), agent=agent, **kwargs)
+        print(f"{row.name}: {planned.planner!r}", flush=True)
+        act_alone = _deterministic(agent)
+        act_planned = _deterministic(planned)
+        for s in seeds:
+            key = (row.policy_step, s)
+            if key not in alone_cache:
+                alone_cache[key] = episode_return(act_alone, ENV_ID, s)
+            start = time.perf_counter()
+            planned_return = episode_return(act_planned, ENV_ID, s)
+            seconds = time.perf_counter() - start
+            values = [row.name, row.policy_step, snapshots.get(row.policy_step, math.nan), row.model, row.planner]
+            values += [s, round(alone_cache[key], 2), round(planned_return, 2), round(seconds, 1)]
+            with csv_path.open("a") as f:
+                f.write(",".join(str(v) for v in values) + "\n")
+            print(
+                f"  seed {s}: policy {alone_cache[key]:.1f} planned {planned_return:.1f} ({seconds:.0f} s)", flush=True
+            )
+    return csv_path
+
+
+def summarise(csv_path: Path | None = None) -> Any:
+    """Per row: episodes, mean returns, the paired improvement and its 95% t-interval."""
+    import numpy as np
+    import pandas as pd
+    from scipy import stats
+
+    df = pd.read_csv(csv_path or RESULTS / f"offline_planning_{ENV_ID}.csv")
+    out = []
+    for name, g in df.groupby("row", sort=False):
+        d = (g["planned"] - g["policy"]).to_numpy()
+        half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else math.nan
+        out.append(
+            dict(
+                row=name,
+                policy_step=int(g["policy_step"].iloc[0]),
+                policy_train_return=float(g["policy_train_return"].iloc[0]),
+                model=int(g["model"].iloc[0]),
+                planner=g["planner"].iloc[0],
+                episodes=len(d),
+                policy=float(g["policy"].mean()),
+                planned=float(g["planned"].mean()),
+                improvement=float(d.mean()),
+                ci_low=float(d.mean() - half),
+                ci_high=float(d.mean() + half),
+                planner_s_per_episode=float(g["planner_s"].mean()),
+            )
+        )
+    return pd.DataFrame(out)
+
+
+def report() -> Path:
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary = summarise()
+    summary.to_csv(RESULTS / f"offline_planning_{ENV_ID}_summary.csv", index=False, float_format="%.1f")
+    print(summary.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    a = summary[summary["row"].str.startswith("a_")]
+    for i, (model, g) in enumerate(a.groupby("model")):
+        x = np.arange(len(g)) + 0.25 * i
+        axes[0].bar(x, g["improvement"], width=0.25, label=f"model {model // 1000}k")
+        axes[0].errorbar(
+            x,
+            g["improvement"],
+            yerr=[g["improvement"] - g["ci_low"], g["ci_high"] - g["improvement"]],
+            fmt="none",
+            color="black",
+            capsize=3,
+        )
+        axes[0].set_xticks(
+            np.arange(len(g)) + 0.25,
+            [f"{s // 1000}k ({r:.0f})" for s, r in zip(g["policy_step"], g["policy_train_return"])],
+        )
+    axes[0].axhline(0, color="grey", lw=0.8)
+    axes[0].set_xlabel("SAC policy snapshot (its evaluation return)")
+    axes[0].set_ylabel("real return: D3P - policy (95% CI)")
+    axes[0].set_title("(a) D3P default on fixed policies")
+    axes[0].legend(fontsize=8)
+    b = summary[summary["row"].str.startswith("b_")]
+    for model, g in b.groupby("model"):
+        n_d = g["row"].str.extract(r"nd(\d+)")[0].astype(int)
+        axes[1].errorbar(
+            n_d,
+            g["improvement"],
+            yerr=[g["improvement"] - g["ci_low"], g["ci_high"] - g["improvement"]],
+            marker="o",
+            capsize=3,
+            label=f"model {model // 1000}k",
+        )
+    axes[1].axhline(0, color="grey", lw=0.8)
+    axes[1].set_xlabel("N_d (D3P iterations, paper settings)")
+    axes[1].set_title("(b) improvement vs N_d, best policy")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    png = RESULTS / f"offline_planning_{ENV_ID}.png"
+    fig.savefig(png, dpi=120)
+    return png
+
+
+def main() -> None:
+    import torch as th
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", choices=["fit", "run", "report", "policies"])
+    parser.add_argument("--grid", choices=["a", "b"], default="a")
+    parser.add_argument("--rows", help="only these rows (comma-separated names)")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    if args.command == "report":
+        report()
+        return
+    info = machine_info()
+    info["study_commit"] = json.loads((RESULTS / "study_hopper_machine.json").read_text())["commit"]
+    (RESULTS / "offline_planning_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    snapshots = policy_snapshots()
+    if args.command == "policies":
+        for step, ret in sorted(snapshots.items()):
+            print(f"{step:7d} {ret:8.1f}")
+        print("picked:", pick_policies(snapshots))
+        return
+    if args.command == "fit":
+        fit_models()
+        return
+    policies = pick_policies(snapshots)
+    rows = grid_a(policies) if args.grid == "a" else grid_b(policies[-1])
+    if args.rows:
+        wanted = set(args.rows.split(","))
+        rows = [r for r in rows if r.name in wanted]
+    run_rows(rows)
+
+
+if __name__ == "__main__":
+    main()

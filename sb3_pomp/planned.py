@@ -1,0 +1,563 @@
+"""
+Decision-time planning on top of any trained SB3 actor-critic (SAC, TD3, sb3-contrib TQC and CrossQ, POMP).
+
+The paper's Fig. 4 study plans with D3P over a fixed policy and a learned model. :class:`PlannedAgent` does
+that for any off-policy SB3 agent with a Q-function critic: the proposal is the agent's actor, the terminal
+value its critic (min over the twin critics; the mean of the kept quantiles for TQC), the model a
+:class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` that the user passes or that is fitted on the agent's
+replay buffer. ``predict`` has SB3's signature, so ``evaluate_policy`` and zoo-style loops take it as is.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import pathlib
+import tempfile
+import zipfile
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.buffers import ReplayBuffer
+
+from sb3_pomp.buffers import RealBufferView, TransitionBatch
+from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.planning import BasePlanner, PlanningProblem, PlanResult, make_planner
+from sb3_pomp.pomp.decision import squashed_gaussian_log_prob
+
+logger = logging.getLogger(__name__)
+
+#: Fewest valid transitions an ensemble is fitted on (a holdout of 20% must still mean something).
+MIN_TRANSITIONS = 1000
+#: Format version of :meth:`PlannedAgent.save` files.
+SAVE_FORMAT = 1
+_ENSEMBLE_FIELDS = (
+    "n_members",
+    "n_elites",
+    "weight_decays",
+    "learning_rate",
+    "batch_size",
+    "holdout_ratio",
+    "max_holdout",
+    "max_epochs_since_update",
+    "improvement_threshold",
+    "max_epochs",
+    "logvar_bound_coef",
+)
+
+
+def _agent_kind(agent: BaseAlgorithm) -> str:
+    """``"tqc"``, ``"deterministic"`` (TD3/DDPG actors) or ``"gaussian"`` (SAC, CrossQ, POMP)."""
+    policy = getattr(agent, "policy", None)
+    actor, critic = getattr(policy, "actor", None), getattr(policy, "critic", None)
+    if actor is None or critic is None:
+        raise ValueError(
+            f"PlannedAgent needs an agent with an actor and a Q-function critic Q(s, a) (SAC, TD3, TQC, CrossQ, "
+            f"POMP); {type(agent).__name__} has none (PPO and A2C learn a state value V(s), which cannot score an "
+            "action sequence)."
+        )
+    if hasattr(critic, "quantiles_total"):
+        return "tqc"
+    if hasattr(actor, "get_action_dist_params"):
+        if getattr(actor, "use_sde", False):
+            raise ValueError("PlannedAgent: gSDE actors (use_sde=True) are not supported; train with use_sde=False.")
+        return "gaussian"
+    return "deterministic"
+
+
+def _check_spaces(agent: BaseAlgorithm) -> None:
+    if not isinstance(agent.action_space, spaces.Box):
+        raise ValueError(
+            f"PlannedAgent plans continuous actions: the agent's action space is {agent.action_space}, not a Box."
+        )
+    if not isinstance(agent.observation_space, spaces.Box) or len(agent.observation_space.shape) != 1:
+        raise ValueError(
+            f"PlannedAgent needs flat Box observations (the model predicts them); got {agent.observation_space}."
+        )
+    if agent.get_vec_normalize_env() is not None:
+        raise ValueError(
+            "PlannedAgent: the agent was trained with VecNormalize; its replay buffer holds raw observations while "
+            "its policy sees normalised ones, so a model fitted on the buffer would not match the policy."
+        )
+
+
+def _env_id_of(env: Any) -> str | None:
+    """The gymnasium id of a (vectorised) env, for saving: ``None`` when it has no spec."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    try:
+        spec = env.get_attr("spec", indices=[0])[0] if isinstance(env, VecEnv) else env.spec
+    except AttributeError:
+        return None
+    return getattr(spec, "id", None)
+
+
+def _ensemble_config(ensemble: ProbabilisticEnsemble) -> dict[str, Any]:
+    """The constructor arguments of ``ensemble`` (for saving it with its state dict)."""
+    if type(ensemble.activation) is not th.nn.SiLU:
+        raise ValueError("PlannedAgent.save: only ensembles with the default SiLU activation can be saved.")
+    config = {name: getattr(ensemble, name) for name in _ENSEMBLE_FIELDS}
+    config["weight_decays"] = list(config["weight_decays"])
+    config["hidden_sizes"] = [layer.out_features for layer in ensemble.hidden_layers]
+    return {"obs_dim": ensemble.obs_dim, "action_dim": ensemble.action_dim, **config}
+
+
+def transitions_from_buffer(
+    buffer: ReplayBuffer, device: th.device | str = "cpu", n_transitions: int | None = None
+) -> TransitionBatch:
+    """
+    The valid transitions of an SB3 replay buffer, in the order they were stored.
+
+    :param buffer: An SB3 :class:`ReplayBuffer` (``optimize_memory_usage=False``).
+    :param device: Device of the returned tensors.
+    :param n_transitions: Keep only the first ``n_transitions`` (the paper's "model fitted on the first k
+        transitions"); ``None`` keeps them all.
+    :return: The transitions (non-finite or absurd rows left out).
+    """
+    if buffer.full:
+        raise ValueError(
+            "PlannedAgent: the replay buffer has wrapped around, so it no longer holds the first transitions."
+        )
+    data = RealBufferView(buffer, device, max_abs=1e6).all()
+    if n_transitions is not None:
+        data = TransitionBatch(*(t[:n_transitions] for t in data))
+    return data
+
+
+class PlannedAgent:
+    """
+    A trained SB3 actor-critic that plans its actions with a learned model (D3P by default).
+
+    :param agent: The trained agent: SB3 ``SAC``, ``TD3``, sb3-contrib ``TQC``, ``CrossQ``, or ``POMP``.
+    :param dynamics: A fitted :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble`; ``None`` uses a POMP
+        agent's own ensemble, or fits a new one on ``transitions`` (default: the agent's replay buffer).
+    :param planner: Planner name (``"d3p"``, ``"cem"``, ``"mppi"``, ``"gradient"``, ``"random_shooting"``).
+    :param planner_kwargs: Passed to the planner (e.g. ``n_iterations``, ``n_step_sizes``,
+        ``max_improvement``, ``budget``); ``horizon`` defaults to ``horizon``.
+    :param model_kwargs: :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` arguments for a fitted model
+        (``n_members``, ``n_elites``, ``hidden_sizes``, ``max_epochs``, ...).
+    :param horizon: Plan length H (the critic scores the last step). ``None``: a POMP agent's ``horizon``,
+        else 3 (the paper's Hopper value).
+    :param conservative_coef: Weight of the conservative term ``c * log pi(a_0 | x_0)`` at evaluation
+        (``deterministic=True``), 0.1 as in the authors' evaluation; 0 (with a log line) for deterministic
+        actors (TD3), which have no log-density.
+    :param entropy_bonus: Add ``-alpha log pi`` to every step as in POMP's objective, with the agent's own
+        temperature (agents without a temperature, TD3, get none).
+    :param uncertainty_coef: Penalty on the ensemble's disagreement along the plan (0: off; see
+        ``docs/planning.md``).
+    :param env: The env (or its id) the agent acts in: gives the termination function of the model
+        rollouts. ``None``: the agent's env.
+    :param termination_fn: Explicit ``(obs, act, next_obs) -> bool`` function (overrides the lookup).
+    :param transitions: What to fit the model on when ``dynamics`` is ``None``: an SB3 ``ReplayBuffer`` or
+        ``(obs, actions, rewards, next_obs)`` arrays with actions in the agent's ``[-1, 1]`` space.
+    :param n_transitions: Fit on the first ``n_transitions`` only.
+    :param min_transitions: Refuse to fit on fewer valid transitions than this.
+    :param progress_bar: Show the model fit's epochs with a progress bar.
+    :param seed: Seed of the model fit's split and minibatch orders (``None``: torch's global RNG).
+    """
+
+    def __init__(
+        self,
+        agent: BaseAlgorithm,
+        dynamics: ProbabilisticEnsemble | None = None,
+        *,
+        planner: str = "d3p",
+        planner_kwargs: dict[str, Any] | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        horizon: int | None = None,
+        conservative_coef: float = 0.1,
+        entropy_bonus: bool = True,
+        uncertainty_coef: float = 0.0,
+        env: Any = None,
+        termination_fn: Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor] | None = None,
+        transitions: ReplayBuffer | tuple[Any, Any, Any, Any] | None = None,
+        n_transitions: int | None = None,
+        min_transitions: int = MIN_TRANSITIONS,
+        progress_bar: bool = True,
+        seed: int | None = None,
+    ) -> None:
+        _check_spaces(agent)
+        self.kind = _agent_kind(agent)
+        if conservative_coef < 0 or uncertainty_coef < 0:
+            raise ValueError("conservative_coef and uncertainty_coef must be >= 0.")
+        self.agent = agent
+        self.agent_path: str | None = None
+        self.device = agent.device
+        self.obs_dim = int(agent.observation_space.shape[0])
+        self.action_dim = int(agent.action_space.shape[0])
+        self.horizon = int(horizon if horizon is not None else getattr(agent, "horizon", 3))
+        self.planner_name = planner
+        self.planner_kwargs = dict(planner_kwargs or {})
+        self.model_kwargs = dict(model_kwargs or {})
+        self.conservative_coef = float(conservative_coef)
+        self.entropy_bonus = bool(entropy_bonus)
+        self.uncertainty_coef = float(uncertainty_coef)
+        if self.kind == "deterministic" and (self.conservative_coef or self.entropy_bonus):
+            logger.info(
+                "PlannedAgent: %s has a deterministic actor (no log-density): the conservative term and the entropy "
+                "bonus are off.",
+                type(agent).__name__,
+            )
+            self.conservative_coef, self.entropy_bonus = 0.0, False
+        self.env_id = env if isinstance(env, str) else None
+        self.termination_fn = termination_fn if termination_fn is not None else self._lookup_termination(env)
+        self.planner: BasePlanner = make_planner(planner, **{"horizon": self.horizon, **self.planner_kwargs})
+        self.fit_info: EnsembleFitInfo | None = None
+        self.n_fallback_total = 0
+        if dynamics is None and getattr(agent.policy, "dynamics", None) is not None and transitions is None:
+            dynamics = agent.policy.dynamics  # a POMP agent plans with its own model
+        if dynamics is None:
+            self.fit_dynamics(transitions, n_transitions, min_transitions, progress_bar, seed)
+        else:
+            self._set_dynamics(dynamics)
+
+    # ------------------------------------------------------------------ set-up
+    def _lookup_termination(self, env: Any) -> Callable | None:
+        import gymnasium as gym
+
+        from sb3_pomp.termination import termination_fn_for_env
+
+        source = env if env is not None else self.agent.get_env()
+        if source is None:
+            raise ValueError(
+                "PlannedAgent needs the env (or its id) to look up the termination function of the model rollouts: "
+                "pass env='Hopper-v5' (or termination_fn=fn)."
+            )
+        made = isinstance(source, str)
+        if made:
+            self.env_id = source
+            source = gym.make(source)
+        else:
+            self.env_id = _env_id_of(source)
+        try:
+            fn = termination_fn_for_env(source)
+        finally:
+            if made:
+                source.close()
+        if fn is None:
+            raise ValueError(
+                f"PlannedAgent: no termination function is known for {self.env_id or source}; pass "
+                "termination_fn=fn with fn(obs, action, next_obs) -> bool tensor (never_terminates from "
+                "sb3_pomp.termination if the env cannot terminate)."
+            )
+        return fn
+
+    def _new_ensemble(self) -> ProbabilisticEnsemble:
+        kwargs = dict(self.model_kwargs)
+        kwargs.pop("obs_dim", None), kwargs.pop("action_dim", None)
+        return ProbabilisticEnsemble(self.obs_dim, self.action_dim, **kwargs).to(self.device)
+
+    def _set_dynamics(self, dynamics: ProbabilisticEnsemble) -> None:
+        if (dynamics.obs_dim, dynamics.action_dim) != (self.obs_dim, self.action_dim):
+            raise ValueError(
+                f"PlannedAgent: the model predicts {dynamics.obs_dim}-dim observations from {dynamics.action_dim}-dim "
+                f"actions, the agent has {self.obs_dim} and {self.action_dim}: not a model of this agent's env."
+            )
+        if not dynamics.is_fitted:
+            raise ValueError("PlannedAgent: the dynamics model has never been fitted; fit it (or pass dynamics=None).")
+        self.dynamics = dynamics.to(self.device)
+
+    def fit_dynamics(
+        self,
+        transitions: ReplayBuffer | tuple[Any, Any, Any, Any] | None = None,
+        n_transitions: int | None = None,
+        min_transitions: int = MIN_TRANSITIONS,
+        progress_bar: bool = True,
+        seed: int | None = None,
+    ) -> EnsembleFitInfo:
+        """
+        Fit the ensemble (MBPO's early-stopping rule) on ``transitions`` (default: the agent's replay buffer).
+
+        :return: What the fit did (epochs, holdout MSE, elites, seconds).
+        """
+        data = self._transitions(transitions, n_transitions)
+        n = int(data.observations.shape[0])
+        if n < min_transitions:
+            raise ValueError(
+                f"PlannedAgent: {n} valid transitions to fit the model on, fewer than min_transitions={min_transitions}"
+                ". Load the agent's replay buffer (agent.load_replay_buffer(...); the zoo saves it with "
+                "--save-replay-buffer) or pass transitions=."
+            )
+        ensemble = getattr(self, "dynamics", None)
+        ensemble = self._new_ensemble() if ensemble is None else ensemble
+        generator = th.Generator().manual_seed(seed) if seed is not None else None
+        bar = _EpochBar(n) if progress_bar else None
+        try:
+            info = ensemble.fit(
+                data.observations,
+                data.actions,
+                data.rewards,
+                data.next_observations,
+                generator=generator,
+                epoch_callback=bar.update if bar else None,
+            )
+        finally:
+            if bar:
+                bar.close()
+        if not ensemble.is_fitted:
+            raise RuntimeError(f"PlannedAgent: the model fit failed: {info.message}")
+        self.fit_info = info
+        self._set_dynamics(ensemble)
+        logger.info(
+            "PlannedAgent: model fitted on %d transitions in %d epochs (%.1f s), holdout MSE %.4g",
+            n,
+            info.epochs,
+            info.seconds,
+            info.holdout_mse,
+        )
+        return info
+
+    def _transitions(self, transitions: Any, n_transitions: int | None) -> TransitionBatch:
+        if transitions is None:
+            transitions = getattr(self.agent, "replay_buffer", None)
+            if transitions is None or transitions.size() == 0:
+                raise ValueError(
+                    "PlannedAgent: the agent's replay buffer is empty (a loaded agent has none): load it with "
+                    "agent.load_replay_buffer(path), or pass transitions= or a fitted dynamics=."
+                )
+        if isinstance(transitions, ReplayBuffer):
+            return transitions_from_buffer(transitions, self.device, n_transitions)
+        obs, actions, rewards, next_obs = (th.as_tensor(np.asarray(x), dtype=th.float32) for x in transitions)
+        if obs.shape[-1] != self.obs_dim or actions.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"PlannedAgent: transitions hold {obs.shape[-1]}-dim observations and {actions.shape[-1]}-dim "
+                f"actions, the agent has {self.obs_dim} and {self.action_dim}."
+            )
+        batch = TransitionBatch(obs, actions, rewards.reshape(-1), next_obs, th.zeros(obs.shape[0]))
+        if n_transitions is not None:
+            batch = TransitionBatch(*(t[:n_transitions] for t in batch))
+        return TransitionBatch(*(t.to(self.device) for t in batch))
+
+    # ------------------------------------------------------------------ the planning problem
+    def _temperature(self) -> float:
+        if not self.entropy_bonus:
+            return 0.0
+        log_ent_coef = getattr(self.agent, "log_ent_coef", None)
+        if log_ent_coef is not None:
+            return float(th.exp(log_ent_coef.detach()).reshape(-1)[0])
+        ent_coef = getattr(self.agent, "ent_coef_tensor", None)
+        return float(ent_coef) if ent_coef is not None else 0.0
+
+    def terminal_value(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The agent's own state-action value ``[B]``: min over twin critics; TQC: mean of the kept quantiles."""
+        critic = self.agent.policy.critic
+        if self.kind == "tqc":
+            quantiles = critic(obs, actions).reshape(obs.shape[0], -1)
+            n_kept = critic.quantiles_total - self.agent.top_quantiles_to_drop_per_net * critic.n_critics
+            return th.sort(quantiles, dim=1).values[:, :n_kept].mean(dim=1)
+        if hasattr(critic, "q_values"):  # POMP's batched critic
+            return critic.q_values(obs, actions).min(dim=0).values
+        return th.cat(critic(obs, actions), dim=1).min(dim=1).values
+
+    def problem(self, deterministic: bool) -> PlanningProblem:
+        """The planning problem of the current model, critic and actor."""
+        actor = self.agent.policy.actor
+        gaussian = self.kind != "deterministic"
+
+        def proposal(obs: th.Tensor) -> th.Tensor:
+            return actor(obs, deterministic=deterministic) if gaussian else actor(obs)
+
+        def log_prob(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+            return squashed_gaussian_log_prob(actor, obs, actions)
+
+        if self.uncertainty_coef > 0:
+            dynamics = self.dynamics.step_elite_mean_with_disagreement
+        else:
+            dynamics = self.dynamics.step_elite_mean
+        return PlanningProblem(
+            dynamics=dynamics,
+            terminal_value=self.terminal_value,
+            proposal=proposal,
+            gamma=float(self.agent.gamma),
+            termination=self.termination_fn,
+            log_prob=log_prob if gaussian else None,
+            conservative_coef=self.conservative_coef if deterministic else 0.0,
+            entropy_coef=self._temperature(),
+            uncertainty_coef=self.uncertainty_coef,
+        )
+
+    def plan(self, obs: th.Tensor, deterministic: bool = True, n_iterations: int | None = None) -> PlanResult:
+        """
+        Plan from a batch of observations ``[B, n]`` (a tensor on the agent's device).
+
+        :param n_iterations: Planner iterations for this call (``None``: the planner's own setting).
+        """
+        self.agent.policy.set_training_mode(False)
+        planner = self.planner
+        saved = getattr(planner, "n_iterations", None)
+        if n_iterations is not None:
+            if saved is None:
+                raise ValueError(f"{type(planner).__name__} has no n_iterations to set per call.")
+            planner.n_iterations = int(n_iterations)
+        try:
+            with self.dynamics.frozen_elites():
+                result = planner.plan(obs, self.problem(deterministic), deterministic=deterministic)
+        finally:
+            if n_iterations is not None:
+                planner.n_iterations = saved
+        n_fallback = int(result.n_fallback)
+        if n_fallback:
+            self.n_fallback_total += n_fallback
+            logger.warning(
+                "PlannedAgent: %d observation(s) fell back to the policy action (non-finite plan).", n_fallback
+            )
+        return result
+
+    # ------------------------------------------------------------------ SB3 interface
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        The planned action for an observation (or a batch), with SB3's ``predict`` signature and shapes.
+
+        :param observation: ``[n]`` or ``[B, n]``.
+        :param state: Unused (no recurrent state); returned as is.
+        :param episode_start: Unused.
+        :param deterministic: Evaluation mode: the policy's mean plan, the conservative term, argmax over the
+            planner's candidates. Otherwise a sampled initial plan and the planner's stochastic selection.
+        :return: The action in the env's units, and ``state``.
+        """
+        policy = self.agent.policy
+        obs, vectorized = policy.obs_to_tensor(observation)
+        actions = self.plan(obs.float(), deterministic=deterministic).first_action.detach().cpu().numpy()
+        actions = actions.reshape((-1, *self.agent.action_space.shape))
+        if policy.squash_output:
+            actions = policy.unscale_action(actions)
+        actions = np.clip(actions, self.agent.action_space.low, self.agent.action_space.high)
+        if not vectorized:
+            actions = actions.squeeze(axis=0)
+        return actions, state
+
+    @property
+    def observation_space(self) -> spaces.Space:
+        return self.agent.observation_space
+
+    @property
+    def action_space(self) -> spaces.Space:
+        return self.agent.action_space
+
+    def get_env(self) -> Any:
+        return self.agent.get_env()
+
+    # ------------------------------------------------------------------ persistence
+    def _settings(self) -> dict[str, Any]:
+        return {
+            "format": SAVE_FORMAT,
+            "agent_class": f"{type(self.agent).__module__}:{type(self.agent).__qualname__}",
+            "agent_path": self.agent_path,
+            "planner": self.planner_name,
+            "planner_kwargs": self.planner_kwargs,
+            "model_kwargs": self.model_kwargs,
+            "horizon": self.horizon,
+            "conservative_coef": self.conservative_coef,
+            "entropy_bonus": self.entropy_bonus,
+            "uncertainty_coef": self.uncertainty_coef,
+            "env_id": self.env_id,
+            "ensemble": _ensemble_config(self.dynamics),
+        }
+
+    def save(self, path: str | pathlib.Path, agent_path: str | pathlib.Path | None = None) -> None:
+        """
+        Save the fitted model and the planning settings in one zip.
+
+        The agent is referenced by the path of its zip (``agent_path``, or the one it was loaded from by
+        :meth:`load`); without one, the agent itself is stored inside the file. A custom ``termination_fn``
+        is not saved (pass it again to :meth:`load`).
+
+        :param path: Target file (``.zip`` is appended when missing).
+        :param agent_path: The agent's own zip, to reference instead of embedding the agent.
+        """
+        path = pathlib.Path(path)
+        if path.suffix != ".zip":
+            path = path.with_suffix(".zip")
+        if agent_path is not None:
+            self.agent_path = str(pathlib.Path(agent_path).resolve())
+        settings = self._settings()
+        model = io.BytesIO()
+        th.save({k: v.cpu() for k, v in self.dynamics.state_dict().items()}, model)
+        tmp = path.with_name(path.name + ".tmp")
+        with zipfile.ZipFile(tmp, "w") as archive:
+            archive.writestr("planned_agent.json", json.dumps(settings, indent=1))
+            archive.writestr("dynamics.pth", model.getvalue())
+            if self.agent_path is None:
+                agent_zip = io.BytesIO()
+                self.agent.save(agent_zip)
+                archive.writestr("agent.zip", agent_zip.getvalue())
+        tmp.replace(path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | pathlib.Path,
+        agent: BaseAlgorithm | None = None,
+        device: th.device | str = "auto",
+        **kwargs: Any,
+    ) -> PlannedAgent:
+        """
+        Load a :meth:`save`'d planner: the fitted model, the settings, and the agent (from ``agent`` if given,
+        else from the referenced or embedded zip).
+
+        :param kwargs: Overrides of the saved settings (e.g. ``planner_kwargs``, ``termination_fn``, ``env``).
+        """
+        import importlib
+
+        with zipfile.ZipFile(path) as archive:
+            settings = json.loads(archive.read("planned_agent.json"))
+            state = th.load(io.BytesIO(archive.read("dynamics.pth")), weights_only=True)
+            embedded = archive.read("agent.zip") if "agent.zip" in archive.namelist() else None
+        if settings.get("format") != SAVE_FORMAT:
+            raise ValueError(f"PlannedAgent.load: {path} has format {settings.get('format')}, expected {SAVE_FORMAT}.")
+        agent_path = settings["agent_path"]
+        if agent is None:
+            module, _, name = settings["agent_class"].partition(":")
+            agent_cls = getattr(importlib.import_module(module), name)
+            if embedded is not None:
+                with tempfile.TemporaryDirectory() as tmp:
+                    file = pathlib.Path(tmp) / "agent.zip"
+                    file.write_bytes(embedded)
+                    agent = agent_cls.load(file, device=device)
+            elif agent_path is not None and pathlib.Path(agent_path).exists():
+                agent = agent_cls.load(agent_path, device=device)
+            else:
+                raise FileNotFoundError(
+                    f"PlannedAgent.load: the agent zip {agent_path} referenced by {path} is missing; pass agent=."
+                )
+        config = dict(settings["ensemble"])
+        obs_dim, action_dim = config.pop("obs_dim"), config.pop("action_dim")
+        ensemble = ProbabilisticEnsemble(obs_dim, action_dim, **config)
+        ensemble.load_state_dict(state)
+        options = {
+            key: settings[key]
+            for key in ("planner", "planner_kwargs", "model_kwargs", "horizon", "conservative_coef")
+            + ("entropy_bonus", "uncertainty_coef")
+        }
+        options["env"] = settings["env_id"]
+        options.update(kwargs)
+        planned = cls(agent, ensemble.to(agent.device), **options)
+        planned.agent_path = agent_path
+        return planned
+
+
+class _EpochBar:
+    """A tqdm bar over the model fit's epochs (their number is set by early stopping, so the bar counts up)."""
+
+    def __init__(self, n_transitions: int) -> None:
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(desc=f"fitting the model on {n_transitions} transitions", unit="epoch")
+
+    def update(self, epoch: int, holdout_mse: float) -> None:
+        self.bar.set_postfix(holdout_mse=f"{holdout_mse:.4g}")
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
