@@ -1,8 +1,9 @@
 """
 The paper's Fig. 4 study with real returns: D3P on top of fixed SB3 SAC policies on Hopper-v5.
 
-The policies are snapshots of one SAC run (the learning study's ``sac`` seed 0, ``benchmarks/study.py``),
-picked by their evaluation return; the models are ensembles fitted on the first 10k, 30k and 100k
+The policies are snapshots of one SAC run (the learning study's ``sac`` seed 0, ``benchmarks/study.py``,
+forked at 100k steps into the study ``hopper_sac_long`` and trained on toward 300k), picked by their
+evaluation return; the models are ensembles fitted on the first 10k, 30k and 100k
 transitions of that run's replay buffer (Fig. 4a's "model ik"). Every row plays the same episode seeds with
 the policy alone and with the planner, so the improvement is paired by seed.
 
@@ -10,6 +11,7 @@ the policy alone and with the planner, so the improvement is paired by seed.
     python -m benchmarks.offline_planning run --grid a    # Fig. 4a: every policy x model, D3P default, 20 episodes
     python -m benchmarks.offline_planning run --grid b    # Fig. 4b/c + baselines: best policy, paper settings
     python -m benchmarks.offline_planning report
+    python -m benchmarks.offline_planning latency    # the wrapper's decision cost vs POMP.predict
 
 Rows are resumable: each finished episode is appended to the CSV at once, and a restarted run skips the
 (row, seed) pairs already there. Results: ``benchmarks/results/offline_planning_Hopper-v5.csv`` (+ PNG,
@@ -30,7 +32,10 @@ from typing import Any
 from benchmarks.common import RESULTS, machine_info
 
 ENV_ID = "Hopper-v5"
-STUDY_STEM = f"{ENV_ID}_sac_0"
+#: The SAC run (``python -m benchmarks.study ... --study hopper_sac_long``): the learning study's sac_0 forked at
+#: 100k steps and trained on toward 300k with a buffer that never wraps.
+STUDY_STEM = f"{ENV_ID}_sac_long_0"
+STUDY_CSV = f"long_{ENV_ID}_sac_0.csv"
 MODEL_SIZES = (10_000, 30_000, 100_000)
 COLUMNS = ["row", "policy_step", "policy_train_return", "model", "planner", "seed", "policy", "planned", "planner_s"]
 #: The paper's D3P (Table 1, Hopper): 10 iterations x 64 step sizes, clip 0.025, Delta_max 20.
@@ -59,7 +64,7 @@ def checkpoints_dir() -> Path:
 
 def policy_snapshots() -> dict[int, float]:
     """Snapshot step -> the study's 10-episode evaluation return at that step (policy alone)."""
-    rows = list(csv.DictReader((RESULTS / f"learning_{STUDY_STEM}.csv").open()))
+    rows = list(csv.DictReader((RESULTS / STUDY_CSV).open()))
     returns = {int(r["timestep"]): float(r["mean_return"]) for r in rows if r["decision"] == "policy"}
     return {
         int(p.name.split("_")[-2]): returns.get(int(p.name.split("_")[-2]), math.nan)
@@ -285,11 +290,59 @@ def report() -> Path:
     return png
 
 
+def latency(n_calls: int = 200) -> list[dict[str, Any]]:
+    """
+    Decision cost of the wrapper vs POMP's own ``predict`` with the same model and horizon (D3P default).
+
+    The model is the learning study's POMP seed-0 ensemble (its latest checkpoint); the wrapper is timed on
+    that POMP agent and on the SAC snapshot, interleaved call by call with POMP's ``predict`` on the same
+    observations; medians over ``n_calls``.
+    """
+    import numpy as np
+    from stable_baselines3 import SAC
+
+    from sb3_pomp import POMP
+    from sb3_pomp.planned import PlannedAgent
+
+    meta = json.loads((checkpoints_dir() / f"{ENV_ID}_pomp_0_resume.json").read_text())
+    pomp = POMP.load(checkpoints_dir() / f"{ENV_ID}_pomp_0_resume_{meta['timestep']}.zip", device="cpu")
+    pomp.load_replay_buffer(checkpoints_dir() / f"{ENV_ID}_pomp_0_resume_{meta['timestep']}.pkl")
+    pomp.set_planner("d3p", max_improvement=20.0)
+    sac = SAC.load(checkpoints_dir() / f"{STUDY_STEM}_{max(policy_snapshots())}_steps.zip", device="cpu")
+    contenders = {
+        "POMP.predict": pomp,
+        "PlannedAgent(POMP)": PlannedAgent(pomp, planner_kwargs=dict(max_improvement=20.0), env=ENV_ID),
+        "PlannedAgent(SAC, POMP's model)": PlannedAgent(
+            sac, pomp.policy.dynamics, horizon=pomp.horizon, planner_kwargs=dict(max_improvement=20.0), env=ENV_ID
+        ),
+    }
+    rng = np.random.default_rng(0)
+    observations = pomp.replay_buffer.observations[rng.integers(0, meta["timestep"], n_calls), 0]
+    times: dict[str, list[float]] = {name: [] for name in contenders}
+    for obs in observations:
+        for name, agent in contenders.items():
+            start = time.perf_counter()
+            agent.predict(obs, deterministic=True)
+            times[name].append(time.perf_counter() - start)
+    base = float(np.median(times["POMP.predict"]))
+    rows = []
+    for name, values in times.items():
+        ms = float(np.median(values)) * 1000
+        rows.append(dict(contender=name, median_ms=round(ms, 2), ratio_to_pomp=round(ms / 1000 / base, 3)))
+        print(rows[-1], flush=True)
+    path = RESULTS / f"offline_planning_latency_{ENV_ID}.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
 def main() -> None:
     import torch as th
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["fit", "run", "report", "policies"])
+    parser.add_argument("command", choices=["fit", "run", "report", "policies", "latency"])
     parser.add_argument("--grid", choices=["a", "b"], default="a")
     parser.add_argument("--rows", help="only these rows (comma-separated names)")
     parser.add_argument("--threads", type=int, default=1)
@@ -299,7 +352,7 @@ def main() -> None:
         report()
         return
     info = machine_info()
-    info["study_commit"] = json.loads((RESULTS / "study_hopper_machine.json").read_text())["commit"]
+    info["sac_run_commit"] = json.loads((RESULTS / "study_hopper_sac_long_machine.json").read_text())["commit"]
     (RESULTS / "offline_planning_machine.json").write_text(json.dumps(info, indent=2) + "\n")
     snapshots = policy_snapshots()
     if args.command == "policies":
@@ -309,6 +362,9 @@ def main() -> None:
         return
     if args.command == "fit":
         fit_models()
+        return
+    if args.command == "latency":
+        latency()
         return
     policies = pick_policies(snapshots)
     rows = grid_a(policies) if args.grid == "a" else grid_b(policies[-1])

@@ -9,6 +9,7 @@ commit, checkpointed after every evaluation, resumed with one command, reported 
     python -m benchmarks.study stop   --study hopper            # stop the lanes (resumable at once)
     python -m benchmarks.study report --study hopper            # PNG, table every 10k steps, wall cost
     python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # one run, foreground
+    python -m benchmarks.study fork --study hopper_sac_long --from-study hopper --from-run sac_0   # go on longer
 
 Arms (all at the same evaluation protocol):
 
@@ -71,10 +72,13 @@ class RunSpec:
     arm: str
     seed: int
     steps: int
+    #: Distinguishes runs of the same arm and seed outside the learning study (e.g. ``"long"``).
+    tag: str = ""
+    buffer_size: int = 100_000
 
     @property
     def name(self) -> str:
-        return f"{self.arm}_{self.seed}"
+        return f"{self.arm}_{self.tag}_{self.seed}" if self.tag else f"{self.arm}_{self.seed}"
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,11 @@ _STEPS = {"pomp": 30_000, "maac": 30_000, "sac": 100_000, "crossq": 30_000}
 STUDIES = {
     "hopper": Study("hopper", "Hopper-v5", _interleave(_STEPS, _SEEDS, _ORDER)),
     "halfcheetah": Study("halfcheetah", "HalfCheetah-v5", _interleave(_STEPS, _SEEDS, _ORDER)),
+    # The fixed policies of the offline planning study (issue 12): SAC seed 0 on toward 300k steps, forked
+    # from the learning study's sac_0 (identical up to its 100k: a buffer that never wraps samples the same).
+    "hopper_sac_long": Study(
+        "hopper_sac_long", "Hopper-v5", (RunSpec("sac", 0, 300_000, tag="long", buffer_size=300_000),)
+    ),
 }
 
 
@@ -145,7 +154,7 @@ def pomp_hyperparams(env_id: str) -> dict[str, Any]:
     return entry
 
 
-def make_agent(arm: str, env_id: str, env: Any, seed: int) -> Any:
+def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BUFFER_SIZE) -> Any:
     """A fresh agent of ``arm`` on ``env`` (see the module docstring)."""
     if arm in ("pomp", "maac"):
         from sb3_pomp import POMP
@@ -155,7 +164,7 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int) -> Any:
             kwargs["planner"], kwargs["planner_kwargs"] = None, None
         kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None)
         policy = kwargs.pop("policy", "MlpPolicy")
-        return POMP(policy, env, seed=seed, **{**kwargs, "buffer_size": BUFFER_SIZE})
+        return POMP(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
     if arm in ("sac", "crossq"):
         if arm == "sac":
             from stable_baselines3 import SAC as cls  # noqa: N813
@@ -167,7 +176,7 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int) -> Any:
         if unsupported:
             raise ValueError(f"the zoo's {arm} entry for {env_id} sets {unsupported}, which this runner does not apply")
         policy = kwargs.pop("policy", "MlpPolicy")
-        return cls(policy, env, seed=seed, **{**kwargs, "buffer_size": BUFFER_SIZE})
+        return cls(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
     raise ValueError(f"unknown arm {arm!r}; choose from {ARMS}")
 
 
@@ -256,11 +265,13 @@ class RunPaths:
 
     @property
     def stem(self) -> str:
-        return f"{self.env_id}_{self.run.arm}_{self.run.seed}"
+        return f"{self.env_id}_{self.run.name}"
 
     @property
     def csv(self) -> Path:
-        return self.results / f"learning_{self.stem}.csv"
+        # Tagged runs are not learning-study arms: their CSVs stay out of the study's report.
+        prefix = self.run.tag if self.run.tag else "learning"
+        return self.results / f"{prefix}_{self.env_id}_{self.run.arm}_{self.run.seed}.csv"
 
     @property
     def meta(self) -> Path:
@@ -310,10 +321,55 @@ def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any) -> Any:
     cls = _agent_class(paths.run.arm)
     model = cls.load(paths.at(t, ".zip"), env=env, device="cpu", force_reset=False)
     model.load_replay_buffer(paths.at(t, ".pkl"))
+    model.buffer_size = model.replay_buffer.buffer_size  # a forked run may have an enlarged buffer
     extra = pickle.loads(paths.at(t, ".state.pkl").read_bytes())
     restore_env_state(model.get_env(), extra["env"])
     _restore_rng(extra["rng"], model.action_space)
     return model
+
+
+def _agent_args(spec: RunSpec, env_id: str, env: Any) -> dict[str, Any]:
+    return dict(arm=spec.arm, env_id=env_id, env=env, seed=spec.seed, buffer_size=spec.buffer_size)
+
+
+def fork(source: RunPaths, target: RunPaths) -> None:
+    """
+    Start ``target`` from ``source``'s latest checkpoint, with the replay buffer enlarged to the target's
+    ``buffer_size`` (a run whose buffer never wrapped samples exactly as it would have with the larger one),
+    and ``source``'s policy snapshots copied along.
+    """
+    import shutil
+
+    import numpy as np
+    from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+
+    meta = read_meta(source)
+    if meta is None:
+        raise SystemExit(f"{source.stem} has no checkpoint to fork")
+    if read_meta(target) is not None:
+        raise SystemExit(f"{target.stem} exists already")
+    t = int(meta["timestep"])
+    target.checkpoints.mkdir(parents=True, exist_ok=True)
+    buffer = load_from_pkl(source.at(t, ".pkl"))
+    if buffer.full:
+        raise SystemExit(f"{source.stem}'s buffer has wrapped: it cannot be enlarged exactly")
+    size = target.run.buffer_size
+    for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        old = getattr(buffer, key)
+        new = np.zeros((size, *old.shape[1:]), dtype=old.dtype)
+        new[: buffer.pos] = old[: buffer.pos]
+        setattr(buffer, key, new)
+    buffer.buffer_size = size
+    save_to_pkl(target.at(t, ".pkl"), buffer)
+    shutil.copyfile(source.at(t, ".zip"), target.at(t, ".zip"))
+    shutil.copyfile(source.at(t, ".state.pkl"), target.at(t, ".state.pkl"))
+    for snapshot in source.checkpoints.glob(f"{source.stem}_*_steps.zip"):
+        step = int(snapshot.name[len(source.stem) + 1 :].split("_")[0])
+        shutil.copyfile(snapshot, target.snapshot(step))
+    meta = {**meta, "steps": target.run.steps, "forked_from": source.stem}
+    _atomic_write_bytes(target.meta, (json.dumps(meta, indent=1) + "\n").encode())
+    write_csv(target.csv, meta["rows"])
+    print(f"forked {source.stem} at t={t} into {target.stem} (buffer {size})")
 
 
 def run(
@@ -350,7 +406,7 @@ def run(
         model = _load_checkpoint(paths, meta, env)
         print(f"resumed {paths.stem} at t={meta['timestep']} ({meta['train_wall_s']:.0f} s of training)", flush=True)
     else:
-        model = (make or make_agent)(spec.arm, env_id, env, spec.seed)
+        model = make(spec.arm, env_id, env, spec.seed) if make else make_agent(**_agent_args(spec, env_id, env))
         meta = {"timestep": 0, "train_wall_s": 0.0, "eval_wall_s": 0.0, "rows": [], "steps": spec.steps}
         print(f"started {paths.stem}", flush=True)
     print(f"code: sb3_pomp from {Path(sb3_pomp.__file__).parent}, torch threads {th.get_num_threads()}", flush=True)
@@ -422,6 +478,7 @@ def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: lis
                 continue
             command = [sys.executable, "-m", "benchmarks.study", "run", "--env", study.env_id, "--arm", spec.arm]
             command += ["--seed", str(spec.seed), "--steps", str(spec.steps), "--threads", str(threads)]
+            command += ["--tag", spec.tag, "--buffer-size", str(spec.buffer_size)]
             command += ["--results", str(results), "--checkpoints", str(checkpoints)]
             with paths.log.open("a") as log:
                 log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
@@ -587,7 +644,7 @@ def _cost_table(df: Any) -> Any:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["start", "resume", "status", "stop", "report", "run", "lane"])
+    parser.add_argument("command", choices=["start", "resume", "status", "stop", "report", "run", "lane", "fork"])
     parser.add_argument("--study", choices=sorted(STUDIES), default="hopper")
     parser.add_argument("--jobs", type=int, default=2, help="lanes (background processes), one per core")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
@@ -595,6 +652,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--arm", choices=ARMS, help="run: arm")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, help="run: env-step budget")
+    parser.add_argument("--tag", default="", help="run: tag of a run outside the learning study")
+    parser.add_argument("--buffer-size", type=int, default=BUFFER_SIZE, help="run: replay buffer size")
+    parser.add_argument("--from-study", help="fork: the study whose run is forked into --study's first run")
+    parser.add_argument("--from-run", help="fork: that run's name, e.g. sac_0")
     parser.add_argument("--runs", help="start/resume/lane: only these runs, e.g. 'sac_0,pomp_0' (default: all)")
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--checkpoints", type=Path, default=None)
@@ -609,6 +670,16 @@ def main(argv: list[str] | None = None) -> None:
         stop(study)
     elif args.command == "report":
         report(study, args.results)
+    elif args.command == "fork":
+        if not args.from_study or not args.from_run:
+            parser.error("fork needs --from-study and --from-run")
+        source_study = STUDIES[args.from_study]
+        (source_spec,) = [r for r in source_study.runs if r.name == args.from_run]
+        checkpoints = args.checkpoints or default_checkpoints()
+        fork(
+            RunPaths(args.results, checkpoints, source_study.env_id, source_spec),
+            RunPaths(args.results, checkpoints, study.env_id, study.runs[0]),
+        )
     elif args.command == "lane":
         lane(study, args.results, args.checkpoints or default_checkpoints(), args.threads, only)
     else:
@@ -617,7 +688,8 @@ def main(argv: list[str] | None = None) -> None:
         import torch as th
 
         th.set_num_threads(args.threads)
-        run(args.env, RunSpec(args.arm, args.seed, args.steps), args.results, args.checkpoints)
+        spec = RunSpec(args.arm, args.seed, args.steps, args.tag, args.buffer_size)
+        run(args.env, spec, args.results, args.checkpoints)
 
 
 if __name__ == "__main__":
