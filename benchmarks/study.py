@@ -496,7 +496,7 @@ def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] |
     if start or not mf.exists():
         info = machine_info()
         if info["commit"].endswith("+uncommitted"):
-            raise SystemExit("commit the code first: a study runs from a fixed commit")
+            print("note: uncommitted changes in this checkout are not part of the study (it runs HEAD's code)")
         commit = subprocess.check_output(["git", "-C", str(REPO), "rev-parse", "HEAD"], text=True).strip()
         info.update(study=study.name, env=study.env_id, commit=commit, started=time.strftime("%Y-%m-%d %H:%M"))
         info["torch_threads"] = str(threads)
