@@ -154,6 +154,14 @@ def pomp_hyperparams(env_id: str) -> dict[str, Any]:
     return entry
 
 
+def study_env_kwargs(env_id: str) -> dict[str, Any]:
+    """
+    The env options of ``pomp.yml`` for ``env_id`` (e.g. MBPO's truncated Ant/Humanoid observations), applied
+    to every arm's training and evaluation envs so that all arms learn the same task.
+    """
+    return dict(pomp_hyperparams(env_id).get("env_kwargs") or {})
+
+
 def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BUFFER_SIZE) -> Any:
     """A fresh agent of ``arm`` on ``env`` (see the module docstring)."""
     if arm in ("pomp", "maac"):
@@ -399,8 +407,9 @@ def run(
     paths = RunPaths(results, checkpoints, env_id, spec)
     results.mkdir(parents=True, exist_ok=True)
     checkpoints.mkdir(parents=True, exist_ok=True)
-    env = make_vec_env(env_id, n_envs=1, seed=spec.seed)
-    eval_env = make_vec_env(env_id, n_envs=1, seed=spec.seed + 1000)
+    env_kwargs = study_env_kwargs(env_id)
+    env = make_vec_env(env_id, n_envs=1, seed=spec.seed, env_kwargs=env_kwargs)
+    eval_env = make_vec_env(env_id, n_envs=1, seed=spec.seed + 1000, env_kwargs=env_kwargs)
     meta = read_meta(paths)
     if meta is not None:
         model = _load_checkpoint(paths, meta, env)
@@ -467,11 +476,13 @@ def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: lis
         paths = RunPaths(results, checkpoints, study.env_id, spec)
         if _run_is_done(paths):
             continue
-        with paths.lock.open("w") as lock:
+        with paths.lock.open("a+") as lock:
             try:
                 fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 continue
+            lock.seek(0)
+            lock.truncate()
             lock.write(f"{os.getpid()}\n")
             lock.flush()
             if _run_is_done(paths):

@@ -73,23 +73,43 @@ def _capture_one(env: gym.Env) -> dict[str, Any]:
     return state
 
 
-def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:
-    import mujoco
+def _kind(layer: gym.Env) -> str:
+    """``"Monitor"``, ``"TimeLimit"``, ``"mujoco"`` or ``"stateless"``; a ``TypeError`` for anything else."""
     from gymnasium.envs.mujoco import MujocoEnv
 
-    wrappers = iter(state["wrappers"])
-    for layer in _chain(env):
-        if isinstance(layer, Monitor) or _is(layer, "TimeLimit"):
-            name, fields = next(wrappers, (None, {}))
-            expected = "Monitor" if isinstance(layer, Monitor) else "TimeLimit"
-            if name != expected:
-                raise ValueError(f"restore_env_state: saved wrapper {name}, found {expected}: not the same env.")
-            for key, value in fields.items():
+    if isinstance(layer, Monitor):
+        return "Monitor"
+    if _is(layer, "TimeLimit"):
+        return "TimeLimit"
+    if isinstance(layer, MujocoEnv):
+        return "mujoco"
+    if any(_is(layer, name) for name in _STATELESS):
+        return "stateless"
+    raise TypeError(
+        f"restore_env_state: no exact snapshot for {type(layer).__name__}; only gymnasium MuJoCo envs with the "
+        "standard wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker, SB3's Monitor) are supported."
+    )
+
+
+def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:
+    import mujoco
+
+    layers = _chain(env)
+    kinds = [_kind(layer) for layer in layers]  # refuses unknown wrappers before anything is changed
+    saved = [name for name, _ in state["wrappers"]]
+    found = [kind for kind in kinds if kind in ("Monitor", "TimeLimit")]
+    if saved != found:
+        raise ValueError(f"restore_env_state: the snapshot has wrappers {saved}, this env {found}: not the same env.")
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    simulator = layers[kinds.index("mujoco")]
+    if state["mujoco"].size != mujoco.mj_stateSize(simulator.model, spec):
+        raise ValueError("restore_env_state: the saved simulator state belongs to another model.")
+    fields = iter(f for _, f in state["wrappers"])
+    for layer, kind in zip(layers, kinds):
+        if kind in ("Monitor", "TimeLimit"):
+            for key, value in next(fields).items():
                 setattr(layer, key, copy.deepcopy(value))
-        elif isinstance(layer, MujocoEnv):
-            spec = mujoco.mjtState.mjSTATE_INTEGRATION
-            if state["mujoco"].size != mujoco.mj_stateSize(layer.model, spec):
-                raise ValueError("restore_env_state: the saved simulator state belongs to another model.")
+        elif kind == "mujoco":
             mujoco.mj_setState(layer.model, layer.data, state["mujoco"], spec)
             mujoco.mj_forward(layer.model, layer.data)
             if state["np_random"] is not None:
@@ -126,8 +146,9 @@ def restore_env_state(vec_env: VecEnv, states: list[dict[str, Any]]) -> None:
     """
     Put snapshots taken by :func:`capture_env_state` back into a new env of the same id and wrappers.
 
-    The env must have been reset once (SB3's ``load`` / ``set_env`` does); after this call, stepping it with
-    the same actions gives the same observations, rewards and episode ends as the env that was captured.
+    The env need not have been reset; after this call, stepping it with the same actions gives the same
+    observations, rewards and episode ends as the env that was captured. Nothing is changed when the env's
+    wrappers or simulator do not match the snapshot (``ValueError``) or are not supported (``TypeError``).
 
     :param vec_env: A ``DummyVecEnv`` with as many sub-envs as were captured.
     :param states: What :func:`capture_env_state` returned.

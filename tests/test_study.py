@@ -1,0 +1,601 @@
+"""Learning studies (issue 11): exact env snapshots (sb3_pomp.envstate), resumable runs (benchmarks/study.py)."""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import importlib
+import json
+import math
+import pickle
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import torch as th
+import yaml
+from settings import TINY_POMP_KWARGS, load_benchmark
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+from sb3_pomp import POMP
+from sb3_pomp.envstate import capture_env_state, restore_env_state
+from sb3_pomp.planning.d3p import D3PPlanner
+
+study = load_benchmark("study")
+REPO = Path(__file__).resolve().parents[1]
+ENV = "Hopper-v5"
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def nested_equal(a: Any, b: Any, where: str = "") -> None:
+    """``a == b`` exactly, through dicts, lists, tuples, tensors and arrays (``where`` names the first difference)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for key in a:
+            nested_equal(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            nested_equal(x, y, f"{where}[{i}]")
+    elif isinstance(a, th.Tensor):
+        assert isinstance(b, th.Tensor) and a.dtype == b.dtype and th.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where, strict=True)
+    else:
+        assert a == b, (where, a, b)
+
+
+# ------------------------------------------------------------------------------------------------ 1. envstate
+N_ENVS = 2
+MAX_STEPS = 30  # short time limit: the rollouts below end episodes both by falling and by truncation
+
+
+def hopper(seed: int, n_envs: int = N_ENVS, reset: bool = True, **kwargs: Any) -> DummyVecEnv:
+    env = make_vec_env(ENV, n_envs=n_envs, seed=seed, env_kwargs=dict(max_episode_steps=MAX_STEPS), **kwargs)
+    if reset:
+        env.reset()
+    return env
+
+
+def fixed_actions(n: int, n_envs: int = N_ENVS, seed: int = 0) -> np.ndarray:
+    # Small torques: Hopper falls in about a third of the episodes before the time limit ends them.
+    return np.random.default_rng(seed).uniform(-0.3, 0.3, size=(n, n_envs, 3)).astype(np.float32)
+
+
+def rollout(env: DummyVecEnv, actions: np.ndarray) -> list[tuple]:
+    out = []
+    for action in actions:
+        obs, rewards, dones, infos = env.step(action)
+        kept = []
+        for info in infos:
+            episode = info.get("episode")
+            kept.append(
+                dict(
+                    episode=None if episode is None else (episode["r"], episode["l"]),  # not "t": wall-clock time
+                    truncated=info.get("TimeLimit.truncated"),
+                    terminal_observation=info.get("terminal_observation"),
+                )
+            )
+        out.append((obs.copy(), rewards.copy(), dones.copy(), kept))
+    return out
+
+
+def monitor_totals(env: DummyVecEnv) -> tuple:
+    return (
+        env.env_method("get_episode_rewards"),
+        env.env_method("get_episode_lengths"),
+        env.env_method("get_total_steps"),
+    )
+
+
+def elapsed_steps(env: DummyVecEnv) -> list[int]:
+    out = []
+    for sub in env.envs:
+        layer = sub
+        while not hasattr(layer, "_max_episode_steps"):
+            layer = layer.env
+        out.append(layer._elapsed_steps)
+    return out
+
+
+def check_exact_continuation(n_before: int, n_after: int) -> tuple[gym.Env, list[tuple]]:
+    """Step an env, snapshot it, keep stepping; two fresh envs (other seeds) restored from the snapshot (one in
+    memory, taken before the original moved on; one through pickle and never reset, as in a study's resume:
+    SB3's load with force_reset=False does not reset the env) then give exactly the same data."""
+    actions = fixed_actions(n_before + n_after)
+    original = hopper(seed=0)
+    rollout(original, actions[:n_before])
+    assert min(elapsed_steps(original)) > 0  # the snapshot falls inside episodes
+    states = capture_env_state(original)
+    blob = pickle.dumps(states)
+    expected = rollout(original, actions[n_before:])  # the snapshot must not follow the original env
+
+    for seed, saved, reset in ((123, states, True), (456, pickle.loads(blob), False)):
+        env = hopper(seed=seed, reset=reset)
+        restore_env_state(env, saved)
+        got = rollout(env, actions[n_before:])
+        assert len(got) == len(expected)
+        for k, (step, want) in enumerate(zip(got, expected)):
+            np.testing.assert_array_equal(step[0], want[0], err_msg=f"obs at step {k}", strict=True)
+            np.testing.assert_array_equal(step[1], want[1], err_msg=f"rewards at step {k}", strict=True)
+            np.testing.assert_array_equal(step[2], want[2], err_msg=f"dones at step {k}", strict=True)
+            nested_equal(step[3], want[3], f"infos at step {k}")
+        assert monitor_totals(env) == monitor_totals(original)  # episodes before the snapshot included
+
+    # The episodes running at the snapshot end one by the time limit, one by a fall (TimeLimit state matters).
+    first_ends = [next(step[3][i]["truncated"] for step in expected if step[2][i]) for i in range(N_ENVS)]
+    assert sorted(first_ends) == [False, True]
+    infos = [info for step in expected for info in step[3] if info["episode"] is not None]
+    n_truncated = sum(bool(info["truncated"]) for info in infos)
+    assert n_truncated >= 2 and len(infos) - n_truncated >= 10  # both kinds of episode end, and many resets
+    return original.envs[0], expected
+
+
+def test_restored_hopper_continues_exactly():
+    check_exact_continuation(n_before=300, n_after=3000)
+
+
+def test_snapshots_with_rl_zoo3_time_limit(monkeypatch):
+    """rl_zoo3 replaces gymnasium's TimeLimit by a subclass when imported; snapshots still work (and this test
+    puts gymnasium's own class back afterwards, whether or not rl_zoo3 had been imported before)."""
+    import gymnasium.envs.registration as registration
+    import gymnasium.wrappers.common as common
+
+    modules = (gym.wrappers, common, registration)
+    for module in modules:
+        # Recorded now (an absent attribute as absent), restored at teardown.
+        monkeypatch.setattr(module, "TimeLimit", getattr(module, "TimeLimit", None), raising=False)
+    monkeypatch.setattr(np, "bool8", np.bool_, raising=False)  # the patch module also sets this
+    patched = importlib.import_module("rl_zoo3.gym_patches").PatchedTimeLimit
+    for module in modules:  # in case it had been imported (and undone by a test like this one) before
+        monkeypatch.setattr(module, "TimeLimit", patched)
+
+    first, expected = check_exact_continuation(n_before=100, n_after=1000)
+    assert type(first.env) is patched  # Monitor(PatchedTimeLimit(...)): the subclass really was used
+    assert any(info["truncated"] for step in expected for info in step[3] if info["episode"] is not None)
+
+
+def test_snapshots_refuse_what_they_cannot_restore_exactly():
+    pendulum = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
+    with pytest.raises(TypeError):
+        capture_env_state(pendulum)
+    clipped = make_vec_env(ENV, n_envs=1, seed=0, wrapper_class=gym.wrappers.ClipAction)
+    clipped.reset()
+    with pytest.raises(TypeError, match="ClipAction"):
+        capture_env_state(clipped)
+
+    source = hopper(seed=0)
+    rollout(source, fixed_actions(10))
+    states = capture_env_state(source)
+    normalized = VecNormalize(hopper(seed=1))
+    with pytest.raises(TypeError, match="DummyVecEnv"):
+        capture_env_state(normalized)
+    with pytest.raises(TypeError, match="DummyVecEnv"):
+        restore_env_state(normalized, states)
+    sub = SubprocVecEnv([lambda: gym.make(ENV)], start_method="fork")
+    try:
+        with pytest.raises(TypeError, match="DummyVecEnv"):
+            capture_env_state(sub)
+        with pytest.raises(TypeError, match="DummyVecEnv"):
+            restore_env_state(sub, states[:1])
+    finally:
+        sub.close()
+
+    with pytest.raises(ValueError, match="2 saved sub-env states for 1 sub-envs"):
+        restore_env_state(hopper(seed=1, n_envs=1), states)
+    pendulum_states = capture_env_state(make_vec_env("InvertedPendulum-v5", n_envs=N_ENVS, seed=0))
+    with pytest.raises(ValueError, match="another model"):
+        restore_env_state(hopper(seed=1), pendulum_states)
+    no_monitor = DummyVecEnv([lambda: gym.make(ENV)] * N_ENVS)  # TimeLimit outermost, no Monitor
+    no_monitor.reset()
+    with pytest.raises(
+        ValueError, match=r"the snapshot has wrappers \[.Monitor., .TimeLimit.\], this env \[.TimeLimit.\]"
+    ):
+        restore_env_state(no_monitor, states)
+
+
+def test_restore_refuses_an_env_that_lacks_a_saved_wrapper():
+    source = hopper(seed=0, n_envs=1)
+    rollout(source, fixed_actions(10, n_envs=1))
+    states = capture_env_state(source)  # wrappers: Monitor, TimeLimit
+    without_time_limit = DummyVecEnv([lambda: Monitor(gym.make(ENV).unwrapped)])
+    without_time_limit.reset()
+    with pytest.raises(ValueError):
+        restore_env_state(without_time_limit, states)
+
+
+# ------------------------------------------------------------------------------------------------ 2-3. run()
+def tiny_sac(arm: str, env_id: str, env: Any, seed: int) -> SAC:
+    assert arm == "sac"
+    kwargs = dict(learning_starts=100, batch_size=32, buffer_size=1000, policy_kwargs=dict(net_arch=[32, 32]))
+    return SAC("MlpPolicy", env, seed=seed, device="cpu", **kwargs)
+
+
+def tiny_pomp(arm: str, env_id: str, env: Any, seed: int) -> POMP:
+    assert arm == "pomp"
+    # Refits at 101, 201, ...: every checkpoint (multiples of eval_freq=100) is followed by a refit, which is
+    # where a resume is exact (docs/reliability.md, "How exact is a resume?").
+    kwargs = {**TINY_POMP_KWARGS, "learning_starts": 100, "model_train_freq": 100}
+    planner = dict(planner="d3p", planner_kwargs=dict(n_iterations=3, n_step_sizes=8))
+    return POMP("MlpPolicy", env, seed=seed, device="cpu", **kwargs, **planner)
+
+
+#: arm -> (make, budget, where run B stops and is resumed, protocol).
+CASES = {
+    "sac": (tiny_sac, 600, 400, dict(eval_freq=200, planner_eval_freq=400, snapshot_freq=400)),
+    "pomp": (tiny_pomp, 300, 200, dict(eval_freq=100, planner_eval_freq=200, snapshot_freq=200)),
+}
+DETERMINISTIC_COLUMNS = ["algo", "seed", "timestep", "mean_return", "std_return", "decision"]
+
+
+def deterministic(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    """A CSV's rows without the wall-clock columns."""
+    return [{k: r[k] for k in DETERMINISTIC_COLUMNS} for r in rows]
+
+
+def dirs(root: Path) -> tuple[Path, Path]:
+    return root / "results", root / "checkpoints"
+
+
+def checkpoint_files(checkpoints: Path, arm: str) -> list[str]:
+    return sorted(p.name for p in checkpoints.glob(f"{ENV}_{arm}_0_resume*"))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Any]:
+    """Per arm: run A straight to its budget, run B stopped half-way and resumed (new envs, agent loaded from
+    the files), both with n_eval=1; also B's checkpoint files right after it stopped."""
+    root = tmp_path_factory.mktemp("study")
+    out: dict[str, Any] = {"A": root / "A", "B": root / "B", "stopped": {}, "stopped_rows": {}, "made": {}}
+    for arm, (make, steps, stop_at, protocol) in CASES.items():
+        made = []
+
+        def counted(*args: Any, make: Any = make, made: list = made) -> Any:
+            made.append(args[0])
+            return make(*args)
+
+        protocol = dict(protocol, n_eval=1, n_planner_eval=1, make=counted)
+        study.run(ENV, study.RunSpec(arm, 0, steps), *dirs(out["A"]), **protocol)
+        study.run(ENV, study.RunSpec(arm, 0, stop_at), *dirs(out["B"]), **protocol)
+        out["stopped"][arm] = checkpoint_files(dirs(out["B"])[1], arm)
+        out["stopped_rows"][arm] = read_rows(paths_of(out["B"], arm).csv)
+        study.run(ENV, study.RunSpec(arm, 0, steps), *dirs(out["B"]), **protocol)
+        out["made"][arm] = made  # one agent for A, one for B's first part; the resumed part loads B's
+    return out
+
+
+def paths_of(root: Path, arm: str) -> Any:
+    return study.RunPaths(*dirs(root), ENV, study.RunSpec(arm, 0, CASES[arm][1]))
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def latest_checkpoint(root: Path | Any, arm: str) -> tuple[Any, dict, Any]:
+    """The agent of the run's latest checkpoint (as the meta file names it), its meta and its state pickle."""
+    paths = paths_of(root, arm) if isinstance(root, Path) else root
+    meta = json.loads(paths.meta.read_text())
+    t = int(meta["timestep"])
+    model = (SAC if arm == "sac" else POMP).load(paths.at(t, ".zip"), device="cpu")
+    model.load_replay_buffer(paths.at(t, ".pkl"))
+    return model, meta, pickle.loads(paths.at(t, ".state.pkl").read_bytes())
+
+
+def without_wall_clock(state: dict) -> dict:
+    """The env/RNG state pickle minus the Monitor's episode wall-clock times."""
+    state = dict(state, env=[dict(s, wrappers=[list(w) for w in s["wrappers"]]) for s in state["env"]])
+    for sub in state["env"]:
+        for wrapper in sub["wrappers"]:
+            if wrapper[0] == "Monitor":
+                wrapper[1] = {k: v for k, v in wrapper[1].items() if k != "episode_times"}
+    return state
+
+
+@pytest.mark.parametrize("arm", list(CASES))
+def test_resumed_run_equals_uninterrupted_run(runs, arm):
+    a_rows, b_rows = (read_rows(paths_of(runs[r], arm).csv) for r in "AB")
+    # B really resumed: no new agent, and the rows from before the stop kept as they were (wall times too).
+    assert runs["made"][arm] == [arm, arm]
+    stopped_rows = runs["stopped_rows"][arm]
+    assert 0 < len(stopped_rows) < len(b_rows) and b_rows[: len(stopped_rows)] == stopped_rows
+    assert deterministic(b_rows) == deterministic(a_rows)
+    (a, a_meta, a_state), (b, b_meta, b_state) = (latest_checkpoint(runs[r], arm) for r in "AB")
+    assert a_meta["timestep"] == b_meta["timestep"] == CASES[arm][1]
+    nested_equal(b.get_parameters(), a.get_parameters(), "parameters")  # networks (and ensemble), optimisers
+    for name in ("num_timesteps", "_n_updates", "_episode_num"):
+        assert getattr(b, name) == getattr(a, name), name
+    n = a.replay_buffer.size()
+    assert b.replay_buffer.size() == n == CASES[arm][1]
+    for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        np.testing.assert_array_equal(getattr(b.replay_buffer, key)[:n], getattr(a.replay_buffer, key)[:n], key)
+    nested_equal(without_wall_clock(b_state), without_wall_clock(a_state), "state.pkl")  # env and RNGs
+    if arm == "pomp":
+        assert a._n_model_fits == b._n_model_fits == 2  # steps 101 and 201: the resumed half refitted
+        assert a._last_model_fit_timestep == b._last_model_fit_timestep == 201
+        assert a.policy.planner is not None and b.policy.planner is not None  # the planner arm stays one
+
+
+@pytest.mark.parametrize("arm", list(CASES))
+def test_run_files(runs, arm):
+    _, steps, stop_at, protocol = CASES[arm]
+    eval_freq, planner_eval_freq, snapshot_freq = (
+        protocol[k] for k in ("eval_freq", "planner_eval_freq", "snapshot_freq")
+    )
+    for root in (runs["A"], runs["B"]):
+        paths = paths_of(root, arm)
+        with paths.csv.open() as f:
+            assert f.readline().strip() == "algo,seed,timestep,mean_return,std_return,wall_s,decision,eval_s"
+        rows = read_rows(paths.csv)
+        evals = list(range(eval_freq, steps + 1, eval_freq))
+        assert [int(r["timestep"]) for r in rows if r["decision"] == "policy"] == evals
+        planned = [int(r["timestep"]) for r in rows if r["decision"] == "planner"]
+        assert planned == ([t for t in evals if t % planner_eval_freq == 0] if arm == "pomp" else [])
+        assert bool(planned) == (arm == "pomp")  # the pomp case does have planner rows
+        # Rows in time order, the planner row right after the policy row of its step.
+        assert [(int(r["timestep"]), r["decision"] == "planner") for r in rows] == sorted(
+            (int(r["timestep"]), r["decision"] == "planner") for r in rows
+        )
+        assert {r["algo"] for r in rows} == {arm} and {r["seed"] for r in rows} == {"0"}
+        wall = [float(r["wall_s"]) for r in rows]
+        assert wall == sorted(wall) and wall[-1] > 0
+        assert all(float(r["eval_s"]) >= 0 and math.isfinite(float(r["mean_return"])) for r in rows)
+
+        meta = json.loads(paths.meta.read_text())
+        assert meta["timestep"] == steps
+        assert [{k: str(v) for k, v in row.items()} for row in meta["rows"]] == rows  # the CSV matches the checkpoint
+        assert checkpoint_files(paths.checkpoints, arm) == sorted(
+            [paths.meta.name] + [paths.at(steps, s).name for s in (".zip", ".pkl", ".state.pkl")]
+        )  # older checkpoints deleted
+        snapshots = sorted(int(p.name.split("_")[-2]) for p in paths.checkpoints.glob(f"{paths.stem}_*_steps.zip"))
+        assert snapshots == [t for t in evals if t % snapshot_freq == 0]
+        assert not list(paths.checkpoints.glob("*.tmp")) and not list(paths.results.glob("*.tmp"))
+    b = paths_of(runs["B"], arm)
+    assert runs["stopped"][arm] == sorted(
+        [b.meta.name] + [b.at(stop_at, s).name for s in (".zip", ".pkl", ".state.pkl")]
+    )
+    snapshot = (SAC if arm == "sac" else POMP).load(b.snapshot(snapshots[0]), device="cpu")
+    assert snapshot.num_timesteps == snapshots[0]
+
+
+def no_new_agent(*args: Any) -> Any:
+    raise AssertionError("the run should have gone on from its checkpoint")
+
+
+def test_fork_enlarges_the_buffer_and_goes_on_exactly(runs, tmp_path):
+    """A forked run (tagged, larger buffer) continues as its source would have."""
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    source = study.RunPaths(results, checkpoints, ENV, study.RunSpec("sac", 0, 800))
+    target = study.RunPaths(results, checkpoints, ENV, study.RunSpec("sac", 0, 800, tag="long", buffer_size=2000))
+    study.fork(source, target)
+    assert target.csv.name == f"long_{ENV}_sac_0.csv" and read_rows(target.csv) == read_rows(source.csv)
+    assert target.snapshot(400).read_bytes() == source.snapshot(400).read_bytes()
+    with pytest.raises(SystemExit, match="exists already"):
+        study.fork(source, target)
+
+    protocol = dict(CASES["sac"][3], n_eval=1, n_planner_eval=1, make=no_new_agent)
+    for paths in (source, target):
+        study.run(ENV, paths.run, results, checkpoints, **protocol)
+    source_rows, target_rows = (read_rows(p.csv) for p in (source, target))
+    assert deterministic(target_rows) == deterministic(source_rows)
+    assert [int(r["timestep"]) for r in target_rows] == [200, 400, 600, 800]
+    (a, _, a_state), (b, _, b_state) = (latest_checkpoint(p, "sac") for p in (source, target))
+    assert (a.replay_buffer.buffer_size, b.replay_buffer.buffer_size, b.buffer_size) == (1000, 2000, 2000)
+    nested_equal(b.get_parameters(), a.get_parameters(), "parameters")
+    np.testing.assert_array_equal(b.replay_buffer.observations[:800], a.replay_buffer.observations[:800])
+    nested_equal(without_wall_clock(b_state), without_wall_clock(a_state), "state.pkl")
+
+
+def test_run_gives_the_pomp_arm_the_env_pomp_yml_configures(tmp_path):
+    """Runs of the pomp arm train on the env ``hyperparams/pomp.yml`` configures for the task (or refuse)."""
+    seen = {}
+
+    class Built(Exception):
+        pass
+
+    def probe(arm: str, env_id: str, env: Any, seed: int) -> Any:
+        seen["space"] = env.observation_space
+        raise Built
+
+    env_kwargs = study.pomp_hyperparams("Ant-v5")["env_kwargs"]
+    expected = make_vec_env("Ant-v5", n_envs=1, env_kwargs=env_kwargs).observation_space
+    assert expected.shape == (27,)  # MBPO's truncated observation
+    try:
+        study.run("Ant-v5", study.RunSpec("pomp", 0, 100), *dirs(tmp_path), make=probe)
+    except Built:
+        pass
+    except ValueError:
+        return  # refusing an entry it cannot apply is fine too; silently using another env is not
+    assert seen["space"].shape == expected.shape
+
+
+# ------------------------------------------------------------------------------------------ 4. status, report, lane
+def copy_of(root: Path, tmp_path: Path) -> tuple[Path, Path]:
+    shutil.copytree(root, tmp_path / "copy")
+    return dirs(tmp_path / "copy")
+
+
+def test_status(runs, tmp_path, capsys):
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    mini = study.Study(
+        "mini", ENV, (study.RunSpec("sac", 0, 600), study.RunSpec("pomp", 0, 1000), study.RunSpec("maac", 0, 300))
+    )
+    lines = {line["run"]: line for line in study.status(mini, results, checkpoints)}
+    assert list(lines) == ["sac_0", "pomp_0", "maac_0"]
+    assert "sac_0" in capsys.readouterr().out
+
+    sac_rows, pomp_rows = (read_rows(paths_of(runs["A"], arm).csv) for arm in ("sac", "pomp"))
+    sac, pomp, maac = lines["sac_0"], lines["pomp_0"], lines["maac_0"]
+    assert (sac["state"], sac["timestep"], sac["steps"]) == ("done", 600, 600)
+    assert sac["last_policy"] == float(sac_rows[-1]["mean_return"]) and "last_planner" not in sac
+    # The last (up to) 5 evaluation intervals: here the 2 of the run, 200 -> 600.
+    wall = {int(r["timestep"]): float(r["wall_s"]) for r in sac_rows}
+    assert math.isfinite(sac["s_per_1k"]) and sac["s_per_1k"] == pytest.approx((wall[600] - wall[200]) / 400 * 1000)
+    assert sac["hours_left"] == 0
+
+    assert (pomp["state"], pomp["timestep"], pomp["steps"]) == ("stopped", 300, 1000)
+    assert pomp["last_policy"] == float(pomp_rows[-1]["mean_return"])
+    assert pomp["last_planner"] == float(next(r for r in pomp_rows if r["decision"] == "planner")["mean_return"])
+    assert pomp["hours_left"] == pytest.approx(700 / 1000 * pomp["s_per_1k"] / 3600)
+    assert (maac["state"], maac["timestep"]) == ("queued", 0) and math.isnan(maac["s_per_1k"])
+    assert not any(key.startswith("last_") for key in maac)
+
+    lock = study.RunPaths(results, checkpoints, ENV, mini.runs[1]).lock
+    with lock.open("w") as held:  # as a lane holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert study.status(mini, results, checkpoints)[1]["state"] == "running"
+    assert study.status(mini, results, checkpoints)[1]["state"] == "stopped"
+
+    # Without checkpoints (e.g. another machine), the CSVs alone give the same steps and numbers.
+    from_csv = {line["run"]: line for line in study.status(mini, results, tmp_path / "none")}
+    assert from_csv["sac_0"] == sac
+    assert from_csv["pomp_0"] == pomp
+
+
+def test_lane_skips_done_held_and_unselected_runs(runs, tmp_path):
+    """A lane starts no run that is done, held by another lane or not selected (it would write its log first)."""
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    mini = study.Study(
+        "mini", ENV, (study.RunSpec("sac", 0, 600), study.RunSpec("maac", 0, 1), study.RunSpec("crossq", 0, 1))
+    )
+    held = study.RunPaths(results, checkpoints, ENV, mini.runs[1])
+    with held.lock.open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        study.lane(mini, results, checkpoints, threads=1, only=["sac_0", "maac_0"])
+    assert not list(checkpoints.glob("*.log"))
+
+
+def study_rows(algo: str, seed: int, wall: list[float], returns: list[float], planner: bool) -> list[dict]:
+    rows = []
+    for i, (w, ret) in enumerate(zip(wall, returns)):
+        t = 5000 * (i + 1)
+        row = dict(algo=algo, seed=seed, timestep=t, mean_return=ret, std_return=1.0, wall_s=w, eval_s=0.5)
+        rows.append(dict(row, decision="policy"))
+        if planner and t % 10_000 == 0:
+            rows.append(dict(row, mean_return=ret + 50, decision="planner", eval_s=3.0))
+    return rows
+
+
+def test_report(tmp_path):
+    """Known numbers: returns at every 10k steps and training seconds per 1k steps over 10k segments."""
+    results = tmp_path / "results"
+    results.mkdir()
+    wall = {("sac", 0): [5, 10, 20, 30, 45], ("sac", 1): [6, 12, 24, 36, 54]}  # s per 1k: 1|2|3 and 1.2|2.4|3.6
+    wall |= {("pomp", s): [10 * w for w in wall[("sac", s)]] for s in (0, 1)}
+    returns = {0: [10.0, 100.0, 150.0, 200.0, 250.0], 1: [20.0, 300.0, 350.0, 400.0, 450.0]}
+    for (algo, seed), w in wall.items():
+        rows = study_rows(algo, seed, w, returns[seed], planner=algo == "pomp")
+        study.write_csv(results / f"learning_{ENV}_{algo}_{seed}.csv", rows)
+    # Ignored: another env's study CSV and a CSV without the study's columns.
+    study.write_csv(results / "learning_Walker2d-v5_sac_0.csv", study_rows("sac", 0, [1, 2], [1e6, 1e6], False))
+    pd.DataFrame(dict(timestep=[10_000], mean_return=[1e6])).to_csv(results / f"learning_{ENV}_by_step.csv")
+
+    mini = study.Study("mini", ENV, ())
+    png = study.report(mini, results)
+    assert png == results / f"learning_{ENV}.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    outputs = [results / f"learning_{ENV}_by_10k.csv", results / f"learning_{ENV}_cost.csv"]
+    first = [p.read_text() for p in outputs]
+
+    table = pd.read_csv(outputs[0]).set_index(["timestep", "algo", "decision"])
+    assert sorted(table.index) == sorted(
+        (t, algo, d)
+        for t in (10_000, 20_000)
+        for algo, d in (("pomp", "planner"), ("pomp", "policy"), ("sac", "policy"))
+    )
+    assert table.loc[(10_000, "sac", "policy"), "mean"] == pytest.approx(200.0)  # (100 + 300) / 2
+    assert table.loc[(20_000, "pomp", "planner"), "mean"] == pytest.approx(350.0)  # (200 + 400) / 2 + 50
+    assert table.loc[(20_000, "sac", "policy"), "std"] == pytest.approx(np.std([200, 400], ddof=1), abs=0.05)
+    assert set(table["count"]) == {2}
+
+    cost = pd.read_csv(outputs[1]).set_index("segment")
+    assert list(cost.index) == ["0-10k", "10-20k", "20-25k"] and set(cost.columns) == {"pomp", "sac"}
+    # Median over the two seeds (1 | 1.2 -> 1.1, ...); segments start from the last evaluation at or before them.
+    assert list(cost["sac"]) == pytest.approx([1.1, 2.2, 3.3])
+    assert list(cost["pomp"]) == pytest.approx([11.0, 22.0, 33.0])
+
+    study.report(mini, results)  # again: its own outputs in the results folder do not change it
+    assert [p.read_text() for p in outputs] == first
+
+    with pytest.raises(SystemExit):
+        study.report(study.Study("none", "Swimmer-v5", ()), results)
+
+
+def test_seconds_per_1k_uses_the_last_five_intervals():
+    rows = [dict(timestep=t, wall_s=(t / 1000) ** 2) for t in range(1000, 10_001, 1000)]
+    rows += [dict(timestep=t, wall_s=(t / 1000) ** 2, decision="planner") for t in (5000, 10_000)]  # same steps
+    assert study._seconds_per_1k(rows) == pytest.approx((100 - 25) / 5000 * 1000)  # 5000 -> 10000
+    assert study._seconds_per_1k(rows[:3]) == pytest.approx((9 - 1) / 2000 * 1000)  # fewer: from the first
+    assert math.isnan(study._seconds_per_1k(rows[:1]))
+
+
+# ------------------------------------------------------------------------------------------------ 5. configuration
+def test_pomp_hyperparams_follow_pomp_yml():
+    with (REPO / "hyperparams" / "pomp.yml").open() as f:
+        config = yaml.safe_load(f)
+    hopper = study.pomp_hyperparams(ENV)
+    assert hopper == {**config[ENV], "rollout_length": tuple(config[ENV]["rollout_length"])}
+    assert hopper["rollout_length"] == (20_000, 150_000, 1, 15) and isinstance(hopper["rollout_length"], tuple)
+    assert hopper["planner"] == "d3p"
+    assert hopper["planner_kwargs"] == dict(n_iterations=10, n_step_sizes=64, step_clip=0.025, max_improvement=20.0)
+    assert (hopper["horizon"], hopper["n_policy_updates"], hopper["batch_size"]) == (3, 10, 256)
+    assert study.pomp_hyperparams("Swimmer-v5") == config["default"]  # no entry: the shared settings
+
+
+def hyperparameters(model: Any) -> dict[str, Any]:
+    plain = (int, float, str, tuple, dict, type(None))
+    return {k: v for k, v in vars(model).items() if isinstance(v, plain) and k not in ("planner", "planner_kwargs")}
+
+
+def test_make_agent_builds_each_arm():
+    from sb3_contrib import CrossQ
+
+    env = make_vec_env(ENV, n_envs=1, seed=0)
+    pomp, maac, sac, crossq = (study.make_agent(arm, ENV, env, 0) for arm in ("pomp", "maac", "sac", "crossq"))
+
+    assert isinstance(pomp, POMP) and pomp.planner == "d3p"
+    d3p = pomp.policy.planner.planner
+    assert isinstance(d3p, D3PPlanner)
+    assert (d3p.n_iterations, d3p.n_step_sizes, d3p.step_clip, d3p.max_improvement) == (10, 64, 0.025, 20.0)
+    assert d3p.horizon == pomp.horizon == 3
+    assert (pomp.n_policy_updates, pomp.model_train_freq, pomp.n_ensemble, pomp.n_elites) == (10, 250, 7, 5)
+    assert pomp.rollout_length == (20_000, 150_000, 1, 15) and pomp.learning_rate == 3e-4
+
+    assert isinstance(maac, POMP) and maac.policy.planner is None and maac.planner is None
+    assert hyperparameters(maac) == hyperparameters(pomp)
+    assert len(hyperparameters(pomp)) > 30  # the comparison really covers the hyper-parameters
+
+    assert type(sac) is SAC and sac.learning_starts == 10_000  # the zoo's Hopper-v4 entry
+    assert type(crossq) is CrossQ and crossq.policy_delay == 3 and crossq.learning_starts == 5000
+    assert crossq.policy_kwargs["net_arch"] == dict(pi=[256, 256], qf=[2048, 2048])
+    for model in (pomp, maac, sac, crossq):
+        assert model.buffer_size == model.replay_buffer.buffer_size == study.BUFFER_SIZE
+        assert model.seed == 0 and model.get_env() is env
+    assert study.make_agent("sac", ENV, env, 0, buffer_size=1234).replay_buffer.buffer_size == 1234  # tagged runs
+    with pytest.raises(ValueError, match="unknown arm"):
+        study.make_agent("ppo", ENV, env, 0)
+
+
+def test_sac_arm_does_not_import_rl_zoo3():
+    """Importing rl_zoo3 patches gymnasium's TimeLimit: the zoo arms read its files without importing it."""
+    code = (
+        "import sys, gymnasium\n"
+        "from stable_baselines3.common.env_util import make_vec_env\n"
+        "from benchmarks.study import make_agent\n"
+        "time_limit = gymnasium.wrappers.TimeLimit\n"
+        "agent = make_agent('sac', 'Hopper-v5', make_vec_env('Hopper-v5', n_envs=1, seed=0), 0)\n"
+        "assert agent.learning_starts == 10000, agent.learning_starts\n"
+        "assert 'rl_zoo3' not in sys.modules, sorted(m for m in sys.modules if m.startswith('rl_zoo3'))\n"
+        "assert gymnasium.wrappers.TimeLimit is time_limit\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
