@@ -359,13 +359,16 @@ def fork(source: RunPaths, target: RunPaths) -> None:
     t = int(meta["timestep"])
     target.checkpoints.mkdir(parents=True, exist_ok=True)
     buffer = load_from_pkl(source.at(t, ".pkl"))
-    if buffer.full:
+    stored = buffer.buffer_size if buffer.full else buffer.pos
+    if buffer.full and (buffer.pos != 0 or t != buffer.buffer_size * buffer.n_envs):
         raise SystemExit(f"{source.stem}'s buffer has wrapped: it cannot be enlarged exactly")
+    # Exactly full (pos back at 0 after the last slot): nothing was overwritten, the data is in order.
+    buffer.pos, buffer.full = stored, False
     size = target.run.buffer_size
     for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
         old = getattr(buffer, key)
         new = np.zeros((size, *old.shape[1:]), dtype=old.dtype)
-        new[: buffer.pos] = old[: buffer.pos]
+        new[:stored] = old[:stored]
         setattr(buffer, key, new)
     buffer.buffer_size = size
     save_to_pkl(target.at(t, ".pkl"), buffer)
