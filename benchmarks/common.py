@@ -8,7 +8,9 @@ import platform
 import subprocess
 from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent / "results"
+#: Where results go: ``benchmarks/results`` of this checkout, or ``$SB3_POMP_RESULTS`` (a benchmark run from a
+#: worktree of a fixed commit writes into the main checkout's results this way).
+RESULTS = Path(os.environ.get("SB3_POMP_RESULTS", Path(__file__).resolve().parent / "results")).resolve()
 
 
 def machine_info() -> dict[str, str]:

@@ -13,8 +13,10 @@ the policy alone and with the planner, so the improvement is paired by seed.
     python -m benchmarks.offline_planning report
     python -m benchmarks.offline_planning latency    # the wrapper's decision cost vs POMP.predict
 
-Rows are resumable: each finished episode is appended to the CSV at once, and a restarted run skips the
-(row, seed) pairs already there. Results: ``benchmarks/results/offline_planning_Hopper-v5.csv`` (+ PNG,
+Run it from a worktree of a fixed commit with ``SB3_POMP_RESULTS`` and ``SB3_POMP_STUDY_DIR`` pointing at
+the main checkout's ``benchmarks/results`` and checkpoints, as the learning studies do. Rows are resumable:
+each finished episode is appended to the CSV at once, and a restarted run skips the (row, seed) pairs
+already there. Results: ``benchmarks/results/offline_planning_Hopper-v5.csv`` (+ PNG,
 ``_summary.csv`` and ``offline_planning_machine.json``).
 """
 

@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-RESULTS = REPO / "benchmarks" / "results"
+RESULTS = Path(os.environ.get("SB3_POMP_RESULTS", REPO / "benchmarks" / "results")).resolve()
 CSV_COLUMNS = ["algo", "seed", "timestep", "mean_return", "std_return", "wall_s", "decision", "eval_s"]
 ARMS = ("pomp", "maac", "sac", "crossq")
 # Every arm's replay buffer holds the paper's whole budget (no run here is longer), so no buffer ever
