@@ -7,6 +7,7 @@ commit, checkpointed after every evaluation, resumed with one command, reported 
     python -m benchmarks.study resume --study hopper --jobs 1 --runs sac_0   # a lane for some runs only
     python -m benchmarks.study status --study hopper            # steps, last evaluations, s per 1k, time left
     python -m benchmarks.study stop   --study hopper            # stop the lanes (resumable at once)
+    python -m benchmarks.study pack   --study hopper            # unfinished POMP/MAAC checkpoints -> results/resume/
     python -m benchmarks.study report --study hopper            # PNG, table every 10k steps, wall cost
     python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # one run, foreground
     python -m benchmarks.study fork --study hopper_sac_long --from-study hopper --from-run sac_0   # go on longer
@@ -35,7 +36,9 @@ every checkpoint with the default schedule: ``docs/reliability.md``).
 A study runs from the commit it was started on (a ``git worktree`` outside the repository, recreated from
 the recorded commit when missing), so code changed meanwhile does not change it. CSVs and the study's
 machine file go to ``benchmarks/results/``; checkpoints and logs to ``$SB3_POMP_STUDY_DIR`` (default
-``benchmarks/results/checkpoints/``, not tracked by git).
+``benchmarks/results/checkpoints/``, not tracked by git). ``pack`` copies the latest checkpoints of the
+unfinished POMP and MAAC runs (hours of compute each) into ``benchmarks/results/resume/`` (tracked), and
+``resume`` unpacks them first, so a study goes on from a fresh clone on a new machine.
 """
 
 from __future__ import annotations
@@ -502,6 +505,61 @@ def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: lis
                 print(f"{paths.stem} exited with {code}; see {paths.log}", flush=True)
 
 
+def packs_dir(results: Path = RESULTS) -> Path:
+    """Tracked copies of unfinished runs' latest checkpoints (``pack``), so that a study survives a new machine."""
+    return results / "resume"
+
+
+def pack(
+    study: Study, results: Path = RESULTS, checkpoints: Path | None = None, arms: tuple = ("pomp", "maac")
+) -> None:
+    """
+    Copy the latest checkpoint set of every unfinished run of ``arms`` into ``results/resume/<stem>.tar.xz``
+    (commit it with the CSVs before a session ends). Finished runs' packs are deleted: their CSV is the result.
+    Only the expensive arms are packed by default; a seeded SAC run is cheap to re-run and reproduces itself.
+    """
+    import tarfile
+
+    checkpoints = checkpoints or default_checkpoints()
+    packs_dir(results).mkdir(parents=True, exist_ok=True)
+    for spec in study.runs:
+        paths = RunPaths(results, checkpoints, study.env_id, spec)
+        target = packs_dir(results) / f"{paths.stem}.tar.xz"
+        meta = read_meta(paths)
+        if meta is None or spec.arm not in arms:
+            continue
+        if int(meta["timestep"]) >= spec.steps:
+            target.unlink(missing_ok=True)
+            continue
+        t = int(meta["timestep"])
+        tmp = target.with_name(target.name + ".tmp")
+        with tarfile.open(tmp, "w:xz") as archive:
+            for file in (paths.meta, paths.at(t, ".zip"), paths.at(t, ".pkl"), paths.at(t, ".state.pkl")):
+                archive.add(file, arcname=file.name)
+        os.replace(tmp, target)
+        print(f"packed {paths.stem} at t={t}: {target} ({target.stat().st_size / 2**20:.1f} MiB)")
+
+
+def unpack(study: Study, results: Path = RESULTS, checkpoints: Path | None = None) -> None:
+    """Restore packed checkpoints that are newer than (or missing from) the checkpoint folder."""
+    import tarfile
+
+    checkpoints = checkpoints or default_checkpoints()
+    checkpoints.mkdir(parents=True, exist_ok=True)
+    for spec in study.runs:
+        paths = RunPaths(results, checkpoints, study.env_id, spec)
+        source = packs_dir(results) / f"{paths.stem}.tar.xz"
+        if not source.exists():
+            continue
+        with tarfile.open(source, "r:xz") as archive:
+            packed = json.loads(archive.extractfile(paths.meta.name).read())  # type: ignore[union-attr]
+            local = read_meta(paths)
+            if local is not None and int(local["timestep"]) >= int(packed["timestep"]):
+                continue
+            archive.extractall(checkpoints, filter="data")
+        print(f"unpacked {paths.stem} at t={packed['timestep']} from {source}")
+
+
 def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] | None = None) -> None:
     """Start (``start=True``: at HEAD) or resume the study's lanes in the background, ``nice``d."""
     from benchmarks.common import machine_info
@@ -518,6 +576,7 @@ def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] |
         mf.write_text(json.dumps(info, indent=2) + "\n")
     commit = json.loads(mf.read_text())["commit"]
     tree = worktree_for(commit)
+    unpack(study)
     checkpoints = default_checkpoints()
     checkpoints.mkdir(parents=True, exist_ok=True)
     first = len(list(checkpoints.glob(f"lane_{study.name}_*.pid")))
@@ -658,7 +717,8 @@ def _cost_table(df: Any) -> Any:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["start", "resume", "status", "stop", "report", "run", "lane", "fork"])
+    commands = ["start", "resume", "status", "stop", "report", "run", "lane", "fork", "pack", "unpack"]
+    parser.add_argument("command", choices=commands)
     parser.add_argument("--study", choices=sorted(STUDIES), default="hopper")
     parser.add_argument("--jobs", type=int, default=2, help="lanes (background processes), one per core")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
@@ -684,6 +744,10 @@ def main(argv: list[str] | None = None) -> None:
         stop(study)
     elif args.command == "report":
         report(study, args.results)
+    elif args.command == "pack":
+        pack(study, args.results, args.checkpoints)
+    elif args.command == "unpack":
+        unpack(study, args.results, args.checkpoints)
     elif args.command == "fork":
         if not args.from_study or not args.from_run:
             parser.error("fork needs --from-study and --from-run")

@@ -396,6 +396,24 @@ def test_fork_enlarges_the_buffer_and_goes_on_exactly(runs, tmp_path):
     nested_equal(without_wall_clock(b_state), without_wall_clock(a_state), "state.pkl")
 
 
+def test_pack_and_unpack_carry_an_unfinished_run_to_a_new_machine(runs, tmp_path):
+    """pack -> (checkpoint folder lost) -> unpack -> the run goes on and ends as the uninterrupted one."""
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    mini = study.Study("mini", ENV, (study.RunSpec("pomp", 0, 400), study.RunSpec("sac", 0, 800)))
+    study.pack(mini, results, checkpoints)
+    packed = sorted(p.name for p in study.packs_dir(results).iterdir())
+    assert packed == [f"{ENV}_pomp_0.tar.xz"]  # the cheap SAC arm is not packed
+    shutil.rmtree(checkpoints)
+    study.unpack(mini, results, checkpoints)
+    assert checkpoint_files(checkpoints, "pomp") == checkpoint_files(dirs(runs["A"])[1], "pomp")
+    study.unpack(mini, results, checkpoints)  # the local checkpoint is as new: nothing to do
+    protocol = dict(CASES["pomp"][3], n_eval=1, n_planner_eval=1, make=no_new_agent)
+    study.run(ENV, mini.runs[0], results, checkpoints, **protocol)
+    assert [int(r["timestep"]) for r in read_rows(paths_of(tmp_path / "copy", "pomp").csv)][-1] == 400
+    study.pack(mini, results, checkpoints)  # finished now: its pack is removed
+    assert not any(study.packs_dir(results).iterdir())
+
+
 def test_run_gives_the_pomp_arm_the_env_pomp_yml_configures(tmp_path):
     """Runs of the pomp arm train on the env ``hyperparams/pomp.yml`` configures for the task (or refuse)."""
     seen = {}
