@@ -97,7 +97,16 @@ def _buffer_path() -> Path:
 
 
 def fit_models(sizes: tuple[int, ...] = MODEL_SIZES, seed: int = 0) -> list[dict[str, Any]]:
-    """Fit one ensemble per size on the first ``n`` transitions of the SAC run's buffer and save it."""
+    """
+    Fit one ensemble per size on the first ``n`` transitions of the SAC run's buffer and save it.
+
+    The smallest model is fitted from scratch (MBPO's early-stopping rule); each larger one goes on from the
+    previous model's weights on its larger data set, as a model inside a training run does from refit to
+    refit (the paper's "model ik" is the model of the ik-th refit). From scratch, the 100k model needs
+    ~100 epochs of ~20-30 s on these cores; warm-started it needs a few.
+    """
+    import copy
+
     from stable_baselines3 import SAC
 
     from sb3_pomp.planned import PlannedAgent
@@ -107,20 +116,38 @@ def fit_models(sizes: tuple[int, ...] = MODEL_SIZES, seed: int = 0) -> list[dict
     agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{max(snapshots)}_steps.zip"
     agent = SAC.load(agent_zip, device="cpu")
     agent.load_replay_buffer(_buffer_path())
+    previous = None
     for n in sizes:
         if model_path(n).exists():
+            previous = PlannedAgent.load(model_path(n), agent=agent, env=ENV_ID).dynamics
             continue
         if agent.replay_buffer.size() < n:
             print(f"model {n}: the buffer holds only {agent.replay_buffer.size()} transitions, skipped")
             continue
         start = time.perf_counter()
-        planned = PlannedAgent(agent, env=ENV_ID, n_transitions=n, seed=seed)
+        warm = previous is not None
+        if previous is None:
+            planned = PlannedAgent(agent, env=ENV_ID, n_transitions=n, seed=seed)
+        else:
+            planned = PlannedAgent(agent, copy.deepcopy(previous), env=ENV_ID)
+            planned.fit_dynamics(n_transitions=n, seed=seed)
         info = planned.fit_info
         planned.save(model_path(n), agent_path=agent_zip)
-        record = dict(model=n, epochs=info.epochs, holdout_mse=info.holdout_mse, seconds=time.perf_counter() - start)
+        previous = planned.dynamics
+        record = dict(
+            model=n,
+            warm_start=warm,
+            epochs=info.epochs,
+            holdout_mse=info.holdout_mse,
+            seconds=round(time.perf_counter() - start, 1),
+        )
         print(record, flush=True)
         out.append(record)
-        with (RESULTS / f"offline_planning_{ENV_ID}_models.csv").open("a") as f:
+        models_csv = RESULTS / f"offline_planning_{ENV_ID}_models.csv"
+        new_file = not models_csv.exists()
+        with models_csv.open("a") as f:
+            if new_file:
+                f.write(",".join(record) + "\n")
             f.write(",".join(str(v) for v in record.values()) + "\n")
     return out
 
