@@ -703,7 +703,7 @@ def _cost_table(df: Any) -> Any:
             before = wall[wall.index <= start]
             w0, t0 = (before.iloc[-1], before.index[-1]) if len(before) else (0.0, 0)
             if len(inside):
-                span = f"{start // 1000}-{inside.index[-1] // 1000}k"
+                span = f"{start // 1000:03d}-{(start + 10_000) // 1000:03d}k"  # the last one may be partial
                 rows.append(
                     dict(
                         algo=algo,

@@ -536,7 +536,7 @@ def test_report(tmp_path):
     assert set(table["count"]) == {2}
 
     cost = pd.read_csv(outputs[1]).set_index("segment")
-    assert list(cost.index) == ["0-10k", "10-20k", "20-25k"] and set(cost.columns) == {"pomp", "sac"}
+    assert list(cost.index) == ["000-010k", "010-020k", "020-030k"] and set(cost.columns) == {"pomp", "sac"}
     # Median over the two seeds (1 | 1.2 -> 1.1, ...); segments start from the last evaluation at or before them.
     assert list(cost["sac"]) == pytest.approx([1.1, 2.2, 3.3])
     assert list(cost["pomp"]) == pytest.approx([11.0, 22.0, 33.0])
