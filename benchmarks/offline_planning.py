@@ -191,8 +191,13 @@ def _deterministic(agent: Any) -> Any:
     return lambda obs: agent.predict(obs, deterministic=True)[0]
 
 
-def run_rows(rows: list[Row], seed0: int = 0) -> Path:
-    """Play every row's episodes (same seeds for every row), appending each finished episode to the CSV."""
+def run_rows(rows: list[Row], seed0: int = 0, round_size: int = 5) -> Path:
+    """
+    Play every row's episodes (same seeds for every row), appending each finished episode to the CSV.
+
+    Episodes go in rounds: seeds ``seed0 .. seed0 + round_size - 1`` of every row first, then the next
+    ``round_size`` seeds of every row, so that an interrupted run has a first answer for every row.
+    """
     from stable_baselines3 import SAC
 
     from sb3_pomp.plan import episode_return
@@ -207,32 +212,32 @@ def run_rows(rows: list[Row], seed0: int = 0) -> Path:
             alone_cache[(int(r["policy_step"]), int(r["seed"]))] = float(r["policy"])
     else:
         csv_path.write_text(",".join(COLUMNS) + "\n")
-    for row in rows:
-        seeds = [s for s in range(seed0, seed0 + row.n_episodes) if (row.name, s) not in done]
-        if not seeds:
-            continue
-        agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{row.policy_step}_steps.zip"
-        agent = SAC.load(agent_zip, device="cpu")
-        kwargs = dict(conservative_coef=row.conservative_coef, uncertainty_coef=row.uncertainty_coef)
-        kwargs.update(planner=row.planner, planner_kwargs=_planner_kwargs(row), env=ENV_ID)
-        planned = PlannedAgent.load(model_path(row.model), agent=agent, **kwargs)
-        print(f"{row.name}: {planned.planner!r}", flush=True)
-        act_alone = _deterministic(agent)
-        act_planned = _deterministic(planned)
-        for s in seeds:
-            key = (row.policy_step, s)
-            if key not in alone_cache:
-                alone_cache[key] = episode_return(act_alone, ENV_ID, s)
-            start = time.perf_counter()
-            planned_return = episode_return(act_planned, ENV_ID, s)
-            seconds = time.perf_counter() - start
-            values = [row.name, row.policy_step, snapshots.get(row.policy_step, math.nan), row.model, row.planner]
-            values += [s, round(alone_cache[key], 2), round(planned_return, 2), round(seconds, 1)]
-            with csv_path.open("a") as f:
-                f.write(",".join(str(v) for v in values) + "\n")
-            print(
-                f"  seed {s}: policy {alone_cache[key]:.1f} planned {planned_return:.1f} ({seconds:.0f} s)", flush=True
-            )
+    longest = max((row.n_episodes for row in rows), default=0)
+    for first in range(seed0, seed0 + longest, round_size):
+        for row in rows:
+            last = min(first + round_size, seed0 + row.n_episodes)
+            seeds = [s for s in range(first, last) if (row.name, s) not in done]
+            if not seeds:
+                continue
+            agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{row.policy_step}_steps.zip"
+            agent = SAC.load(agent_zip, device="cpu")
+            kwargs = dict(conservative_coef=row.conservative_coef, uncertainty_coef=row.uncertainty_coef)
+            kwargs.update(planner=row.planner, planner_kwargs=_planner_kwargs(row), env=ENV_ID)
+            planned = PlannedAgent.load(model_path(row.model), agent=agent, **kwargs)
+            print(f"{row.name}: {planned.planner!r}", flush=True)
+            act_alone, act_planned = _deterministic(agent), _deterministic(planned)
+            for s in seeds:
+                key = (row.policy_step, s)
+                if key not in alone_cache:
+                    alone_cache[key] = episode_return(act_alone, ENV_ID, s)
+                start = time.perf_counter()
+                planned_return = episode_return(act_planned, ENV_ID, s)
+                seconds = time.perf_counter() - start
+                values = [row.name, row.policy_step, snapshots.get(row.policy_step, math.nan), row.model]
+                values += [row.planner, s, round(alone_cache[key], 2), round(planned_return, 2), round(seconds, 1)]
+                with csv_path.open("a") as f:
+                    f.write(",".join(str(v) for v in values) + "\n")
+                print(f"  seed {s}: policy {alone_cache[key]:.1f} planned {planned_return:.1f} ({seconds:.0f} s)")
     return csv_path
 
 
