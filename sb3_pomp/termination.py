@@ -686,21 +686,22 @@ def _check_gym_wrappers(env: gym.Env, env_id: str) -> None:
         )
 
 
-def _check_vec_wrappers(env: VecEnv, env_id: str) -> None:
+def _check_vec_wrappers(env: VecEnv, env_id: str, allow_vec_normalize: bool = False) -> None:
     """
     Refuse VecEnv wrappers (and, where reachable, sub-env wrappers) that change the observations the termination
     function would see.
 
     :param env: The (possibly wrapped) VecEnv
     :param env_id: The env id, for the error messages
+    :param allow_vec_normalize: Accept ``VecNormalize(norm_obs=True)`` (the caller de-normalises the observations)
     """
     inner: VecEnv = env
     while isinstance(inner, VecEnvWrapper):
-        if isinstance(inner, VecNormalize) and inner.norm_obs:
+        if isinstance(inner, VecNormalize) and inner.norm_obs and not allow_vec_normalize:
             raise ValueError(
                 f"{env_id} is wrapped in VecNormalize(norm_obs=True): termination functions need raw (unnormalized) "
-                "observations. Use VecNormalize(norm_obs=False), or pass your own `termination_fn=` to POMP that "
-                "works on normalized observations."
+                "observations. Call the function on de-normalised observations (VecNormalize.unnormalize_obs) and "
+                "pass allow_vec_normalize=True (POMP does both itself), or use VecNormalize(norm_obs=False)."
             )
         inner = inner.venv
     sub_space = env.get_attr("observation_space", indices=[0])[0]
@@ -718,13 +719,14 @@ def _check_vec_wrappers(env: VecEnv, env_id: str) -> None:
         )
 
 
-def _vec_env_config(env: VecEnv, spec: Any) -> EnvConfig:
+def _vec_env_config(env: VecEnv, spec: Any, allow_vec_normalize: bool = False) -> EnvConfig:
     """
     :param env: An SB3 VecEnv; its first sub-env is read through ``has_attr``/``get_attr`` (works across processes)
     :param spec: The spec of the first sub-env
+    :param allow_vec_normalize: Accept ``VecNormalize(norm_obs=True)`` (see :func:`termination_fn_for_env`)
     :return: The configuration of the first sub-env
     """
-    _check_vec_wrappers(env, spec.id)
+    _check_vec_wrappers(env, spec.id, allow_vec_normalize)
 
     def getter(name: str) -> Any:
         # Never ask a SubprocVecEnv for a missing attribute: the worker would die on the AttributeError
@@ -760,7 +762,7 @@ def _gym_env_config(env: gym.Env, spec: Any) -> EnvConfig:
     return EnvConfig(spec.id, spec.name, spec.version, obs_dim, getter, model_getter)
 
 
-def termination_fn_for_env(env: gym.Env | VecEnv) -> TerminationFn | None:
+def termination_fn_for_env(env: gym.Env | VecEnv, allow_vec_normalize: bool = False) -> TerminationFn | None:
     """
     Return the termination function of a known env, configured with the env's actual options.
 
@@ -768,6 +770,9 @@ def termination_fn_for_env(env: gym.Env | VecEnv) -> TerminationFn | None:
     version); an env built without ``gym.make`` is identified by the class of the unwrapped env.
 
     :param env: A gymnasium env (possibly wrapped) or an SB3 VecEnv (possibly wrapped, e.g. in ``VecMonitor``)
+    :param allow_vec_normalize: Accept a ``VecNormalize(norm_obs=True)`` wrapper: the caller promises to call the
+        function with raw observations (POMP does: its model works in raw units and it maps normalised
+        observations back with the current statistics). Other observation-changing wrappers are still refused.
     :return: ``fn(obs, act, next_obs) -> bool tensor``, or ``None`` if the env is unknown (the caller should warn
         and ask for an explicit ``termination_fn=``)
     :raises ValueError: When the env is known but an option, version, wrapper (``VecNormalize(norm_obs=True)``,
@@ -796,5 +801,8 @@ def termination_fn_for_env(env: gym.Env | VecEnv) -> TerminationFn | None:
             f"{spec.id} is named like gymnasium's {name}-v{version} but is built by {spec.entry_point!r}, so its "
             f"termination rule is unknown. {_HINT}"
         )
-    config = _vec_env_config(env, spec) if isinstance(env, VecEnv) else _gym_env_config(env, spec)
+    if isinstance(env, VecEnv):
+        config = _vec_env_config(env, spec, allow_vec_normalize)
+    else:
+        config = _gym_env_config(env, spec)
     return TERMINATION_FNS[name](config)

@@ -9,7 +9,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
 from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp import POMP
@@ -270,13 +270,17 @@ def test_unknown_env_warns_and_custom_termination_fn(tiny_pomp_kwargs):
     assert model.termination_fn is custom
 
 
-def test_vec_normalize_rejected(tiny_pomp_kwargs):
-    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1))
-    with pytest.raises(ValueError, match="VecNormalize"):
+def test_observation_changing_wrappers_rejected(tiny_pomp_kwargs):
+    # VecNormalize is supported (tests/test_sac_dropin.py); wrappers whose observations cannot be mapped back to
+    # the env's own are refused with a clear message.
+    env = VecFrameStack(make_vec_env("Pendulum-v1", n_envs=1), n_stack=2)
+    with pytest.raises(ValueError, match="change the observation space"):
         POMP("MlpPolicy", env, **tiny_pomp_kwargs)
-    # Even with a user termination function, learning on normalised data is refused with a clear message.
+    # With a user termination function, a VecNormalize inside the frame stack cannot map the stacked
+    # observations back.
+    env = VecFrameStack(VecNormalize(make_vec_env("Pendulum-v1", n_envs=1)), n_stack=2)
     model = POMP("MlpPolicy", env, termination_fn=lambda o, a, n: o[:, 0] > 10, **tiny_pomp_kwargs)
-    with pytest.raises(ValueError, match="VecNormalize"):
+    with pytest.raises(ValueError, match="VecNormalize must be the last wrapper"):
         model.learn(10)
 
 

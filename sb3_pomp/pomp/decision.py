@@ -10,6 +10,7 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp.planning import PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.losses import min_q
+from sb3_pomp.pomp.normalization import Normalization, normalize_obs, normalize_reward, unnormalize_obs
 from sb3_pomp.pomp.policies import HALF_LOG_2PI, SQUASH_EPS
 
 if TYPE_CHECKING:
@@ -85,19 +86,38 @@ class PlannedDecision:
     def __repr__(self) -> str:
         return f"PlannedDecision({self.planner!r}, conservative_coef={self.conservative_coef})"
 
-    def problem(self, policy: POMPPolicy, deterministic: bool) -> PlanningProblem:
-        """The planning problem of the current model, critic and policy."""
+    def problem(
+        self, policy: POMPPolicy, deterministic: bool, normalization: Normalization | None = None
+    ) -> PlanningProblem:
+        """
+        The planning problem of the current model, critic and policy, over raw (unnormalised) states.
+
+        :param policy: The agent's policy.
+        :param deterministic: Evaluation (conservative term) or data-collection mode.
+        :param normalization: ``VecNormalize`` statistics: the actor and the critic see normalised states and
+            the objective sums normalised rewards, as in training (``None``: no normalisation).
+        """
         actor, critic, dynamics = policy.actor, policy.critic, policy.dynamics
 
         def proposal(obs: th.Tensor) -> th.Tensor:
-            return actor(obs, deterministic=deterministic)
+            return actor(normalize_obs(normalization, obs), deterministic=deterministic)
 
         def log_prob(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-            return squashed_gaussian_log_prob(actor, obs, actions)
+            return squashed_gaussian_log_prob(actor, normalize_obs(normalization, obs), actions)
+
+        def terminal_value(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+            return min_q(critic, normalize_obs(normalization, obs), actions)
+
+        step = dynamics.step_elite_mean
+        if normalization is not None and normalization.reward_std is not None:
+
+            def step(obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+                next_obs, reward = dynamics.step_elite_mean(obs, actions)
+                return next_obs, normalize_reward(normalization, reward)
 
         return PlanningProblem(
-            dynamics=dynamics.step_elite_mean,
-            terminal_value=lambda obs, actions: min_q(critic, obs, actions),
+            dynamics=step,
+            terminal_value=terminal_value,
             proposal=proposal,
             gamma=float(self.algo.gamma),
             termination=self.algo.termination_fn,
@@ -113,8 +133,17 @@ class PlannedDecision:
             return int(th.randint(0, int(self.eval_iterations) + 1, ()).item())
         return int(self.train_iterations)
 
-    def plan(self, policy: POMPPolicy, obs: th.Tensor, deterministic: bool) -> PlanResult | None:
-        """Run the planner (``None`` when this call draws zero iterations: the policy acts alone)."""
+    def plan(
+        self, policy: POMPPolicy, obs: th.Tensor, deterministic: bool, normalization: Normalization | None = None
+    ) -> PlanResult | None:
+        """
+        Run the planner (``None`` when this call draws zero iterations: the policy acts alone).
+
+        :param policy: The agent's policy.
+        :param obs: Raw (unnormalised) start states ``[B, n]``.
+        :param deterministic: Evaluation or data-collection mode.
+        :param normalization: ``VecNormalize`` statistics (see :meth:`problem`).
+        """
         n_iterations = self._iterations_for_call(deterministic)
         if n_iterations == 0 and not deterministic:
             return None
@@ -122,14 +151,25 @@ class PlannedDecision:
             self.planner.n_iterations = n_iterations
         try:
             with policy.dynamics.frozen_elites():
-                return self.planner.plan(obs, self.problem(policy, deterministic), deterministic=deterministic)
+                problem = self.problem(policy, deterministic, normalization)
+                return self.planner.plan(obs, problem, deterministic=deterministic)
         finally:
             if self.eval_iterations is not None:
                 self.planner.n_iterations = self.eval_iterations
 
     def act(self, policy: POMPPolicy, obs: th.Tensor, deterministic: bool) -> th.Tensor:
-        """Planned first actions ``[B, m]`` in ``[-1, 1]``."""
-        result = self.plan(policy, obs, deterministic)
+        """
+        Planned first actions ``[B, m]`` in ``[-1, 1]``.
+
+        :param policy: The agent's policy (in eval mode: ``predict`` sets it, as SB3 does).
+        :param obs: Observations as the policy sees them (normalised under ``VecNormalize``).
+        :param deterministic: Evaluation or data-collection mode.
+        """
+        source = policy.normalization_source
+        normalization = source() if source is not None else None
+        # The model and the termination function work in raw units: map the observations back (exact up to
+        # rounding, except at VecNormalize's clip bounds).
+        result = self.plan(policy, unnormalize_obs(normalization, obs), deterministic, normalization)
         if result is None:
             return policy.actor(obs, deterministic=deterministic)
         self._log(result)

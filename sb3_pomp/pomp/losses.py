@@ -10,6 +10,7 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp.buffers import TransitionBatch
 from sb3_pomp.dynamics import ProbabilisticEnsemble
+from sb3_pomp.pomp.normalization import Normalization, normalize_obs, normalize_reward
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
@@ -60,6 +61,7 @@ def maac_actor_loss(
     gamma: float,
     ent_coef: th.Tensor,
     sample_model: bool = True,
+    normalization: Normalization | None = None,
 ) -> tuple[th.Tensor, th.Tensor]:
     """
     MAAC pathwise actor loss through the learned model (paper Sec. 3, ``J_pi``; authors' code).
@@ -85,6 +87,8 @@ def maac_actor_loss(
     :param gamma: Discount factor.
     :param ent_coef: Entropy temperature alpha (detached).
     :param sample_model: Sample the members' Gaussians (True in the authors' code) or use their means.
+    :param normalization: ``VecNormalize`` statistics (``None``: none). The model and the termination function
+        work on raw states; the actor and the critic see normalised ones and the return sums normalised rewards.
     :return: The scalar loss and the log-probability of the first action (for the temperature update).
     """
     ret = th.zeros(obs.shape[0], device=obs.device)
@@ -93,17 +97,19 @@ def maac_actor_loss(
     x = obs
     first_log_prob = None
     for t in range(horizon):
-        actions, log_prob = actor.action_log_prob(x)
+        policy_x = normalize_obs(normalization, x)
+        actions, log_prob = actor.action_log_prob(policy_x)
         if first_log_prob is None:
             first_log_prob = log_prob
         if t < horizon - 1:
             next_x, reward = dynamics.step_random_elite(x, actions, sample=sample_model)
+            reward = normalize_reward(normalization, reward)
             ret = ret + discount * alive * (reward - ent_coef * log_prob)
             if termination_fn is not None:
                 alive = alive * (~termination_fn(x.detach(), actions.detach(), next_x.detach())).float()
             x = next_x
             discount *= gamma
         else:
-            ret = ret + discount * alive * (min_q(critic, x, actions) - ent_coef * log_prob)
+            ret = ret + discount * alive * (min_q(critic, policy_x, actions) - ent_coef * log_prob)
     assert first_log_prob is not None
     return -ret.mean(), first_log_prob

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -13,7 +13,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
-from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import is_vectorized_observation, obs_as_tensor
@@ -21,6 +21,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACP
 from torch import nn
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
+from sb3_pomp.pomp.normalization import Normalization, normalize_obs
 
 logger = logging.getLogger(__name__)
 
@@ -92,10 +93,25 @@ class BatchedContinuousCritic(BaseModel):
         )
         self.activation = activation_fn()
 
+    def _features(self, obs: th.Tensor) -> th.Tensor:
+        """
+        Features of ``obs``. As in SB3, a features extractor shared with the actor gets no gradient from the
+        critic; unlike SB3's critic, the gradient with respect to ``obs`` itself still flows when ``obs``
+        requires it: the MAAC loss and the planner differentiate the value of model-predicted states.
+        """
+        if not self.share_features_extractor:
+            return self.extract_features(obs, self.features_extractor)
+        if not (th.is_grad_enabled() and obs.requires_grad):
+            with th.no_grad():
+                return self.extract_features(obs, self.features_extractor)
+        extractor = self.features_extractor
+        detached = {name: param.detach() for name, param in extractor.named_parameters()}
+        preprocessed = preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
+        return th.func.functional_call(extractor, detached, (preprocessed,))
+
     def q_values(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """All Q-values, shape ``[n_critics, N]``."""
-        with th.set_grad_enabled(th.is_grad_enabled() and not self.share_features_extractor):
-            features = self.extract_features(obs, self.features_extractor)
+        features = self._features(obs)
         x = th.cat([features, actions], dim=1).unsqueeze(0).expand(self.n_critics, -1, -1)
         for layer in self.layers[:-1]:
             x = self.activation(layer(x))
@@ -189,6 +205,8 @@ class POMPPolicy(SACPolicy):
         #: Non-finite actions replaced by the middle of the action box in :meth:`predict`.
         self.n_nonfinite_actions = 0
         self._fallback_rows: th.Tensor | None = None
+        #: Returns the ``VecNormalize`` statistics in use (set by POMP; ``None``: observations are raw).
+        self.normalization_source: Callable[[], Normalization | None] | None = None
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
@@ -265,7 +283,10 @@ class POMPPolicy(SACPolicy):
         n = rows.shape[1]
         fill = np.zeros(n, dtype=rows.dtype)
         if self.dynamics.is_fitted:
-            fill = self.dynamics.input_mean[:n].detach().cpu().numpy().astype(rows.dtype)
+            # The model works in raw units; observations given to predict are normalised under VecNormalize.
+            norm = self.normalization_source() if self.normalization_source is not None else None
+            mean = normalize_obs(norm, self.dynamics.input_mean[:n].detach())
+            fill = mean.cpu().numpy().astype(rows.dtype)
         clean = rows.copy()
         finite = np.isfinite(clean)
         clean[~finite] = np.broadcast_to(fill, clean.shape)[~finite]

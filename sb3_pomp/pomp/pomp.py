@@ -2,29 +2,38 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import logging
 import pathlib
 import pickle
 import warnings
 import zipfile
+from collections.abc import Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize, unwrap_vec_wrapper
+from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.pomp.compilation import update_losses
 from sb3_pomp.pomp.losses import TerminationFn, maac_actor_loss, sac_critic_loss
+from sb3_pomp.pomp.normalization import (
+    Normalization,
+    VecNormalizeStats,
+    normalize_batch,
+    normalize_obs,
+)
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES, MlpPolicy, POMPPolicy, no_distribution_validation
 from sb3_pomp.pomp.safety import (
     _all_finite,
@@ -86,6 +95,79 @@ def _check_observation_space(space: spaces.Space) -> None:
         )
 
 
+#: N_p when neither ``n_policy_updates`` nor ``gradient_steps`` is given (the paper's value).
+DEFAULT_N_POLICY_UPDATES = 10
+
+
+def _resolve_update_rate(gradient_steps: Any, n_policy_updates: Any) -> tuple[int, int | None]:
+    """
+    SB3's ``gradient_steps`` or POMP's ``n_policy_updates``, never both.
+
+    :param gradient_steps: SB3's meaning: critic and actor updates per ``train()`` call (one call every
+        ``train_freq`` steps or episodes); ``-1``: as many as env transitions collected since the last call;
+        ``0``: no training. ``None``: not given.
+    :param n_policy_updates: N_p updates per collected env transition (``None``: not given).
+    :return: ``(gradient_steps for SB3, n_policy_updates)``: ``(-1, N_p)`` in POMP's own mode (N_p defaults to
+        10), ``(gradient_steps, None)`` in SB3's.
+    :raises ValueError: When both are given, or ``gradient_steps`` is not an int >= -1.
+    """
+    if gradient_steps is None:
+        return -1, DEFAULT_N_POLICY_UPDATES if n_policy_updates is None else n_policy_updates
+    if n_policy_updates is not None:
+        raise ValueError(
+            f"POMP: got both gradient_steps={gradient_steps!r} and n_policy_updates={n_policy_updates!r}; give one. "
+            "gradient_steps has SB3's meaning (updates per train() call, i.e. every train_freq; -1: one per env "
+            "transition collected), n_policy_updates is POMP's N_p (updates per env transition collected, 10 by "
+            "default): n_policy_updates=N does what gradient_steps=N * k * n_envs does with train_freq=(k, 'step')."
+        )
+    if isinstance(gradient_steps, bool) or not isinstance(gradient_steps, (int, np.integer)) or gradient_steps < -1:
+        raise ValueError(
+            f"POMP: gradient_steps must be an int >= -1 (SB3's meaning: -1 = as many updates as env transitions "
+            f"collected, 0 = no training), got {gradient_steps!r}."
+        )
+    return int(gradient_steps), None
+
+
+def _refuse_unsupported_sac_arguments(
+    optimize_memory_usage: bool,
+    n_steps: int,
+    use_sde: bool,
+    replay_buffer_class: type[ReplayBuffer] | None,
+) -> None:
+    """
+    Refuse the SAC arguments POMP cannot honour, with what to do instead (their default values pass).
+
+    :raises ValueError: For ``optimize_memory_usage=True``, ``n_steps != 1`` (or an ``NStepReplayBuffer``) and
+        ``use_sde=True``.
+    """
+    if optimize_memory_usage:
+        raise ValueError(
+            "POMP: optimize_memory_usage=True is not supported. The dynamics model learns from (observation, next "
+            "observation) pairs, and SB3's memory-optimised buffer does not keep the next observation of an "
+            "episode's last step (the next episode's first observation overwrites it), so the model would learn "
+            "jumps to reset states. Leave optimize_memory_usage=False (the default; the buffer then stores the "
+            "next observations too, twice the observation memory)."
+        )
+    n_step_buffer = isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, NStepReplayBuffer)
+    if n_steps != 1 or n_step_buffer:
+        buffer_name = getattr(replay_buffer_class, "__name__", None)
+        raise ValueError(
+            f"POMP: n-step returns (n_steps={n_steps!r}, replay_buffer_class={buffer_name}) are not supported: "
+            "most critic transitions come from the learned model, one step each, and POMP reads one-step "
+            "transitions from the real buffer. Its multi-step lookahead is the MAAC horizon: leave "
+            "n_steps=1 and set horizon=H (the planner plans over the same horizon by default)."
+        )
+    if use_sde:
+        raise ValueError(
+            "POMP: use_sde=True (gSDE) is not supported. The MAAC actor loss, the model rollouts and the planner "
+            "(its conservative term and entropy bonus use the log-density of the actor's tanh-squashed Gaussian, "
+            "sb3_pomp.pomp.decision.squashed_gaussian_log_prob) all assume the squashed Gaussian with independent "
+            "noise at every step, which gSDE replaces by a state-dependent noise matrix resampled every "
+            "sde_sample_freq steps. Leave use_sde=False: POMP explores with the stochastic policy and the "
+            "planner's stochastic selection; add action_noise=... for more."
+        )
+
+
 #: ProbabilisticEnsemble arguments that POMP sets from its own constructor arguments: ensemble argument ->
 #: (POMP attribute, conversion).
 _MODEL_ARGUMENTS: dict[str, tuple[str, Any]] = {
@@ -120,8 +202,10 @@ class POMP(OffPolicyAlgorithm):
     :param batch_size: Critic minibatch size (256).
     :param tau: Soft update coefficient of the target critic.
     :param gamma: Discount factor.
-    :param train_freq: Update the agent every ``train_freq`` steps (SB3 semantics).
-    :param n_policy_updates: N_p, critic updates and actor updates per environment step (10).
+    :param train_freq: Update the agent every ``train_freq`` steps (SB3 semantics: an int, ``(k, "step")`` or
+        ``(k, "episode")``).
+    :param n_policy_updates: N_p, critic updates and actor updates per environment step (of each env) collected
+        (``None``: 10, unless ``gradient_steps`` is given; giving both is an error).
     :param action_noise: Action noise for exploration (usually ``None``).
     :param replay_buffer_class: Real replay buffer class (must keep ``next_observations``).
     :param replay_buffer_kwargs: Keyword arguments of the real replay buffer.
@@ -171,11 +255,23 @@ class POMP(OffPolicyAlgorithm):
     :param verbose: Verbosity level: 0 no output, 1 info, 2 debug.
     :param seed: Seed for the pseudo random generators.
     :param device: Device (cpu, cuda, ...) on which the code should be run.
+    :param gradient_steps: SB3's ``gradient_steps``, for SAC users (instead of ``n_policy_updates``): critic and
+        actor updates per ``train()`` call, i.e. every ``train_freq``; ``-1``: as many as env transitions collected
+        since the last call; ``0``: no training (no model fit either). ``None`` (default): ``n_policy_updates``.
+    :param optimize_memory_usage: Must stay ``False`` (SAC's argument; the model needs every next observation).
+    :param n_steps: Must stay ``1`` (SAC's n-step returns; POMP's lookahead is ``horizon``).
+    :param use_sde: Must stay ``False`` (gSDE changes the actor's distribution that the MAAC loss and the
+        planner rely on).
+    :param sde_sample_freq: SAC's gSDE argument, without effect (``use_sde`` is always ``False``).
+    :param use_sde_at_warmup: SAC's gSDE argument, without effect (``use_sde`` is always ``False``).
     :param _init_setup_model: Whether or not to build the network at the creation of the instance.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
     policy: POMPPolicy
+    #: ``VecNormalize`` statistics saved with the agent (:class:`VecNormalizeStats` as a dict), used when it is
+    #: loaded without an env; ``None`` for agents trained without normalisation (and zips saved before).
+    _vec_normalize_stats: dict[str, Any] | None = None
 
     def __init__(
         self,
@@ -188,7 +284,7 @@ class POMP(OffPolicyAlgorithm):
         tau: float = 0.005,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
-        n_policy_updates: int = 10,
+        n_policy_updates: int | None = None,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -226,8 +322,24 @@ class POMP(OffPolicyAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        *,
+        gradient_steps: int | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
+        # SAC's arguments first: a refused one costs no env or network construction.
+        _refuse_unsupported_sac_arguments(optimize_memory_usage, n_steps, use_sde, replay_buffer_class)
+        sb3_gradient_steps, n_policy_updates = _resolve_update_rate(gradient_steps, n_policy_updates)
+        if sde_sample_freq != -1 or use_sde_at_warmup:
+            logger.info(
+                "POMP: sde_sample_freq=%s and use_sde_at_warmup=%s have no effect: gSDE (use_sde) is not supported.",
+                sde_sample_freq,
+                use_sde_at_warmup,
+            )
         super().__init__(
             policy,
             env,
@@ -238,7 +350,9 @@ class POMP(OffPolicyAlgorithm):
             tau,
             gamma,
             train_freq,
-            gradient_steps=-1,  # as many env steps as collected; train() multiplies by n_policy_updates
+            # -1: as many as env steps collected, which train() multiplies by n_policy_updates (POMP's N_p), or
+            # SB3's gradient_steps as given (n_policy_updates is then None).
+            gradient_steps=sb3_gradient_steps,
             action_noise=action_noise,
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
@@ -248,6 +362,8 @@ class POMP(OffPolicyAlgorithm):
             verbose=verbose,
             device=device,
             seed=seed,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
             supported_action_spaces=(spaces.Box,),
             support_multi_env=True,
         )
@@ -308,7 +424,10 @@ class POMP(OffPolicyAlgorithm):
             if not cond:
                 raise ValueError(f"POMP: {msg}")
 
-        need(int(self.n_policy_updates) >= 1, f"n_policy_updates must be >= 1, got {self.n_policy_updates}.")
+        need(
+            self.n_policy_updates is None or int(self.n_policy_updates) >= 1,
+            f"n_policy_updates must be >= 1, got {self.n_policy_updates}.",
+        )
         need(int(self.horizon) >= 1, f"horizon must be >= 1, got {self.horizon}.")
         need(0.0 <= float(self.real_ratio) <= 1.0, f"real_ratio must be in [0, 1], got {self.real_ratio}.")
         need(int(self.model_train_freq) >= 1, f"model_train_freq must be >= 1, got {self.model_train_freq}.")
@@ -357,6 +476,9 @@ class POMP(OffPolicyAlgorithm):
         self.policy_kwargs["dynamics_kwargs"] = self._dynamics_kwargs()
         super()._setup_model()
         self._create_aliases()
+        # Batch-norm running statistics, copied to the target at every target update as in SAC (empty for MLPs).
+        self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
+        self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
         if self.target_entropy == "auto":
             self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
         else:
@@ -376,6 +498,7 @@ class POMP(OffPolicyAlgorithm):
         self._critic_loss, self._actor_loss = update_losses(sac_critic_loss, maac_actor_loss, self.compile_updates)
         self.set_planner(self.planner, **self.planner_kwargs)
         self.policy.nonfinite_obs = self.nonfinite_obs
+        self.policy.normalization_source = self._normalization
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -400,7 +523,8 @@ class POMP(OffPolicyAlgorithm):
     def _resolve_termination_fn(self) -> None:
         if self.termination_fn is not None or self.env is None:
             return
-        fn = termination_fn_for_env(self.env)
+        # POMP hands termination functions raw observations, also under VecNormalize (see _normalization).
+        fn = termination_fn_for_env(self.env, allow_vec_normalize=True)
         if fn is None:
             env_id = self._env_id()
             message = (
@@ -441,12 +565,63 @@ class POMP(OffPolicyAlgorithm):
             return th.exp(self.log_ent_coef.detach())
         return self.ent_coef_tensor
 
+    def _normalization(self) -> Normalization | None:
+        """
+        The ``VecNormalize`` statistics to use now: the attached env's (current at the time of the call), else,
+        for an agent loaded without an env, the copy saved with it (``None``: nothing is normalised).
+
+        The dynamics model, the model buffer and the termination function work in raw units; the actor and the
+        critic see normalised observations and rewards, as in SB3 (see :mod:`sb3_pomp.pomp.normalization`).
+        Observations are normalised as the env normalises them now; rewards as during training (the critic's
+        units), also when an evaluation env has ``norm_reward=False``.
+        """
+        venv = self._vec_normalize_env
+        saved = None if self._vec_normalize_stats is None else VecNormalizeStats.from_dict(self._vec_normalize_stats)
+        if venv is not None:
+            stats = VecNormalizeStats.from_vec_normalize(venv)
+            if saved is not None:
+                stats.norm_reward = saved.norm_reward
+            return stats.normalization(self.device)
+        if self.env is None and saved is not None:
+            return saved.normalization(self.device)
+        return None
+
+    def _refresh_vec_normalize_stats(self, training: bool) -> None:
+        """
+        Copy the env's ``VecNormalize`` statistics into the agent (saved with it, for :meth:`_normalization`).
+
+        :param training: Called by ``train()``: the env's ``norm_reward`` becomes the agent's reward units.
+            Otherwise (``save``) the agent keeps the reward units it was trained in.
+        """
+        venv = self._vec_normalize_env
+        if venv is None:
+            if self.env is not None and self._vec_normalize_stats is not None:
+                self._vec_normalize_stats = None  # trained on without VecNormalize: nothing to map back
+            return
+        stats = VecNormalizeStats.from_vec_normalize(venv)
+        if not training and self._vec_normalize_stats is not None:
+            stats.norm_reward = bool(self._vec_normalize_stats["norm_reward"])
+        self._vec_normalize_stats = stats.to_dict()
+
     def _check_vec_normalize(self) -> None:
-        vec_norm = unwrap_vec_wrapper(self.env, VecNormalize) if self.env is not None else None
-        if vec_norm is not None and (vec_norm.norm_obs or vec_norm.norm_reward):  # type: ignore[union-attr]
+        """Check that a ``VecNormalize`` env's statistics map this agent's observations (called by ``learn``)."""
+        venv = self._vec_normalize_env
+        if venv is None:
+            saved = self._vec_normalize_stats
+            if saved is not None and VecNormalizeStats.from_dict(saved).norm_obs:
+                message = (
+                    "POMP: this agent was trained on VecNormalize(norm_obs=True) observations, but its env has no "
+                    "VecNormalize: wrap the env with VecNormalize.load('vecnormalize.pkl', env) to continue as before."
+                )
+                warnings.warn(message, stacklevel=3)
+                logger.warning(message)
+            return
+        stats = VecNormalizeStats.from_vec_normalize(venv)
+        if stats.norm_obs and (len(stats.obs_mean),) != tuple(self.observation_space.shape):  # type: ignore[arg-type]
             raise ValueError(
-                "POMP standardises model inputs and targets itself and its termination functions need raw "
-                "observations: do not wrap the env in VecNormalize (or use norm_obs=False, norm_reward=False)."
+                f"POMP: the VecNormalize statistics have {len(stats.obs_mean)} observation entries, the agent's "
+                f"observations {self.observation_space.shape}: VecNormalize must be the last wrapper that changes "
+                "observations (wrap e.g. VecFrameStack inside it), so that POMP can map them back to raw ones."
             )
 
     def _setup_learn(
@@ -464,9 +639,8 @@ class POMP(OffPolicyAlgorithm):
         if reset_num_timesteps:
             # SB3 restarts num_timesteps at 0 (rl_zoo3's `-i` does this): keep the model schedule's position.
             self._timestep_offset += int(self.num_timesteps)
-        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         self._check_vec_normalize()
-        return result
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     @property
     def _agent_timesteps(self) -> int:
@@ -519,10 +693,13 @@ class POMP(OffPolicyAlgorithm):
         ``rollout_batch_size`` real start states, each rolled for the scheduled length through a random elite
         (sampled from its Gaussian) with actions from the current stochastic policy. Rollouts that terminate
         stop there. Returns the number of transitions added.
+
+        Data generation, like SB3's ``collect_rollouts``: the policy runs in eval mode (batch norm uses its
+        running statistics, dropout is off). The model buffer holds raw transitions (see :meth:`_normalization`).
         """
         length = rollout_length_at(self.rollout_length, self._agent_timesteps)
         obs = self._real_view().sample(int(self.rollout_batch_size)).observations
-        with self.dynamics.frozen_elites():
+        with self.dynamics.frozen_elites(), self._eval_mode():
             added, n_bad = self._rollout(obs, length)
         if n_bad:
             logger.warning("POMP: %d model rollout transitions were non-finite and dropped.", n_bad)
@@ -530,10 +707,22 @@ class POMP(OffPolicyAlgorithm):
         self.logger.record("model/buffer_size", self.model_buffer.size())
         return added
 
+    @contextlib.contextmanager
+    def _eval_mode(self) -> Iterator[None]:
+        """The policy in eval mode inside the block, its previous mode restored after."""
+        previous = self.policy.training
+        self.policy.set_training_mode(False)
+        try:
+            yield
+        finally:
+            self.policy.set_training_mode(previous)
+
     def _rollout(self, obs: th.Tensor, length: int) -> tuple[int, int]:
+        """Roll raw states ``length`` steps; the actor sees them normalised under ``VecNormalize``."""
+        normalization = self._normalization()
         added, n_bad = 0, 0
         for _ in range(length):
-            actions, _ = self.actor.action_log_prob(obs)
+            actions, _ = self.actor.action_log_prob(normalize_obs(normalization, obs))
             next_obs, rewards = self.dynamics.step_random_elite(obs, actions, sample=True)
             if self.termination_fn is not None:
                 dones = self.termination_fn(obs, actions, next_obs)
@@ -552,8 +741,15 @@ class POMP(OffPolicyAlgorithm):
             obs = next_obs[alive]
         return added, n_bad
 
-    def _sample_critic_batches(self, n_updates: int) -> list[TransitionBatch]:
-        """All critic batches of one ``train`` call at once: ``real_ratio`` real, the rest model data."""
+    def _sample_critic_batches(
+        self, n_updates: int, normalization: Normalization | None = None
+    ) -> list[TransitionBatch]:
+        """
+        All critic batches of one ``train`` call at once: ``real_ratio`` real, the rest model data, normalised
+        with ``normalization`` (``VecNormalize``'s current statistics, as SB3's ``ReplayBuffer.sample(n, env)``).
+        """
+        if normalization is not None:
+            return [normalize_batch(normalization, b) for b in self._sample_critic_batches(n_updates)]
         n_real = int(round(self.batch_size * self.real_ratio))
         if self.model_buffer.size() == 0:
             n_real = self.batch_size
@@ -602,7 +798,10 @@ class POMP(OffPolicyAlgorithm):
             self._train(gradient_steps)
 
     def _train(self, gradient_steps: int) -> None:
+        # Train mode for the updates, as SAC's train(); the model rollouts below switch to eval mode themselves.
         self.policy.set_training_mode(True)
+        self._refresh_vec_normalize_stats(training=True)
+        normalization = self._normalization()  # fixed during one call: the env does not step meanwhile
         if self._model_fit_due():
             self.train_dynamics()
             self.model_buffer.reset()
@@ -615,25 +814,39 @@ class POMP(OffPolicyAlgorithm):
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
 
-        n_updates = int(gradient_steps) * int(self.n_policy_updates)
-        critic_batches = self._sample_critic_batches(n_updates)
+        # POMP's mode: N_p updates per env step collected; SB3's gradient_steps mode: as given.
+        per_step = 1 if self.n_policy_updates is None else int(self.n_policy_updates)
+        n_updates = int(gradient_steps) * per_step
+        critic_batches = self._sample_critic_batches(n_updates, normalization)
         actor_batch = int(self.actor_batch_size or self.batch_size)
         actor_starts = self._real_view().sample(actor_batch * n_updates).observations.split(actor_batch)
         with self.dynamics.frozen_elites():
-            self._policy_updates(critic_batches, actor_starts)
+            self._policy_updates(critic_batches, actor_starts, normalization)
 
     def _policy_tensors(self) -> tuple[list[th.Tensor], list[th.optim.Optimizer]]:
-        """What one train() call changes besides the model: actor/critic/target weights, temperature, optimisers."""
-        tensors = [*self.actor.parameters(), *self.critic.parameters(), *self.critic_target.parameters()]
+        """
+        What one train() call changes besides the model: actor/critic/target weights and buffers (batch-norm
+        statistics), temperature, optimisers.
+        """
+        networks = (self.actor, self.critic, self.critic_target)
+        tensors = [p for net in networks for p in net.parameters()] + [b for net in networks for b in net.buffers()]
         optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.critic.optimizer]
         if self.log_ent_coef is not None and self.ent_coef_optimizer is not None:
             tensors.append(self.log_ent_coef)
             optimizers.append(self.ent_coef_optimizer)
         return tensors, optimizers
 
-    def _policy_updates(self, critic_batches: list[TransitionBatch], actor_starts: tuple[th.Tensor, ...]) -> None:
+    def _policy_updates(
+        self,
+        critic_batches: list[TransitionBatch],
+        actor_starts: tuple[th.Tensor, ...],
+        normalization: Normalization | None = None,
+    ) -> None:
         """
         N_p critic and MAAC actor updates per env step (Algorithm 2, lines 12-15).
+
+        After each critic update on the schedule of ``target_update_interval``, the target critic is Polyak
+        averaged and, as in SAC, gets a copy of the critic's batch-norm running statistics (even with ``tau=0``).
 
         Guarded against numerical faults with one check per call (one host synchronisation, which the loss
         logging needs anyway): if a loss, a weight or an optimiser moment came out NaN/inf, every update of
@@ -665,6 +878,7 @@ class POMP(OffPolicyAlgorithm):
                 self.horizon,
                 self.gamma,
                 ent_coef,
+                normalization=normalization,
             )
             self._actor_step(actor_loss)
             actor_losses.append(actor_loss.detach())
@@ -674,6 +888,8 @@ class POMP(OffPolicyAlgorithm):
 
             if step % self.target_update_interval == 0:
                 _soft_update(target_params, critic_params, self.tau)
+                if self.batch_norm_stats:
+                    polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
         losses = [*critic_losses, *actor_losses, *ent_coef_losses]
         if not _all_finite([*losses, *snapshot.current_tensors()]):
@@ -832,6 +1048,8 @@ class POMP(OffPolicyAlgorithm):
             "_pending_rng_state",
             "_critic_loss",
             "_actor_loss",
+            "batch_norm_stats",
+            "batch_norm_stats_target",
         ]
 
     def save(
@@ -847,10 +1065,75 @@ class POMP(OffPolicyAlgorithm):
         # A loaded agent that has not trained yet keeps the streams of the run it was loaded from.
         pending = self.__dict__.get("_pending_rng_state")
         self._saved_rng_state = pending if pending is not None else _capture_rng_state(self.action_space)
+        # Integer state leaves get_parameters() (float tensors only) and travels in the zip's data instead.
+        self._policy_integer_state = self._integer_state()
+        self._refresh_vec_normalize_stats(training=False)
         try:
             _atomic_write(path, "zip", lambda file: super(POMP, self).save(file, exclude=exclude, include=include))
         finally:
             self.__dict__.pop("_saved_rng_state", None)
+            self.__dict__.pop("_policy_integer_state", None)
+
+    def _integer_state(self) -> dict[str, Any]:
+        """The policy's non-floating-point state (the ensemble's ``elites`` and ``n_fits``, batch-norm counters)."""
+        return {name: t.tolist() for name, t in self.policy.state_dict().items() if not t.is_floating_point()}
+
+    def get_parameters(self) -> dict[str, dict]:
+        """
+        SB3's ``get_parameters`` with floating-point tensors only in the policy's state dict, so that code that
+        treats every entry as a parameter (``th.rand_like(p)``, averaging, ...) works. The integer state (the
+        ensemble's ``elites`` and ``n_fits``, batch-norm ``num_batches_tracked``) is saved in the zip's data by
+        :meth:`save` and restored by :meth:`load`; ``model.policy.state_dict()`` still holds everything.
+        """
+        params = super().get_parameters()
+        params["policy"] = type(params["policy"])(
+            (name, t) for name, t in params["policy"].items() if t.is_floating_point()
+        )
+        return params
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """
+        SB3's ``set_parameters``, for the float-only state dicts of :meth:`get_parameters` as well as for full ones
+        (zips saved before the integer state moved to the data still load). Integer entries missing from the
+        policy's state dict come from the zip's data when loading a zip, else keep their current values.
+
+        :param load_path_or_dict: A zip saved by :meth:`save`, or a dict as returned by :meth:`get_parameters`.
+        :param exact_match: As in SB3: every float parameter of every module must be given.
+        :param device: Device to load the tensors on.
+        """
+        integer_state = self.__dict__.pop("_policy_integer_state", None)  # set by load() from the zip's data
+        if isinstance(load_path_or_dict, dict):
+            params = dict(load_path_or_dict)
+        else:
+            data, params, _ = load_from_zip_file(load_path_or_dict, device=device)
+            integer_state = (data or {}).get("_policy_integer_state")
+        if isinstance(params.get("policy"), dict):
+            params["policy"] = self._with_integer_state(params["policy"], integer_state)
+        super().set_parameters(params, exact_match=exact_match, device=device)
+
+    def _with_integer_state(self, state: dict[str, th.Tensor], integer_state: dict[str, Any] | None) -> dict:
+        """``state`` completed with the policy's integer entries it lacks (from ``integer_state``, else current)."""
+        full = type(state)(state)
+        for name, current in self.policy.state_dict().items():
+            if current.is_floating_point() or name in full:
+                continue
+            if integer_state is not None and name in integer_state:
+                value = th.as_tensor(integer_state[name], dtype=current.dtype)
+                if value.shape != current.shape:
+                    raise ValueError(
+                        f"POMP.set_parameters: the saved {name} has shape {tuple(value.shape)}, this agent's "
+                        f"{tuple(current.shape)}: the zip was saved by an agent with other settings "
+                        "(e.g. n_elites); load it with POMP.load instead."
+                    )
+                full[name] = value
+            else:
+                full[name] = current.clone()
+        return full
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
         """SB3's ``save_replay_buffer``, written atomically (the model buffer is not saved: see docs/reliability.md)."""

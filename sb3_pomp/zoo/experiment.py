@@ -9,6 +9,9 @@
   ``--eval-freq`` gets ``{}``, which for Ant/Humanoid with truncated observations means a different observation
   space), and ``enjoy``/``record_video``/``push_to_hub`` only read ``env_kwargs`` from ``args.yml``. For pomp
   they are used for the evaluation env too (unless ``--eval-env-kwargs`` is given) and written to ``args.yml``.
+- ``gradient_steps`` (SB3's updates per ``train()`` call) and ``n_policy_updates`` (POMP's updates per env step)
+  set the same thing and POMP refuses both at once; a ``-params`` value of one replaces the other when it comes
+  from the YAML (``pomp.yml`` sets ``n_policy_updates``, so ``-params gradient_steps:1`` just works), with a note.
 - ``-optimize`` and ``--trial-id``: the sampled / the trial's planner values are merged into the configured
   ``planner_kwargs`` (YAML and ``-params``) instead of replacing the whole dict (see :mod:`sb3_pomp.zoo.sampler`);
   ``--trial-id 0`` works (rl_zoo3 2.9.2 ignores trial 0).
@@ -19,11 +22,18 @@ from __future__ import annotations
 import difflib
 import functools
 import inspect
+import logging
 from typing import Any
 
 from sb3_pomp.zoo import ZOO_ALGO_NAME, pomp_config_path
 
-__all__ = ["ZOO_ONLY_KEYS", "check_pomp_hyperparams", "patch_experiment_manager", "valid_pomp_keys"]
+__all__ = [
+    "ZOO_ONLY_KEYS",
+    "check_pomp_hyperparams",
+    "patch_experiment_manager",
+    "resolve_update_rate_keys",
+    "valid_pomp_keys",
+]
 
 #: Keys that ``ExperimentManager`` removes before building the model, or after ``_preprocess_hyperparams``.
 ZOO_ONLY_KEYS = frozenset({"noise_type", "noise_std"})
@@ -31,6 +41,8 @@ ZOO_ONLY_KEYS = frozenset({"noise_type", "noise_std"})
 _ZOO_PASSED = frozenset({"env", "tensorboard_log", "seed", "verbose", "device", "_init_setup_model", "self"})
 
 _PATCHED_ATTR = "_sb3_pomp_patched"
+
+logger = logging.getLogger(__name__)
 
 
 def valid_pomp_keys() -> list[str]:
@@ -77,6 +89,37 @@ def check_pomp_hyperparams(hyperparams: dict[str, Any], source: str) -> None:
         close = difflib.get_close_matches(key, valid, n=1)
         parts.append(f"{key!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
     raise ValueError(f"Unknown POMP hyper-parameter {', '.join(parts)} in {source}. Valid keys: {', '.join(valid)}.")
+
+
+#: The two spellings of POMP's update rate (POMP refuses both at once).
+_UPDATE_RATE_KEYS = ("gradient_steps", "n_policy_updates")
+
+
+def resolve_update_rate_keys(hyperparams: dict[str, Any], overrides: dict[str, Any] | None) -> str | None:
+    """
+    Let a command-line (``-params``) update rate replace the configuration file's other spelling of it.
+
+    ``gradient_steps`` (SB3's updates per ``train()`` call) and ``n_policy_updates`` (POMP's updates per env step)
+    set the same thing, and POMP refuses both at once. When ``overrides`` gives exactly one of them and the
+    configuration (``hyperparams`` minus ``overrides``) the other, the configuration's is dropped. Both given on the
+    command line, or both in the YAML, are left for POMP to refuse with its error.
+
+    :param hyperparams: The merged hyper-parameters (YAML entry updated with ``overrides``), changed in place.
+    :param overrides: The ``-params`` values (``None``: none).
+    :return: A note saying what was dropped, or ``None``.
+    """
+    overrides = overrides or {}
+    given = [key for key in _UPDATE_RATE_KEYS if overrides.get(key) is not None]
+    if len(given) != 1:
+        return None
+    other = next(key for key in _UPDATE_RATE_KEYS if key != given[0])
+    if other not in hyperparams or other in overrides:
+        return None
+    value = hyperparams.pop(other)
+    return (
+        f"POMP: -params {given[0]}={overrides[given[0]]!r} replaces the configuration's {other}={value!r} "
+        "(both set the number of critic and actor updates)."
+    )
 
 
 def _bound_config(original: Any, args: tuple, kwargs: dict) -> tuple[str | None, str | None]:
@@ -184,7 +227,15 @@ def patch_experiment_manager() -> None:
             params = self.load_trial(self.storage, self.study_name, self.trial_id)
             if "planner_kwargs" in params:
                 self.custom_hyperparams = {**custom, "planner_kwargs": params["planner_kwargs"]}
-        return original_read(self)
+        hyperparams, saved_hyperparams = original_read(self)
+        if self.algo == ZOO_ALGO_NAME:
+            # The model's arguments and the config.yml record both lose the replaced spelling.
+            note = resolve_update_rate_keys(hyperparams, self.custom_hyperparams)
+            resolve_update_rate_keys(saved_hyperparams, self.custom_hyperparams)
+            if note is not None:
+                logger.info(note)
+                print(note)
+        return hyperparams, saved_hyperparams
 
     ExperimentManager.__init__ = __init__  # type: ignore[method-assign]
     ExperimentManager._preprocess_hyperparams = _preprocess_hyperparams  # type: ignore[method-assign]

@@ -9,8 +9,8 @@ these points, and only where the installed versions still have the problem (each
    renamed to ``_generate_metadata`` (returning a ``ModelCardData`` instead of a dict): pushing fails with
    ``ImportError``. The shim adds ``generate_metadata`` returning the dict rl_zoo3 passes to
    ``metadata_save``.
-2. ``rl_zoo3.load_from_hub`` treats a missing optional file (``vec_normalize.pkl``, never present for POMP,
-   which refuses ``VecNormalize``) by catching ``requests.exceptions.HTTPError``; ``huggingface_hub`` >= 1.0
+2. ``rl_zoo3.load_from_hub`` treats a missing optional file (``vec_normalize.pkl``, absent for agents trained
+   without ``VecNormalize``) by catching ``requests.exceptions.HTTPError``; ``huggingface_hub`` >= 1.0
    raises ``RemoteEntryNotFoundError``, which no longer derives from it, so every download of an agent
    without ``VecNormalize`` fails. The shim re-raises a missing-file error from ``huggingface_sb3.load_from_hub``
    as :class:`HubFileNotFoundError`, which is both.
@@ -78,7 +78,9 @@ def describe_pomp(model: Any) -> dict[str, Any]:
         "planner": getattr(model, "planner", None),
         "planner_kwargs": planner_kwargs,
         "horizon": int(model.horizon),
-        "n_policy_updates": int(model.n_policy_updates),
+        "n_policy_updates": None if model.n_policy_updates is None else int(model.n_policy_updates),
+        # SB3's updates per train() call when given instead of n_policy_updates (-1 in POMP's own mode).
+        "gradient_steps": int(model.gradient_steps),
         "n_ensemble": int(model.n_ensemble),
         "n_elites": int(model.n_elites),
         "model_train_freq": int(model.model_train_freq),
@@ -192,9 +194,11 @@ def pomp_card_section(description: dict[str, Any]) -> str:
     title = f"## POMP with the {str(planner).upper()} planner" if planner else "## POMP (no planner)"
     rows = [("planner", planner)]
     rows += [(f"`{key}`", value) for key, value in sorted(description.get("planner_kwargs", {}).items())]
+    # The update rate: POMP's n_policy_updates, or SB3's gradient_steps when that was given instead.
+    update_rate = "gradient_steps" if description.get("n_policy_updates") is None else "n_policy_updates"
     rows += [
-        (key, description[key])
-        for key in ("horizon", "n_policy_updates", "n_ensemble", "n_elites", "model_train_freq", "real_ratio")
+        (key, description.get(key))
+        for key in ("horizon", update_rate, "n_ensemble", "n_elites", "model_train_freq", "real_ratio")
     ]
     table = "\n".join(f"| {key} | {value} |" for key, value in rows)
     return f"""{title}

@@ -4,7 +4,8 @@ Optuna search space of POMP for ``python -m rl_zoo3.train --algo pomp -optimize`
 Searched (Optuna parameter name -> POMP hyper-parameter):
 
 - ``horizon`` -> ``horizon`` (H of the MAAC actor loss, 1..5; the paper uses 3-4),
-- ``n_policy_updates`` -> ``n_policy_updates`` (N_p, 1..20, log scale; the paper uses 10),
+- ``n_policy_updates`` -> ``n_policy_updates`` (N_p, 1..20, log scale; the paper uses 10; it replaces a
+  configured ``gradient_steps``),
 - ``real_ratio`` -> ``real_ratio`` (0.01..0.5, log scale; the authors use 0.05),
 - ``rollout_length`` -> ``rollout_length`` (constant model rollout length, 1..10),
 - ``learning_rate`` (1e-4..1e-3, log), ``batch_size_pow`` -> ``batch_size = 2**pow`` (64..512),
@@ -96,9 +97,12 @@ def convert_pomp_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
         hyperparams["gamma"] = 1 - hyperparams.pop("one_minus_gamma")
     if "batch_size_pow" in hyperparams:
         hyperparams["batch_size"] = 2 ** hyperparams.pop("batch_size_pow")
+    defaults = _DEFAULTS.get() or {}
+    if "n_policy_updates" in hyperparams and defaults.get("gradient_steps") is not None:
+        # The searched N_p replaces a configured gradient_steps (POMP refuses both at once).
+        hyperparams["gradient_steps"] = None
     planner_keys = [key for key in hyperparams if key.startswith(_PLANNER_PREFIX)]
     planner_kwargs = {key[len(_PLANNER_PREFIX) :]: hyperparams.pop(key) for key in planner_keys}
     if planner_kwargs:
-        defaults = _DEFAULTS.get() or {}
         hyperparams["planner_kwargs"] = {**dict(defaults.get("planner_kwargs") or {}), **planner_kwargs}
     return hyperparams
