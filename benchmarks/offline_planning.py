@@ -12,6 +12,7 @@ the policy alone and with the planner, so the improvement is paired by seed.
     python -m benchmarks.offline_planning run --grid b    # Fig. 4b/c + baselines: best policy, paper settings
     python -m benchmarks.offline_planning report
     python -m benchmarks.offline_planning latency    # the wrapper's decision cost vs POMP.predict
+    python -m benchmarks.offline_planning diagnose --policy-step 140000 --model 30000   # why it helps or hurts
 
 Run it from a worktree of a fixed commit with ``SB3_POMP_RESULTS`` and ``SB3_POMP_STUDY_DIR`` pointing at
 the main checkout's ``benchmarks/results`` and checkpoints, as the learning studies do. Rows are resumable:
@@ -372,11 +373,127 @@ def latency(n_calls: int = 200) -> list[dict[str, Any]]:
     return rows
 
 
+def _policy_states(agent: Any, n_states: int, seed: int) -> list[tuple[Any, Any, Any]]:
+    """``(obs, qpos, qvel)`` at ``n_states`` evenly spaced steps of one deterministic policy episode."""
+    import gymnasium as gym
+
+    env = gym.make(ENV_ID)
+    obs, _ = env.reset(seed=seed)
+    visited, done = [], False
+    while not done:
+        data = env.unwrapped.data
+        visited.append((obs.copy(), data.qpos.copy(), data.qvel.copy()))
+        obs, _, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
+        done = terminated or truncated
+    env.close()
+    step = max(1, len(visited) // n_states)
+    return visited[::step][:n_states]
+
+
+def _real_rollout(env: Any, qpos: Any, qvel: Any, actions: Any, agent: Any, follow: int, gamma: float) -> tuple:
+    """
+    From the simulator state ``(qpos, qvel)``: execute ``actions`` open loop, then the policy for ``follow``
+    steps. Returns (discounted reward of the open-loop steps but the last, whether it terminated there, the
+    state reached before the last action, the discounted return of the whole ``actions[0]`` + policy tail).
+    """
+    import numpy as np
+
+    env.reset()
+    env.unwrapped.set_state(qpos, qvel)
+    low, high = agent.action_space.low, agent.action_space.high
+    scale = lambda a: low + (np.clip(a, -1, 1) + 1) * 0.5 * (high - low)  # noqa: E731
+    plan_reward, terminated, obs = 0.0, False, env.unwrapped._get_obs()
+    for h, a in enumerate(actions[:-1]):
+        obs, r, terminated, _, _ = env.unwrapped.step(scale(a))
+        plan_reward += gamma**h * r
+        if terminated:
+            break
+    # The decision's real value: its first action, then the policy.
+    env.reset()
+    env.unwrapped.set_state(qpos, qvel)
+    obs, r, done, _, _ = env.unwrapped.step(scale(actions[0]))
+    total = r
+    for t in range(1, follow):
+        if done:
+            break
+        obs, r, done, _, _ = env.unwrapped.step(agent.predict(obs, deterministic=True)[0])
+        total += gamma**t * r
+    return plan_reward, terminated, obs, total
+
+
+def diagnose(policy_step: int, model: int, n_states: int = 48, follow: int = 300, seed: int = 100) -> Path:
+    """
+    Why D3P helps or hurts a fixed policy: on states of a policy episode, compare for the policy's plan and
+    D3P's plan what the model claims (rewards of the H-1 model steps + the critic at the last), what the real
+    env gives for the same open-loop actions (+ the critic at the real state reached), the critic's view of the
+    first action alone, and the real discounted return of taking the first action and then following the
+    policy for ``follow`` steps (the decision's true value, exact: Hopper is deterministic given its state).
+    """
+    import gymnasium as gym
+    import numpy as np
+    import torch as th
+    from stable_baselines3 import SAC
+
+    from sb3_pomp.planned import PlannedAgent
+
+    agent = SAC.load(checkpoints_dir() / f"{STUDY_STEM}_{policy_step}_steps.zip", device="cpu")
+    planned = PlannedAgent.load(model_path(model), agent=agent, env=ENV_ID)
+    states = _policy_states(agent, n_states, seed)
+    obs = th.as_tensor(np.stack([s[0] for s in states]), dtype=th.float32)
+    result = planned.plan(obs, deterministic=True)
+    plain = PlannedAgent.load(model_path(model), agent=agent, env=ENV_ID, conservative_coef=0.0, entropy_bonus=False)
+    problem = plain.problem(deterministic=True)
+    with th.no_grad():
+        policy_plan = problem.proposal_plan(obs, planned.horizon).stacked_actions()
+    d3p_plan = result.actions.detach()
+    gamma, horizon = float(agent.gamma), planned.horizon
+    env = gym.make(ENV_ID)
+    rows = []
+    with th.no_grad():
+        claimed = {k: problem.evaluate(obs, p) for k, p in (("policy", policy_plan), ("d3p", d3p_plan))}
+        q_first = {k: planned.terminal_value(obs, p[:, 0]) for k, p in (("policy", policy_plan), ("d3p", d3p_plan))}
+    for i, (_, qpos, qvel) in enumerate(states):
+        row: dict[str, Any] = {"state": i}
+        for name, plan in (("policy", policy_plan), ("d3p", d3p_plan)):
+            actions = plan[i].numpy()
+            reward, terminated, last_obs, total = _real_rollout(env, qpos, qvel, actions, agent, follow, gamma)
+            with th.no_grad():
+                last = th.as_tensor(last_obs, dtype=th.float32).unsqueeze(0)
+                tail = 0.0 if terminated else float(planned.terminal_value(last, plan[i : i + 1, -1]))
+            row[f"{name}_model_J"] = float(claimed[name][i])
+            row[f"{name}_real_J"] = reward + gamma ** (horizon - 1) * tail
+            row[f"{name}_critic_Q_a0"] = float(q_first[name][i])
+            row[f"{name}_true_G_a0"] = total
+        row["first_action_change"] = float((d3p_plan[i, 0] - policy_plan[i, 0]).abs().max())
+        rows.append(row)
+    env.close()
+    path = RESULTS / f"offline_planning_diagnose_{ENV_ID}_p{policy_step // 1000}k_m{model // 1000}k.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    gain = {k: np.array([r[f"d3p_{k}"] - r[f"policy_{k}"] for r in rows]) for k in ("model_J", "real_J")}
+    gain.update({k: np.array([r[f"d3p_{k}"] - r[f"policy_{k}"] for r in rows]) for k in ("critic_Q_a0", "true_G_a0")})
+    print(f"policy {policy_step}, model {model}: D3P minus policy plan, mean (median) over {len(rows)} states")
+    for key, label in (
+        ("model_J", "objective claimed by the model (H-1 model rewards + critic)"),
+        ("real_J", "same open-loop actions in the real env (+ critic at the real state)"),
+        ("critic_Q_a0", "critic's Q of the first action alone"),
+        ("true_G_a0", f"real discounted return: first action, then the policy ({follow} steps)"),
+    ):
+        print(f"  {label:75s} {gain[key].mean():+9.3f} ({np.median(gain[key]):+8.3f})")
+    change = np.array([r["first_action_change"] for r in rows])
+    print(f"  largest change of a first-action component: mean {change.mean():.3f}, max {change.max():.3f}")
+    return path
+
+
 def main() -> None:
     import torch as th
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["fit", "run", "report", "policies", "latency"])
+    parser.add_argument("command", choices=["fit", "run", "report", "policies", "latency", "diagnose"])
+    parser.add_argument("--policy-step", type=int, help="diagnose: the SAC snapshot")
+    parser.add_argument("--model", type=int, default=30_000, help="diagnose: the model's transitions")
     parser.add_argument("--grid", choices=["a", "b"], default="a")
     parser.add_argument("--rows", help="only these rows (comma-separated names)")
     parser.add_argument("--threads", type=int, default=1)
@@ -399,6 +516,9 @@ def main() -> None:
         return
     if args.command == "latency":
         latency()
+        return
+    if args.command == "diagnose":
+        diagnose(args.policy_step or max(snapshots), args.model)
         return
     policies = pick_policies(snapshots)
     rows = grid_a(policies) if args.grid == "a" else grid_b(policies[-1])
