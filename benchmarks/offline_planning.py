@@ -10,6 +10,7 @@ the policy alone and with the planner, so the improvement is paired by seed.
     python -m benchmarks.offline_planning fit        # fit (and keep) the three models
     python -m benchmarks.offline_planning run --grid a    # Fig. 4a: every policy x model, D3P default, 20 episodes
     python -m benchmarks.offline_planning run --grid b    # Fig. 4b/c + baselines: best policy, paper settings
+    python -m benchmarks.offline_planning run --grid c    # D3P default + uncertainty penalty / no conservative term
     python -m benchmarks.offline_planning report
     python -m benchmarks.offline_planning latency    # the wrapper's decision cost vs POMP.predict
     python -m benchmarks.offline_planning diagnose --policy-step 140000 --model 30000   # why it helps or hurts
@@ -170,6 +171,17 @@ def grid_b(best: int, models: tuple[int, ...] = (30_000, 100_000)) -> list[Row]:
         rows.append(Row(f"cem_{tag}", best, m, "cem", {"budget": "d3p_paper"}, n_episodes=10))
         rows.append(Row(f"mppi_{tag}", best, m, "mppi", {"budget": "d3p_paper"}, n_episodes=10))
     return rows
+
+
+def grid_c(best: int, models: tuple[int, ...] = (30_000, 100_000)) -> list[Row]:
+    """Diagnostic variants of D3P's default on the best policy: the uncertainty penalty, no conservative term."""
+    rows = []
+    for m in models:
+        tag = f"p{best // 1000}k_m{m // 1000}k"
+        for beta in (1.0, 3.0):
+            rows.append(Row(f"cu{beta:g}_{tag}", best, m, uncertainty_coef=beta, n_episodes=10))
+        rows.append(Row(f"cc0_{tag}", best, m, conservative_coef=0.0, n_episodes=10))
+    return [r for r in rows if model_path(r.model).exists()]
 
 
 def _done(csv_path: Path) -> set[tuple[str, int]]:
@@ -494,7 +506,7 @@ def main() -> None:
     parser.add_argument("command", choices=["fit", "run", "report", "policies", "latency", "diagnose"])
     parser.add_argument("--policy-step", type=int, help="diagnose: the SAC snapshot")
     parser.add_argument("--model", type=int, default=30_000, help="diagnose: the model's transitions")
-    parser.add_argument("--grid", choices=["a", "b"], default="a")
+    parser.add_argument("--grid", choices=["a", "b", "c"], default="a")
     parser.add_argument("--rows", help="only these rows (comma-separated names)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -521,7 +533,7 @@ def main() -> None:
         diagnose(args.policy_step or max(snapshots), args.model)
         return
     policies = pick_policies(snapshots)
-    rows = grid_a(policies) if args.grid == "a" else grid_b(policies[-1])
+    rows = {"a": grid_a, "b": lambda p: grid_b(p[-1]), "c": lambda p: grid_c(p[-1])}[args.grid](policies)
     if args.rows:
         wanted = set(args.rows.split(","))
         rows = [r for r in rows if r.name in wanted]
