@@ -57,6 +57,7 @@ class Row:
     planner_kwargs: dict[str, Any] = field(default_factory=dict)
     conservative_coef: float = 0.1
     uncertainty_coef: float = 0.0
+    terminal_action: str = "plan"
     n_episodes: int = 20
 
 
@@ -181,6 +182,7 @@ def grid_c(best: int, models: tuple[int, ...] = (30_000, 100_000)) -> list[Row]:
         for beta in (1.0, 3.0):
             rows.append(Row(f"cu{beta:g}_{tag}", best, m, uncertainty_coef=beta, n_episodes=10))
         rows.append(Row(f"cc0_{tag}", best, m, conservative_coef=0.0, n_episodes=10))
+        rows.append(Row(f"ctpolicy_{tag}", best, m, terminal_action="policy", n_episodes=10))
     return [r for r in rows if model_path(r.model).exists()]
 
 
@@ -235,6 +237,7 @@ def run_rows(rows: list[Row], seed0: int = 0, round_size: int = 5) -> Path:
             agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{row.policy_step}_steps.zip"
             agent = SAC.load(agent_zip, device="cpu")
             kwargs = dict(conservative_coef=row.conservative_coef, uncertainty_coef=row.uncertainty_coef)
+            kwargs["terminal_action"] = row.terminal_action
             kwargs.update(planner=row.planner, planner_kwargs=_planner_kwargs(row), env=ENV_ID)
             planned = PlannedAgent.load(model_path(row.model), agent=agent, **kwargs)
             print(f"{row.name}: {planned.planner!r}", flush=True)
@@ -433,7 +436,9 @@ def _real_rollout(env: Any, qpos: Any, qvel: Any, actions: Any, agent: Any, foll
     return plan_reward, terminated, obs, total
 
 
-def diagnose(policy_step: int, model: int, n_states: int = 48, follow: int = 300, seed: int = 100) -> Path:
+def diagnose(
+    policy_step: int, model: int, n_states: int = 48, follow: int = 300, seed: int = 100, terminal_action: str = "plan"
+) -> Path:
     """
     Why D3P helps or hurts a fixed policy: on states of a policy episode, compare for the policy's plan and
     D3P's plan what the model claims (rewards of the H-1 model steps + the critic at the last), what the real
@@ -449,11 +454,13 @@ def diagnose(policy_step: int, model: int, n_states: int = 48, follow: int = 300
     from sb3_pomp.planned import PlannedAgent
 
     agent = SAC.load(checkpoints_dir() / f"{STUDY_STEM}_{policy_step}_steps.zip", device="cpu")
-    planned = PlannedAgent.load(model_path(model), agent=agent, env=ENV_ID)
+    planned = PlannedAgent.load(model_path(model), agent=agent, env=ENV_ID, terminal_action=terminal_action)
     states = _policy_states(agent, n_states, seed)
     obs = th.as_tensor(np.stack([s[0] for s in states]), dtype=th.float32)
     result = planned.plan(obs, deterministic=True)
-    plain = PlannedAgent.load(model_path(model), agent=agent, env=ENV_ID, conservative_coef=0.0, entropy_bonus=False)
+    plain = PlannedAgent.load(
+        model_path(model), agent=agent, env=ENV_ID, conservative_coef=0.0, entropy_bonus=False, terminal_action="plan"
+    )
     problem = plain.problem(deterministic=True)
     with th.no_grad():
         policy_plan = problem.proposal_plan(obs, planned.horizon).stacked_actions()
@@ -479,14 +486,15 @@ def diagnose(policy_step: int, model: int, n_states: int = 48, follow: int = 300
         row["first_action_change"] = float((d3p_plan[i, 0] - policy_plan[i, 0]).abs().max())
         rows.append(row)
     env.close()
-    path = RESULTS / f"offline_planning_diagnose_{ENV_ID}_p{policy_step // 1000}k_m{model // 1000}k.csv"
+    suffix = "" if terminal_action == "plan" else f"_terminal_{terminal_action}"
+    path = RESULTS / f"offline_planning_diagnose_{ENV_ID}_p{policy_step // 1000}k_m{model // 1000}k{suffix}.csv"
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     gain = {k: np.array([r[f"d3p_{k}"] - r[f"policy_{k}"] for r in rows]) for k in ("model_J", "real_J")}
     gain.update({k: np.array([r[f"d3p_{k}"] - r[f"policy_{k}"] for r in rows]) for k in ("critic_Q_a0", "true_G_a0")})
-    print(f"policy {policy_step}, model {model}: D3P minus policy plan, mean (median) over {len(rows)} states")
+    print(f"policy {policy_step}, model {model}, terminal {terminal_action}: D3P minus policy plan, mean (median)")
     for key, label in (
         ("model_J", "objective claimed by the model (H-1 model rewards + critic)"),
         ("real_J", "same open-loop actions in the real env (+ critic at the real state)"),
@@ -506,6 +514,7 @@ def main() -> None:
     parser.add_argument("command", choices=["fit", "run", "report", "policies", "latency", "diagnose"])
     parser.add_argument("--policy-step", type=int, help="diagnose: the SAC snapshot")
     parser.add_argument("--model", type=int, default=30_000, help="diagnose: the model's transitions")
+    parser.add_argument("--terminal-action", default="plan", choices=["plan", "policy"])
     parser.add_argument("--grid", choices=["a", "b", "c"], default="a")
     parser.add_argument("--rows", help="only these rows (comma-separated names)")
     parser.add_argument("--threads", type=int, default=1)
@@ -530,7 +539,7 @@ def main() -> None:
         latency()
         return
     if args.command == "diagnose":
-        diagnose(args.policy_step or max(snapshots), args.model)
+        diagnose(args.policy_step or max(snapshots), args.model, terminal_action=args.terminal_action)
         return
     policies = pick_policies(snapshots)
     rows = {"a": grid_a, "b": lambda p: grid_b(p[-1]), "c": lambda p: grid_c(p[-1])}[args.grid](policies)

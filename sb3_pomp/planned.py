@@ -150,6 +150,10 @@ class PlannedAgent:
         temperature (agents without a temperature, TD3, get none).
     :param uncertainty_coef: Penalty on the ensemble's disagreement along the plan (0: off; see
         ``docs/planning.md``).
+    :param terminal_action: ``"plan"`` (the paper): the critic scores the plan's own last action,
+        ``Q(x_{H-1}, a_{H-1})``, which the planner then moves along ``dQ/da``. ``"policy"``: the critic scores
+        the policy's mean action there, ``V(x_{H-1}) = Q(x_{H-1}, pi(x_{H-1}))``, so the planner cannot move the
+        last action toward where the critic extrapolates off the policy's actions (it still sees ``dV/dx``).
     :param env: The env (or its id) the agent acts in: gives the termination function of the model
         rollouts. ``None``: the agent's env.
     :param termination_fn: Explicit ``(obs, act, next_obs) -> bool`` function (overrides the lookup).
@@ -173,6 +177,7 @@ class PlannedAgent:
         conservative_coef: float = 0.1,
         entropy_bonus: bool = True,
         uncertainty_coef: float = 0.0,
+        terminal_action: str = "plan",
         env: Any = None,
         termination_fn: Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor] | None = None,
         transitions: ReplayBuffer | tuple[Any, Any, Any, Any] | None = None,
@@ -197,6 +202,9 @@ class PlannedAgent:
         self.conservative_coef = float(conservative_coef)
         self.entropy_bonus = bool(entropy_bonus)
         self.uncertainty_coef = float(uncertainty_coef)
+        if terminal_action not in ("plan", "policy"):
+            raise ValueError(f"terminal_action must be 'plan' or 'policy', got {terminal_action!r}.")
+        self.terminal_action = terminal_action
         if self.kind == "deterministic" and (self.conservative_coef or self.entropy_bonus):
             logger.info(
                 "PlannedAgent: %s has a deterministic actor (no log-density): the conservative term and the entropy "
@@ -354,6 +362,12 @@ class PlannedAgent:
             return critic.q_values(obs, actions).min(dim=0).values
         return th.cat(critic(obs, actions), dim=1).min(dim=1).values
 
+    def _policy_value(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """``Q(x, pi(x))`` with the actor's mean action (``actions`` unused: its gradient is zero)."""
+        actor = self.agent.policy.actor
+        mean = actor(obs, deterministic=True) if self.kind != "deterministic" else actor(obs)
+        return self.terminal_value(obs, mean) + 0.0 * actions.sum(dim=-1)
+
     def problem(self, deterministic: bool) -> PlanningProblem:
         """The planning problem of the current model, critic and actor."""
         actor = self.agent.policy.actor
@@ -371,7 +385,7 @@ class PlannedAgent:
             dynamics = self.dynamics.step_elite_mean
         return PlanningProblem(
             dynamics=dynamics,
-            terminal_value=self.terminal_value,
+            terminal_value=self.terminal_value if self.terminal_action == "plan" else self._policy_value,
             proposal=proposal,
             gamma=float(self.agent.gamma),
             termination=self.termination_fn,
@@ -461,6 +475,7 @@ class PlannedAgent:
             "conservative_coef": self.conservative_coef,
             "entropy_bonus": self.entropy_bonus,
             "uncertainty_coef": self.uncertainty_coef,
+            "terminal_action": self.terminal_action,
             "env_id": self.env_id,
             "ensemble": _ensemble_config(self.dynamics),
         }
@@ -538,7 +553,8 @@ class PlannedAgent:
         options = {
             key: settings[key]
             for key in ("planner", "planner_kwargs", "model_kwargs", "horizon", "conservative_coef")
-            + ("entropy_bonus", "uncertainty_coef")
+            + ("entropy_bonus", "uncertainty_coef", "terminal_action")
+            if key in settings
         }
         options["env"] = settings["env_id"]
         options.update(kwargs)

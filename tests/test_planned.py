@@ -224,3 +224,23 @@ def test_compare_returns_pairs_episodes_by_seed(sac_agent):
     assert result.policy[0] == pytest.approx(total)
     mean, low, high = result.interval()
     assert low <= mean <= high
+
+
+def test_terminal_action_policy_scores_the_last_state_with_the_policys_action(sac_agent, tmp_path):
+    # Without the entropy bonus (its -alpha log pi(a_{H-1} | x_{H-1}) term would move the last action).
+    planned = PlannedAgent(sac_agent, terminal_action="policy", entropy_bonus=False, **FIT)
+    obs = _states(sac_agent, 8)
+    problem = planned.problem(deterministic=True)
+    actions = th.rand(8, 3) * 2 - 1
+    with th.no_grad():
+        mean = sac_agent.policy.actor(obs, deterministic=True)
+        th.testing.assert_close(problem.terminal_value(obs, actions), planned.terminal_value(obs, mean))
+        initial = problem.proposal_plan(obs, planned.horizon).stacked_actions()
+    result = planned.plan(obs, deterministic=True)
+    # dQ/da of the last action is zero: D3P leaves it where the policy put it, and moves the others.
+    th.testing.assert_close(result.actions[:, -1], initial[:, -1])
+    assert not th.allclose(result.actions[:, 0], initial[:, 0])
+    planned.save(tmp_path / "p.zip")
+    assert PlannedAgent.load(tmp_path / "p.zip").terminal_action == "policy"
+    with pytest.raises(ValueError, match="terminal_action"):
+        PlannedAgent(sac_agent, terminal_action="critic", **FIT)
