@@ -668,12 +668,14 @@ def report(study: Study, results: Path = RESULTS) -> Path:
         raise SystemExit(f"no study CSVs for {study.env_id} in {results}")
     df = pd.concat(frames)
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    colors = {algo: f"C{i}" for i, algo in enumerate(sorted(df["algo"].unique()))}
     for (algo, decision), group in df.groupby(["algo", "decision"]):
         curve = group.groupby("timestep")["mean_return"].agg(["mean", "min", "max", "count"])
-        label = f"{algo}{' + planner' if decision == 'planner' else ''} ({int(curve['count'].max())} seeds)"
+        n = int(curve["count"].max())
+        label = f"{algo}{' + planner' if decision == 'planner' else ''} ({n} seed{'s' if n > 1 else ''})"
         style = dict(marker="o", linestyle="--") if decision == "planner" else {}
-        (line,) = ax.plot(curve.index, curve["mean"], label=label, **style)
-        ax.fill_between(curve.index, curve["min"], curve["max"], alpha=0.15, color=line.get_color())
+        ax.plot(curve.index, curve["mean"], label=label, color=colors[algo], **style)
+        ax.fill_between(curve.index, curve["min"], curve["max"], alpha=0.15, color=colors[algo])
     ax.set_xlabel("environment steps")
     ax.set_ylabel("evaluation return (deterministic)")
     ax.set_title(f"{study.env_id}: mean over seeds, band = min..max")
