@@ -297,43 +297,45 @@ def report() -> Path:
     summary = summarise()
     summary.to_csv(RESULTS / f"offline_planning_{ENV_ID}_summary.csv", index=False, float_format="%.1f")
     print(summary.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+
+    def bars(ax: Any, x: Any, g: Any, width: float, label: str) -> None:
+        err = [g["improvement"] - g["ci_low"], g["ci_high"] - g["improvement"]]
+        ax.bar(x, g["improvement"], width=width, label=label)
+        ax.errorbar(x, g["improvement"], yerr=np.nan_to_num(err), fmt="none", color="black", capsize=3)
+
     a = summary[summary["row"].str.startswith("a_")]
-    for i, (model, g) in enumerate(a.groupby("model")):
-        x = np.arange(len(g)) + 0.25 * i
-        axes[0].bar(x, g["improvement"], width=0.25, label=f"model {model // 1000}k")
-        axes[0].errorbar(
-            x,
-            g["improvement"],
-            yerr=[g["improvement"] - g["ci_low"], g["ci_high"] - g["improvement"]],
-            fmt="none",
-            color="black",
-            capsize=3,
-        )
-        axes[0].set_xticks(
-            np.arange(len(g)) + 0.25,
-            [f"{s // 1000}k ({r:.0f})" for s, r in zip(g["policy_step"], g["policy_train_return"])],
-        )
-    axes[0].axhline(0, color="grey", lw=0.8)
+    policies = sorted(
+        a["policy_step"].unique(), key=lambda p: float(a[a["policy_step"] == p]["policy_train_return"].iloc[0])
+    )
+    models = sorted(a["model"].unique())
+    for i, model in enumerate(models):
+        g = a[a["model"] == model].set_index("policy_step").reindex(policies).dropna(subset=["improvement"])
+        x = np.array([policies.index(p) for p in g.index]) + (i - (len(models) - 1) / 2) * 0.25
+        bars(axes[0], x, g.reset_index(), 0.25, f"model {model // 1000}k")
+    labels = [f"{p // 1000}k ({float(a[a['policy_step'] == p]['policy_train_return'].iloc[0]):.0f})" for p in policies]
+    axes[0].set_xticks(range(len(policies)), labels)
     axes[0].set_xlabel("SAC policy snapshot (its evaluation return)")
-    axes[0].set_ylabel("real return: D3P - policy (95% CI)")
-    axes[0].set_title("(a) D3P default on fixed policies")
-    axes[0].legend(fontsize=8)
+    axes[0].set_ylabel("real return: D3P - policy (95% CI, paired)")
+    axes[0].set_title("(a) D3P default on fixed policies (Fig. 4a)")
     b = summary[summary["row"].str.startswith("b_")]
-    for model, g in b.groupby("model"):
-        n_d = g["row"].str.extract(r"nd(\d+)")[0].astype(int)
-        axes[1].errorbar(
-            n_d,
-            g["improvement"],
-            yerr=[g["improvement"] - g["ci_low"], g["ci_high"] - g["improvement"]],
-            marker="o",
-            capsize=3,
-            label=f"model {model // 1000}k",
-        )
-    axes[1].axhline(0, color="grey", lw=0.8)
-    axes[1].set_xlabel("N_d (D3P iterations, paper settings)")
-    axes[1].set_title("(b) improvement vs N_d, best policy")
-    axes[1].legend(fontsize=8)
+    if len(b):
+        for model, g in b.groupby("model"):
+            n_d = g["row"].str.extract(r"nd(\d+)")[0].astype(int)
+            err = [g["improvement"] - g["ci_low"], g["ci_high"] - g["improvement"]]
+            axes[1].errorbar(n_d, g["improvement"], yerr=err, marker="o", capsize=3, label=f"model {model // 1000}k")
+        axes[1].set_xlabel("N_d (D3P iterations, paper settings)")
+        axes[1].set_title("(b) improvement vs N_d, best policy (Fig. 4b)")
+    else:
+        best = a.loc[a["policy_train_return"].idxmax(), "policy_step"] if len(a) else None
+        variants = summary[(summary["policy_step"] == best) & ~summary["row"].str.startswith("b_")]
+        bars(axes[1], np.arange(len(variants)), variants, 0.6, "D3P default and variants")
+        axes[1].set_xticks(range(len(variants)), [r.replace(f"_p{best // 1000}k", "") for r in variants["row"]])
+        axes[1].tick_params(axis="x", labelrotation=30)
+        axes[1].set_title(f"(b) variants on the best policy ({best // 1000}k)")
+    for ax in axes:
+        ax.axhline(0, color="grey", lw=0.8)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     png = RESULTS / f"offline_planning_{ENV_ID}.png"
     fig.savefig(png, dpi=120)
