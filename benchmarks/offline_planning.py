@@ -12,6 +12,7 @@ the policy alone and with the planner, so the improvement is paired by seed.
     python -m benchmarks.offline_planning run --grid b    # Fig. 4b/c + baselines: best policy, paper settings
     python -m benchmarks.offline_planning run --grid c    # D3P default + uncertainty penalty / no conservative term
     python -m benchmarks.offline_planning report
+    python -m benchmarks.offline_planning pack       # keep the picked policies and the models in results/resume/
     python -m benchmarks.offline_planning latency    # the wrapper's decision cost vs POMP.predict
     python -m benchmarks.offline_planning diagnose --policy-step 140000 --model 30000   # why it helps or hurts
 
@@ -509,11 +510,40 @@ def diagnose(
     return path
 
 
+def pack_dir() -> Path:
+    return RESULTS / "resume" / "offline_planning"
+
+
+def pack(policies: list[int]) -> None:
+    """Copy the picked policy snapshots and the fitted models into ``results/resume/`` (tracked), so that the
+    study goes on from a fresh clone without re-running SAC or re-fitting the models."""
+    import shutil
+
+    pack_dir().mkdir(parents=True, exist_ok=True)
+    files = [checkpoints_dir() / f"{STUDY_STEM}_{p}_steps.zip" for p in policies]
+    files += [model_path(n) for n in MODEL_SIZES if model_path(n).exists()]
+    for file in files:
+        shutil.copyfile(file, pack_dir() / file.name)
+        print(f"packed {file.name}")
+
+
+def unpack() -> None:
+    """Restore what :func:`pack` kept into the checkpoint folder (files already there are kept)."""
+    import shutil
+
+    checkpoints_dir().mkdir(parents=True, exist_ok=True)
+    for file in sorted(pack_dir().glob("*.zip")) if pack_dir().exists() else []:
+        if not (checkpoints_dir() / file.name).exists():
+            shutil.copyfile(file, checkpoints_dir() / file.name)
+            print(f"unpacked {file.name}")
+
+
 def main() -> None:
     import torch as th
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["fit", "run", "report", "policies", "latency", "diagnose"])
+    commands = ["fit", "run", "report", "policies", "latency", "diagnose", "pack", "unpack"]
+    parser.add_argument("command", choices=commands)
     parser.add_argument("--policy-step", type=int, help="diagnose: the SAC snapshot")
     parser.add_argument("--model", type=int, default=30_000, help="diagnose: the model's transitions")
     parser.add_argument("--terminal-action", default="plan", choices=["plan", "policy"])
@@ -525,9 +555,13 @@ def main() -> None:
     if args.command == "report":
         report()
         return
-    info = machine_info()
-    info["sac_run_commit"] = json.loads((RESULTS / "study_hopper_sac_long_machine.json").read_text())["commit"]
-    (RESULTS / "offline_planning_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    unpack()
+    if args.command == "unpack":
+        return
+    if args.command in ("fit", "run", "latency", "diagnose"):
+        info = machine_info()
+        info["sac_run_commit"] = json.loads((RESULTS / "study_hopper_sac_long_machine.json").read_text())["commit"]
+        (RESULTS / "offline_planning_machine.json").write_text(json.dumps(info, indent=2) + "\n")
     snapshots = policy_snapshots()
     if args.command == "policies":
         for step, ret in sorted(snapshots.items()):
@@ -536,6 +570,9 @@ def main() -> None:
         return
     if args.command == "fit":
         fit_models()
+        return
+    if args.command == "pack":
+        pack(pick_policies(snapshots))
         return
     if args.command == "latency":
         latency()
