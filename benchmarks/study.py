@@ -50,7 +50,6 @@ import fcntl
 import json
 import os
 import pickle
-import random
 import signal
 import subprocess
 import sys
@@ -77,7 +76,7 @@ class RunSpec:
     steps: int
     #: Distinguishes runs of the same arm and seed outside the learning study (e.g. ``"long"``).
     tag: str = ""
-    buffer_size: int = 100_000
+    buffer_size: int = BUFFER_SIZE
 
     @property
     def name(self) -> str:
@@ -206,29 +205,6 @@ def _agent_class(arm: str) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- one run
-def _capture_rng(action_space: Any) -> dict[str, Any]:
-    import numpy as np
-    import torch as th
-
-    return {
-        "torch": th.get_rng_state(),
-        "numpy": np.random.get_state(),  # noqa: NPY002 (SB3 seeds the legacy global RNG)
-        "random": random.getstate(),
-        "action_space": action_space.np_random.bit_generator.state if action_space.np_random is not None else None,
-    }
-
-
-def _restore_rng(state: dict[str, Any], action_space: Any) -> None:
-    import numpy as np
-    import torch as th
-
-    th.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])  # noqa: NPY002
-    random.setstate(state["random"])
-    if state["action_space"] is not None:
-        action_space.np_random.bit_generator.state = state["action_space"]
-
-
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
@@ -249,9 +225,11 @@ def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner
     """Deterministic return of the policy alone (``planner=False``) or of POMP's full decision rule."""
     from stable_baselines3.common.evaluation import evaluate_policy
 
+    from sb3_pomp.pomp.safety import capture_rng_state, restore_rng_state
+
     policy = model.policy
     saved_planner = getattr(policy, "planner", None)
-    rng = _capture_rng(model.action_space)
+    rng = capture_rng_state(model.action_space)
     if not planner and saved_planner is not None:
         policy.planner = None
     start = time.perf_counter()
@@ -261,7 +239,7 @@ def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner
     finally:
         if saved_planner is not None:
             policy.planner = saved_planner
-        _restore_rng(rng, model.action_space)  # evaluation never changes the training streams
+        restore_rng_state(rng, model.action_space)  # evaluation never changes the training streams
     return float(mean), float(std), time.perf_counter() - start
 
 
@@ -327,6 +305,7 @@ def _save_checkpoint(model: Any, env: Any, paths: RunPaths, meta: dict[str, Any]
 
 def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any) -> Any:
     from sb3_pomp.envstate import restore_env_state
+    from sb3_pomp.pomp.safety import restore_rng_state
 
     t = int(meta["timestep"])
     cls = _agent_class(paths.run.arm)
@@ -335,7 +314,7 @@ def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any) -> Any:
     model.buffer_size = model.replay_buffer.buffer_size  # a forked run may have an enlarged buffer
     extra = pickle.loads(paths.at(t, ".state.pkl").read_bytes())
     restore_env_state(model.get_env(), extra["env"])
-    _restore_rng(extra["rng"], model.action_space)
+    restore_rng_state(extra["rng"], model.action_space)
     return model
 
 
@@ -408,6 +387,7 @@ def run(
     from stable_baselines3.common.env_util import make_vec_env
 
     import sb3_pomp
+    from sb3_pomp.pomp.safety import capture_rng_state
 
     checkpoints = checkpoints or default_checkpoints()
     paths = RunPaths(results, checkpoints, env_id, spec)
@@ -434,7 +414,7 @@ def run(
         t = int(meta["timestep"]) + chunk
         assert model.num_timesteps == t, (model.num_timesteps, t)
         meta["timestep"] = t
-        rng = _capture_rng(model.action_space)
+        rng = capture_rng_state(model.action_space)
         evals = [("policy", n_eval)]
         if planner_arm and t % planner_eval_freq == 0:
             evals.append(("planner", n_planner_eval))

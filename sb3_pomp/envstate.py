@@ -50,29 +50,6 @@ def _mujoco_state(env: Any) -> np.ndarray:
     return state
 
 
-def _capture_one(env: gym.Env) -> dict[str, Any]:
-    from gymnasium.envs.mujoco import MujocoEnv
-
-    state: dict[str, Any] = {"wrappers": []}
-    for layer in _chain(env):
-        if _is(layer, "TimeLimit"):
-            state["wrappers"].append(("TimeLimit", {"_elapsed_steps": layer._elapsed_steps}))
-        elif isinstance(layer, Monitor):
-            state["wrappers"].append(("Monitor", {k: copy.deepcopy(getattr(layer, k)) for k in _MONITOR_FIELDS}))
-        elif isinstance(layer, MujocoEnv):
-            rng = layer._np_random
-            state["mujoco"] = _mujoco_state(layer)
-            state["np_random"] = None if rng is None else copy.deepcopy(rng.bit_generator.state)
-        elif not any(_is(layer, name) for name in _STATELESS):
-            raise TypeError(
-                f"capture_env_state: no exact snapshot for {type(layer).__name__}; only gymnasium MuJoCo envs with "
-                "the standard wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker, SB3's Monitor) are supported."
-            )
-    if "mujoco" not in state:
-        raise TypeError("capture_env_state: the env is not a gymnasium MujocoEnv.")
-    return state
-
-
 def _kind(layer: gym.Env) -> str:
     """``"Monitor"``, ``"TimeLimit"``, ``"mujoco"`` or ``"stateless"``; a ``TypeError`` for anything else."""
     from gymnasium.envs.mujoco import MujocoEnv
@@ -86,9 +63,26 @@ def _kind(layer: gym.Env) -> str:
     if any(_is(layer, name) for name in _STATELESS):
         return "stateless"
     raise TypeError(
-        f"restore_env_state: no exact snapshot for {type(layer).__name__}; only gymnasium MuJoCo envs with the "
-        "standard wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker, SB3's Monitor) are supported."
+        f"env snapshots: no exact snapshot for {type(layer).__name__}; only gymnasium MuJoCo envs with the standard "
+        "wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker, SB3's Monitor) are supported."
     )
+
+
+def _capture_one(env: gym.Env) -> dict[str, Any]:
+    state: dict[str, Any] = {"wrappers": []}
+    for layer in _chain(env):
+        kind = _kind(layer)
+        if kind == "TimeLimit":
+            state["wrappers"].append(("TimeLimit", {"_elapsed_steps": layer._elapsed_steps}))
+        elif kind == "Monitor":
+            state["wrappers"].append(("Monitor", {k: copy.deepcopy(getattr(layer, k)) for k in _MONITOR_FIELDS}))
+        elif kind == "mujoco":
+            rng = layer._np_random
+            state["mujoco"] = _mujoco_state(layer)
+            state["np_random"] = None if rng is None else copy.deepcopy(rng.bit_generator.state)
+    if "mujoco" not in state:
+        raise TypeError("capture_env_state: the env is not a gymnasium MujocoEnv.")
+    return state
 
 
 def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:

@@ -29,6 +29,7 @@ from sb3_pomp.buffers import RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.planning import BasePlanner, PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.decision import squashed_gaussian_log_prob
+from sb3_pomp.pomp.losses import min_q
 
 logger = logging.getLogger(__name__)
 
@@ -358,9 +359,7 @@ class PlannedAgent:
             quantiles = critic(obs, actions).reshape(obs.shape[0], -1)
             n_kept = critic.quantiles_total - self.agent.top_quantiles_to_drop_per_net * critic.n_critics
             return th.sort(quantiles, dim=1).values[:, :n_kept].mean(dim=1)
-        if hasattr(critic, "q_values"):  # POMP's batched critic
-            return critic.q_values(obs, actions).min(dim=0).values
-        return th.cat(critic(obs, actions), dim=1).min(dim=1).values
+        return min_q(critic, obs, actions)
 
     def _policy_value(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """``Q(x, pi(x))`` with the actor's mean action (``actions`` unused: its gradient is zero)."""
@@ -395,25 +394,11 @@ class PlannedAgent:
             uncertainty_coef=self.uncertainty_coef,
         )
 
-    def plan(self, obs: th.Tensor, deterministic: bool = True, n_iterations: int | None = None) -> PlanResult:
-        """
-        Plan from a batch of observations ``[B, n]`` (a tensor on the agent's device).
-
-        :param n_iterations: Planner iterations for this call (``None``: the planner's own setting).
-        """
+    def plan(self, obs: th.Tensor, deterministic: bool = True) -> PlanResult:
+        """Plan from a batch of observations ``[B, n]`` (a tensor on the agent's device)."""
         self.agent.policy.set_training_mode(False)
-        planner = self.planner
-        saved = getattr(planner, "n_iterations", None)
-        if n_iterations is not None:
-            if saved is None:
-                raise ValueError(f"{type(planner).__name__} has no n_iterations to set per call.")
-            planner.n_iterations = int(n_iterations)
-        try:
-            with self.dynamics.frozen_elites():
-                result = planner.plan(obs, self.problem(deterministic), deterministic=deterministic)
-        finally:
-            if n_iterations is not None:
-                planner.n_iterations = saved
+        with self.dynamics.frozen_elites():
+            result = self.planner.plan(obs, self.problem(deterministic), deterministic=deterministic)
         n_fallback = int(result.n_fallback)
         if n_fallback:
             self.n_fallback_total += n_fallback

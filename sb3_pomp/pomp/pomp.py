@@ -38,10 +38,10 @@ from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES, MlpPolicy, POMPPolicy, n
 from sb3_pomp.pomp.safety import (
     _all_finite,
     _atomic_write,
-    _capture_rng_state,
     _check_model_zip,
-    _restore_rng_state,
     _TensorSnapshot,
+    capture_rng_state,
+    restore_rng_state,
 )
 from sb3_pomp.termination import termination_fn_for_env
 
@@ -635,7 +635,7 @@ class POMP(OffPolicyAlgorithm):
         pending_rng = self.__dict__.pop("_pending_rng_state", None)
         if pending_rng is not None:
             # First learn() after load(): continue the random streams of the saved run (docs/reliability.md).
-            _restore_rng_state(pending_rng, self.action_space)
+            restore_rng_state(pending_rng, self.action_space)
         if reset_num_timesteps:
             # SB3 restarts num_timesteps at 0 (rl_zoo3's `-i` does this): keep the model schedule's position.
             self._timestep_offset += int(self.num_timesteps)
@@ -1064,7 +1064,7 @@ class POMP(OffPolicyAlgorithm):
         """
         # A loaded agent that has not trained yet keeps the streams of the run it was loaded from.
         pending = self.__dict__.get("_pending_rng_state")
-        self._saved_rng_state = pending if pending is not None else _capture_rng_state(self.action_space)
+        self._saved_rng_state = pending if pending is not None else capture_rng_state(self.action_space)
         # Integer state leaves get_parameters() (float tensors only) and travels in the zip's data instead.
         self._policy_integer_state = self._integer_state()
         self._refresh_vec_normalize_stats(training=False)

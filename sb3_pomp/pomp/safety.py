@@ -20,7 +20,7 @@ import torch as th
 from gymnasium import spaces
 
 
-def _capture_rng_state(action_space: spaces.Space | None) -> dict[str, Any]:
+def capture_rng_state(action_space: spaces.Space | None) -> dict[str, Any]:
     """The process-wide random streams a training run draws from (saved in the zip for an exact resume)."""
     # numpy's legacy global RNG: SB3's set_random_seed seeds it and user code may draw from it.
     numpy_state = np.random.get_state()  # noqa: NPY002
@@ -32,7 +32,7 @@ def _capture_rng_state(action_space: spaces.Space | None) -> dict[str, Any]:
     return state
 
 
-def _restore_rng_state(state: dict[str, Any], action_space: spaces.Space | None) -> None:
+def restore_rng_state(state: dict[str, Any], action_space: spaces.Space | None) -> None:
     th.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])  # noqa: NPY002
     version, internal, gauss = state["random"]
