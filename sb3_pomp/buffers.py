@@ -2,11 +2,38 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import math
+from collections.abc import Sequence
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
+
+Array = TypeVar("Array", np.ndarray, th.Tensor)
+
+
+def valid_rows(parts: Sequence[Array], max_abs: float | None = None) -> Array:
+    """
+    Which transitions are valid: every entry finite and, with ``max_abs``, at most ``max_abs`` in absolute value.
+
+    The one definition of a valid transition, for numpy arrays (the real buffer, the env's transitions as they
+    are stored) and torch tensors (model fits) alike.
+
+    :param parts: Arrays or tensors with the transitions along their first axis (observations, actions,
+        rewards, next observations, in any order), all of the same kind.
+    :param max_abs: Largest absolute value allowed (``None``: only NaN/inf are invalid).
+    :return: Bool ``[N]`` of the same kind as ``parts``.
+    """
+    bound = math.inf if max_abs is None else float(max_abs)
+    ok = None
+    for part in parts:
+        flat = part.reshape(part.shape[0], -1)
+        # NaN compares False: also rejected. Without a bound, `< inf` rejects inf; with one, inf exceeds it.
+        rows = ((abs(flat) < bound) if max_abs is None else (abs(flat) <= bound)).all(axis=1)
+        ok = rows if ok is None else ok & rows
+    assert ok is not None, "valid_rows needs at least one array"
+    return ok
 
 
 class TransitionBatch(NamedTuple):
@@ -148,16 +175,7 @@ class RealBufferView:
     def _valid_rows(
         self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray
     ) -> np.ndarray:
-        n = obs.shape[0]
-        values = (obs.reshape(n, -1), actions.reshape(n, -1), rewards.reshape(n, -1), next_obs.reshape(n, -1))
-        ok = np.ones(n, dtype=bool)
-        for v in values:
-            if self.max_abs is None:
-                ok &= np.isfinite(v).all(axis=1)
-            else:
-                # NaN compares False, so this also rejects NaN (and inf exceeds any finite bound).
-                ok &= (np.abs(v) <= self.max_abs).all(axis=1)
-        return ok
+        return valid_rows((obs, actions, rewards, next_obs), self.max_abs)
 
     def valid_mask(self) -> np.ndarray:
         """``[size()]`` bool: which stored transitions are valid (a full scan: for diagnostics and fallbacks)."""

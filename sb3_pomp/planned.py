@@ -10,6 +10,7 @@ replay buffer. ``predict`` has SB3's signature, so ``evaluate_policy`` and zoo-s
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import logging
@@ -26,10 +27,11 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
+from sb3_pomp.decision_rule import AgentParts, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.planning import BasePlanner, PlanningProblem, PlanResult, make_planner
-from sb3_pomp.pomp.decision import squashed_gaussian_log_prob
 from sb3_pomp.pomp.losses import min_q
+from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
 
 logger = logging.getLogger(__name__)
 
@@ -189,8 +191,6 @@ class PlannedAgent:
     ) -> None:
         _check_spaces(agent)
         self.kind = _agent_kind(agent)
-        if conservative_coef < 0 or uncertainty_coef < 0:
-            raise ValueError("conservative_coef and uncertainty_coef must be >= 0.")
         self.agent = agent
         self.agent_path: str | None = None
         self.device = agent.device
@@ -200,21 +200,19 @@ class PlannedAgent:
         self.planner_name = planner
         self.planner_kwargs = dict(planner_kwargs or {})
         self.model_kwargs = dict(model_kwargs or {})
-        self.conservative_coef = float(conservative_coef)
-        self.entropy_bonus = bool(entropy_bonus)
-        self.uncertainty_coef = float(uncertainty_coef)
-        if terminal_action not in ("plan", "policy"):
-            raise ValueError(f"terminal_action must be 'plan' or 'policy', got {terminal_action!r}.")
-        self.terminal_action = terminal_action
-        if self.kind == "deterministic" and (self.conservative_coef or self.entropy_bonus):
+        settings = DecisionSettings(
+            float(conservative_coef), bool(entropy_bonus), float(uncertainty_coef), terminal_action, None
+        )
+        if self.kind == "deterministic" and (settings.conservative_coef or settings.entropy_bonus):
             logger.info(
                 "PlannedAgent: %s has a deterministic actor (no log-density): the conservative term and the entropy "
                 "bonus are off.",
                 type(agent).__name__,
             )
-            self.conservative_coef, self.entropy_bonus = 0.0, False
+            settings = dataclasses.replace(settings, conservative_coef=0.0, entropy_bonus=False)
         self.env_id = env if isinstance(env, str) else None
         self.termination_fn = termination_fn if termination_fn is not None else self._lookup_termination(env)
+        self.rule = DecisionRule(settings, float(agent.gamma), self.termination_fn, temperature=self._temperature)
         self.planner: BasePlanner = make_planner(planner, **{"horizon": self.horizon, **self.planner_kwargs})
         self.fit_info: EnsembleFitInfo | None = None
         self.n_fallback_total = 0
@@ -224,6 +222,27 @@ class PlannedAgent:
             self.fit_dynamics(transitions, n_transitions, min_transitions, progress_bar, seed)
         else:
             self._set_dynamics(dynamics)
+
+    @property
+    def settings(self) -> DecisionSettings:
+        """The decision rule's settings (the planner's are ``planner_kwargs``)."""
+        return self.rule.settings
+
+    @property
+    def conservative_coef(self) -> float:
+        return self.settings.conservative_coef
+
+    @property
+    def entropy_bonus(self) -> bool:
+        return self.settings.entropy_bonus
+
+    @property
+    def uncertainty_coef(self) -> float:
+        return self.settings.uncertainty_coef
+
+    @property
+    def terminal_action(self) -> str:
+        return self.settings.terminal_action
 
     # ------------------------------------------------------------------ set-up
     def _lookup_termination(self, env: Any) -> Callable | None:
@@ -344,8 +363,6 @@ class PlannedAgent:
 
     # ------------------------------------------------------------------ the planning problem
     def _temperature(self) -> float:
-        if not self.entropy_bonus:
-            return 0.0
         log_ent_coef = getattr(self.agent, "log_ent_coef", None)
         if log_ent_coef is not None:
             return float(th.exp(log_ent_coef.detach()).reshape(-1)[0])
@@ -361,38 +378,20 @@ class PlannedAgent:
             return th.sort(quantiles, dim=1).values[:, :n_kept].mean(dim=1)
         return min_q(critic, obs, actions)
 
-    def _policy_value(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """``Q(x, pi(x))`` with the actor's mean action (``actions`` unused: its gradient is zero)."""
+    def agent_parts(self) -> AgentParts:
+        """The decision rule's view of the agent: its actor (and log-density, for Gaussian actors), its critic."""
         actor = self.agent.policy.actor
-        mean = actor(obs, deterministic=True) if self.kind != "deterministic" else actor(obs)
-        return self.terminal_value(obs, mean) + 0.0 * actions.sum(dim=-1)
+        if self.kind == "deterministic":
+            return AgentParts(proposal=lambda obs, _deterministic: actor(obs), value=self.terminal_value)
+        return AgentParts(
+            proposal=lambda obs, deterministic: actor(obs, deterministic=deterministic),
+            value=self.terminal_value,
+            log_prob=lambda obs, actions: squashed_gaussian_log_prob(actor, obs, actions),
+        )
 
     def problem(self, deterministic: bool) -> PlanningProblem:
-        """The planning problem of the current model, critic and actor."""
-        actor = self.agent.policy.actor
-        gaussian = self.kind != "deterministic"
-
-        def proposal(obs: th.Tensor) -> th.Tensor:
-            return actor(obs, deterministic=deterministic) if gaussian else actor(obs)
-
-        def log_prob(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-            return squashed_gaussian_log_prob(actor, obs, actions)
-
-        if self.uncertainty_coef > 0:
-            dynamics = self.dynamics.step_elite_mean_with_disagreement
-        else:
-            dynamics = self.dynamics.step_elite_mean
-        return PlanningProblem(
-            dynamics=dynamics,
-            terminal_value=self.terminal_value if self.terminal_action == "plan" else self._policy_value,
-            proposal=proposal,
-            gamma=float(self.agent.gamma),
-            termination=self.termination_fn,
-            log_prob=log_prob if gaussian else None,
-            conservative_coef=self.conservative_coef if deterministic else 0.0,
-            entropy_coef=self._temperature(),
-            uncertainty_coef=self.uncertainty_coef,
-        )
+        """The planning problem of the current model, critic and actor (the agent's decision rule)."""
+        return self.rule.problem(self.agent_parts(), self.dynamics, deterministic)
 
     def plan(self, obs: th.Tensor, deterministic: bool = True) -> PlanResult:
         """Plan from a batch of observations ``[B, n]`` (a tensor on the agent's device)."""

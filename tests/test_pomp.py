@@ -14,8 +14,9 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.losses import maac_actor_loss
+from sb3_pomp.pomp.model_data import rollout_length_at
 from sb3_pomp.pomp.policies import SquashedGaussianActor
-from sb3_pomp.pomp.pomp import _soft_update, rollout_length_at
+from sb3_pomp.pomp.pomp import soft_update
 
 
 class KeyRecorder(KVWriter):
@@ -143,7 +144,7 @@ def test_soft_update_matches_sb3_polyak(trained_hopper):
     target = [p.detach().clone() + 0.1 for p in trained_hopper.critic.parameters()]
     expected = [t.clone() for t in target]
     polyak_update(source, expected, 0.005)
-    _soft_update(target, source, 0.005)
+    soft_update(target, source, 0.005)
     for t, e in zip(target, expected):
         th.testing.assert_close(t, e, rtol=0, atol=1e-6)
     assert not th.equal(target[0], source[0] + 0.1)

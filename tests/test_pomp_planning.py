@@ -5,7 +5,8 @@ import pytest
 import torch as th
 
 from sb3_pomp import POMP
-from sb3_pomp.pomp.decision import PlannedDecision, squashed_gaussian_log_prob
+from sb3_pomp.pomp.decision import PlannedDecision
+from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_pomp import POMP
 from sb3_pomp.dynamics import ProbabilisticEnsemble
-from sb3_pomp.pomp.pomp import rollout_length_at
+from sb3_pomp.pomp.model_data import rollout_length_at
 
 ENV = "InvertedPendulum-v5"
 TINY = TINY_POMP_KWARGS  # refits at steps 101, 151, 201, ...
@@ -212,13 +212,13 @@ def test_resume_with_reset_num_timesteps_keeps_the_model_schedule(fitted, tmp_pa
     resumed = POMP.load(tmp_path / "agent.zip", env=make_vec_env(ENV, n_envs=1, seed=4), learning_starts=0)
     resumed.load_replay_buffer(tmp_path / "replay_buffer.pkl")
     lengths = []
-    rollout = resumed._rollout
+    generate = resumed.generate_model_rollouts
 
-    def recording_rollout(obs, length):
-        lengths.append(length)
-        return rollout(obs, length)
+    def recording_generate():
+        lengths.append(rollout_length_at(resumed.rollout_length, resumed._agent_timesteps))
+        return generate()
 
-    resumed._rollout = recording_rollout
+    resumed.generate_model_rollouts = recording_generate
     resumed.learn(60)  # reset_num_timesteps=True
     assert resumed.num_timesteps == 60 and resumed._agent_timesteps == 220
     # The schedule continues from step 160: rollouts of length 2 at 161, a refit at 201 (50 after 151).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -163,6 +164,7 @@ class BasePlanner(ABC):
         problem: PlanningProblem,
         deterministic: bool = True,
         generator: torch.Generator | None = None,
+        n_iterations: int | None = None,
     ) -> PlanResult:
         """
         Plan from a batch of observations.
@@ -171,14 +173,36 @@ class BasePlanner(ABC):
         :param problem: The planning problem (model, critic, proposal, objective).
         :param deterministic: Evaluation mode (argmax selection) if True, training mode otherwise.
         :param generator: Source of randomness (on ``obs.device``); ``None`` uses torch's global RNG.
+        :param n_iterations: This call's iteration count instead of the planner's own ``n_iterations``
+            (the planner is not changed); only for planners that iterate (``has_iterations``).
         :return: The plans and diagnostics, all detached.
         """
+        if n_iterations is not None:
+            return self._with_iterations(n_iterations).plan(obs, problem, deterministic, generator)
         if obs.dim() != 2:
             raise ValueError(f"obs must have shape [B, n], got {tuple(obs.shape)}")
         grad_mode = torch.enable_grad() if self.needs_grad else torch.no_grad()
         with grad_mode:
             outcome = self._plan(obs, problem, deterministic, generator)
         return self._finalize(outcome)
+
+    @property
+    def has_iterations(self) -> bool:
+        """Whether the planner iterates (has an ``n_iterations`` that :meth:`plan` can override per call)."""
+        return hasattr(self, "n_iterations")
+
+    def _with_iterations(self, n_iterations: int) -> BasePlanner:
+        """A shallow copy that runs ``n_iterations`` iterations (the planner itself is left as it is)."""
+        if not self.has_iterations:
+            raise ValueError(
+                f"{type(self).__name__} does not iterate, so a per-call n_iterations={n_iterations} has no meaning; "
+                "pass n_iterations=None (for POMP's planner: train_iterations=None)."
+            )
+        if int(n_iterations) < 0:
+            raise ValueError(f"n_iterations must be >= 0, got {n_iterations}")
+        planner = copy.copy(self)
+        planner.n_iterations = int(n_iterations)  # type: ignore[attr-defined]
+        return planner
 
     @staticmethod
     def _finalize(outcome: PlanOutcome) -> PlanResult:

@@ -9,11 +9,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from sb3_pomp.rollout import ModelRollout, discounted_sum
+from sb3_pomp.rollout import rollout as model_rollout
+from sb3_pomp.termination import TerminationFn
+
 #: ``(obs, act) -> (next_obs, reward)``, or ``(next_obs, reward, disagreement)`` with an uncertainty penalty.
 DynamicsFn = Callable[[Tensor, Tensor], tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]]
 ValueFn = Callable[[Tensor, Tensor], Tensor]
 ProposalFn = Callable[[Tensor], Tensor]
-TerminationFn = Callable[[Tensor, Tensor, Tensor], Tensor]
 LogProbFn = Callable[[Tensor, Tensor], Tensor]
 ActionFn = Callable[[int, Tensor], Tensor]
 
@@ -142,31 +145,38 @@ class PlanningProblem:
         """One proposal action per row, clamped to ``[-1, 1]``."""
         return self.proposal(obs).clamp(-1.0, 1.0)
 
-    def stage(self, step: int, horizon: int, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    def model_step(self, obs: Tensor, act: Tensor) -> tuple[Tensor, ...]:
         """
-        The objective term of one step, and the transition out of it.
+        The dynamics' transition out of ``(x_h, a_h)``: ``(next_obs, reward)``, and the disagreement as a third
+        value when the uncertainty penalty is on (a clear error if the dynamics does not return it).
+        """
+        out = self.dynamics(obs, act)
+        if self.uncertainty_coef != 0.0 and len(out) != 3:
+            raise ValueError(
+                f"uncertainty_coef={self.uncertainty_coef} > 0 needs a dynamics that returns the disagreement "
+                f"too, (next_obs, reward, disagreement), e.g. ProbabilisticEnsemble.step_elite_mean_with_disagreement;"
+                f" got {len(out)} values"
+            )
+        return out
+
+    def term(self, step: int, horizon: int, model: ModelRollout) -> Tensor:
+        """
+        The objective term of step ``h`` of a rollout, unmasked and undiscounted, ``[B]``.
+
+        Before the last step: the reward, minus ``uncertainty_coef`` times the dynamics' disagreement when the
+        penalty is on; at the last step the terminal value; plus the bonuses (entropy at every step, the
+        conservative term at step 0).
 
         :param step: The step index ``h``.
         :param horizon: The plan length ``H``.
-        :param obs: ``x_h``, shape ``[B, n]``.
-        :param act: ``a_h``, shape ``[B, m]``.
-        :return: ``(term [B], next_obs [B, n] or None, done [B] bool or None)``; the transition is None at
-            the last step (where the term is the terminal value), ``done`` is None without a termination
-            function. Before the last step the term is the reward, minus ``uncertainty_coef`` times the
-            dynamics' disagreement when the penalty is on, plus the bonuses.
+        :param model: The rollout (:func:`sb3_pomp.rollout.rollout`) the term is read from.
         """
+        obs, act = model.states[step], model.actions[step]
         batch = obs.shape[0]
-        next_obs: Tensor | None = None
-        done: Tensor | None = None
         if step < horizon - 1:
-            if self.uncertainty_coef == 0.0:
-                next_obs, reward = self.dynamics(obs, act)
-                term = reward.reshape(batch)
-            else:
-                next_obs, reward, disagreement = self._step_with_disagreement(obs, act)
-                term = reward.reshape(batch) - self.uncertainty_coef * disagreement.reshape(batch)
-            if self.termination is not None:
-                done = self.termination(obs, act, next_obs).reshape(batch).to(torch.bool)
+            term = model.rewards[step]
+            if self.uncertainty_coef != 0.0:
+                term = term - self.uncertainty_coef * model.disagreements[step]
         else:
             term = self.terminal_value(obs, act).reshape(batch)
         if self.entropy_coef != 0.0 or (step == 0 and self.conservative_coef != 0.0):
@@ -176,22 +186,11 @@ class PlanningProblem:
                 term = term - self.entropy_coef * log_p
             if step == 0 and self.conservative_coef != 0.0:
                 term = term + self.conservative_coef * log_p
-        return term, next_obs, done
-
-    def _step_with_disagreement(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The dynamics' ``(next_obs, reward, disagreement)``; a clear error if it returns no disagreement."""
-        out = self.dynamics(obs, act)
-        if len(out) != 3:
-            raise ValueError(
-                f"uncertainty_coef={self.uncertainty_coef} > 0 needs a dynamics that returns the disagreement "
-                f"too, (next_obs, reward, disagreement), e.g. ProbabilisticEnsemble.step_elite_mean_with_disagreement;"
-                f" got {len(out)} values"
-            )
-        return out
+        return term
 
     def rollout(self, obs: Tensor, horizon: int, action_fn: ActionFn, graph: str = "auto") -> Trajectory:
         """
-        Roll a plan through the model, step by step.
+        Roll a plan through the model, step by step (with :func:`sb3_pomp.rollout.rollout`).
 
         :param obs: ``x_0``, shape ``[B, n]``.
         :param horizon: ``H >= 1``.
@@ -203,40 +202,16 @@ class PlanningProblem:
             fresh leaf that requires grad and the states keep their graph through the whole trajectory.
         :return: The trajectory.
         """
-        if graph not in ("auto", "per_step", "actions"):
-            raise ValueError(f"unknown graph mode {graph!r}")
-        states: list[Tensor] = []
-        actions: list[Tensor] = []
-        terms: list[Tensor] = []
-        next_states: list[Tensor] = []
-        alive: list[Tensor] = []
-        alive_h = torch.ones(obs.shape[0], dtype=obs.dtype, device=obs.device)
-        objective = torch.zeros_like(alive_h)
-        states_ok = torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device)
-        x = obs
-        for step in range(horizon):
-            a = action_fn(step, x)
-            if graph == "per_step":
-                x = x.detach().requires_grad_(True)
-            if graph != "auto":
-                a = a.detach().requires_grad_(True)
-            term, next_x, done = self.stage(step, horizon, x, a)
-            states.append(x)
-            actions.append(a)
-            terms.append(term)
-            alive.append(alive_h)
-            # Masked with `where`, not a product, so that non-finite values after a termination are ignored.
-            objective = objective + (self.gamma**step) * torch.where(alive_h > 0, term, torch.zeros_like(term))
-            if next_x is not None:
-                next_states.append(next_x)
-                states_ok = states_ok & (torch.isfinite(next_x.detach()).all(dim=-1) | (alive_h == 0))
-                if done is not None:
-                    alive_h = alive_h * (~done).to(alive_h.dtype)
-                x = next_x
+        model = model_rollout(obs, horizon, action_fn, self.model_step, self.termination, graph=graph)
+        terms = [self.term(h, horizon, model) for h in range(horizon)]
+        objective = discounted_sum(terms, model.alive, self.gamma)
         # A non-finite model state on the live part of the plan makes the objective non-finite too, even where
         # the reward and value happen to stay finite: the plan cannot be trusted.
+        states_ok = torch.ones(obs.shape[0], dtype=torch.bool, device=obs.device)
+        for h, next_x in enumerate(model.next_states):
+            states_ok = states_ok & (torch.isfinite(next_x.detach()).all(dim=-1) | (model.alive[h] == 0))
         objective = torch.where(states_ok, objective, torch.full_like(objective, math.nan))
-        return Trajectory(states, actions, terms, next_states, alive, objective)
+        return Trajectory(model.states, model.actions, terms, model.next_states, model.alive, objective)
 
     def evaluate(self, obs: Tensor, actions: Tensor) -> Tensor:
         """

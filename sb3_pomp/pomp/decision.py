@@ -1,39 +1,33 @@
-"""POMP's decision rule: plan with the learned model, the critic and the policy at decision time (Sec. 4.2)."""
+"""POMP's decision-time planning: the planner and the decision rule plugged into :meth:`POMPPolicy._predict`."""
 
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch as th
-from stable_baselines3.sac.policies import Actor
+from stable_baselines3.common.logger import Logger
 
-from sb3_pomp.planning import PlanningProblem, PlanResult, make_planner
+from sb3_pomp.decision_rule import AgentParts, DecisionRule
+from sb3_pomp.normalization import Normalization, unnormalize_obs
+from sb3_pomp.planning import BasePlanner, PlanningProblem, PlanResult
 from sb3_pomp.pomp.losses import min_q
-from sb3_pomp.pomp.normalization import Normalization, normalize_obs, normalize_reward, unnormalize_obs
-from sb3_pomp.pomp.policies import HALF_LOG_2PI, SQUASH_EPS
 
 if TYPE_CHECKING:
     from sb3_pomp.pomp.policies import POMPPolicy
-    from sb3_pomp.pomp.pomp import POMP
 
 logger = logging.getLogger(__name__)
 
 
-def squashed_gaussian_log_prob(actor: Actor, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-    """
-    Log-density of the actor's tanh-squashed Gaussian at given actions in ``[-1, 1]`` (finite on the closed box).
-
-    :param actor: SB3 SAC actor.
-    :param obs: ``[B, n]``.
-    :param actions: ``[B, m]`` in ``[-1, 1]``.
-    :return: ``[B]``.
-    """
-    mean, log_std, _ = actor.get_action_dist_params(obs)
-    a = actions.clamp(-1.0 + SQUASH_EPS, 1.0 - SQUASH_EPS)
-    u = th.atanh(a)
-    gauss = -0.5 * ((u - mean) * th.exp(-log_std)) ** 2 - log_std - HALF_LOG_2PI
-    return (gauss - th.log(1.0 - a.pow(2) + SQUASH_EPS)).sum(dim=-1)
+def policy_parts(policy: POMPPolicy) -> AgentParts:
+    """The decision rule's view of a POMP policy: its actor as proposal and log-density, its critic's min-Q."""
+    actor, critic = policy.actor, policy.critic
+    return AgentParts(
+        proposal=lambda obs, deterministic: actor(obs, deterministic=deterministic),
+        value=lambda obs, actions: min_q(critic, obs, actions),
+        log_prob=actor.log_prob,
+    )
 
 
 class PlannedDecision:
@@ -41,97 +35,58 @@ class PlannedDecision:
     Decision-time planning for a POMP agent, plugged into :meth:`POMPPolicy._predict`.
 
     * Evaluation (``deterministic=True``): the initial plan is the policy's mean action sequence, the
-      objective includes the conservative term ``conservative_coef * log pi(a_0 | x_0)``, and the best
-      candidate is taken (argmax).
+      objective includes the conservative term, and the best candidate is taken (argmax).
     * Training / data collection (``deterministic=False``): the initial plan is a policy sample, there is no
-      conservative term, ``N_d`` is drawn uniformly from ``0 .. n_iterations`` at every call as in the
-      authors' code (``train_iterations="uniform"``; an int fixes it), and the planner's stochastic selection
-      is used (softmax over improvements for D3P).
+      conservative term, the iteration count ``N_d`` follows the rule's ``train_iterations`` (drawn uniformly
+      in ``0 .. n_iterations`` per call by default, as in the authors' code; a draw of 0 lets the policy act
+      alone), and the planner's stochastic selection is used (softmax over improvements for D3P).
 
-    Both modes plan over the mean of the elites' predictions with the critic's min-Q as terminal value and,
-    with ``entropy_bonus``, the ``-alpha log pi`` bonus of the authors' objective.
-
-    :param algo: The POMP agent (gives gamma, the temperature, the termination function and the logger).
-    :param planner: Planner name (see :data:`sb3_pomp.planning.PLANNERS`).
-    :param conservative_coef: Weight of the conservative log-likelihood term at evaluation (0.1).
-    :param train_iterations: ``"uniform"`` (draw N_d in ``0..n_iterations`` per step), an int, or ``None``
-        (the planner's own ``n_iterations``) for data collection.
-    :param entropy_bonus: Add ``-alpha log pi(a_h | x_h)`` to every step of the objective.
-    :param planner_kwargs: Passed to the planner; ``horizon`` defaults to the agent's ``horizon``.
+    :param planner: The planner (its ``horizon`` is the plan length).
+    :param rule: The decision rule (:class:`sb3_pomp.decision_rule.DecisionRule`).
+    :param sb3_logger: Returns the agent's SB3 logger, or ``None`` before ``learn`` set one up (planner
+        statistics are then not recorded).
     """
 
     def __init__(
         self,
-        algo: POMP,
-        planner: str,
-        conservative_coef: float = 0.1,
-        train_iterations: str | int | None = "uniform",
-        entropy_bonus: bool = True,
-        **planner_kwargs: Any,
+        planner: BasePlanner,
+        rule: DecisionRule,
+        sb3_logger: Callable[[], Logger | None] = lambda: None,
     ) -> None:
-        if conservative_coef < 0:
-            raise ValueError(f"conservative_coef must be >= 0, got {conservative_coef}.")
-        if not (train_iterations is None or train_iterations == "uniform" or isinstance(train_iterations, int)):
-            raise ValueError(f"train_iterations must be 'uniform', an int or None, got {train_iterations!r}.")
-        self.algo = algo
-        self.name = planner
-        self.conservative_coef = float(conservative_coef)
-        self.train_iterations = train_iterations
-        self.entropy_bonus = entropy_bonus
-        planner_kwargs.setdefault("horizon", int(algo.horizon))
-        self.planner = make_planner(planner, **planner_kwargs)
-        self.eval_iterations = getattr(self.planner, "n_iterations", None)
+        self.planner = planner
+        self.rule = rule
+        self.sb3_logger = sb3_logger
         self.n_fallback_total = 0
+        if rule.settings.train_iterations is not None and not planner.has_iterations:
+            logger.warning(
+                "POMP planner: %s does not iterate, so train_iterations=%r has no effect (set train_iterations=None "
+                "to silence this).",
+                type(planner).__name__,
+                rule.settings.train_iterations,
+            )
 
     def __repr__(self) -> str:
-        return f"PlannedDecision({self.planner!r}, conservative_coef={self.conservative_coef})"
+        return f"PlannedDecision({self.planner!r}, {self.rule!r})"
+
+    @property
+    def eval_iterations(self) -> int | None:
+        """The planner's own iteration count, used at evaluation (``None`` for planners that do not iterate)."""
+        return getattr(self.planner, "n_iterations", None) if self.planner.has_iterations else None
+
+    def iterations_for_call(self, deterministic: bool) -> int | None:
+        """This call's iteration count (``None``: the planner's own)."""
+        train_iterations = self.rule.settings.train_iterations
+        if deterministic or train_iterations is None or not self.planner.has_iterations:
+            return None
+        if train_iterations == "uniform":
+            return int(th.randint(0, int(self.eval_iterations) + 1, ()).item())  # type: ignore[arg-type]
+        return int(train_iterations)
 
     def problem(
         self, policy: POMPPolicy, deterministic: bool, normalization: Normalization | None = None
     ) -> PlanningProblem:
-        """
-        The planning problem of the current model, critic and policy, over raw (unnormalised) states.
-
-        :param policy: The agent's policy.
-        :param deterministic: Evaluation (conservative term) or data-collection mode.
-        :param normalization: ``VecNormalize`` statistics: the actor and the critic see normalised states and
-            the objective sums normalised rewards, as in training (``None``: no normalisation).
-        """
-        actor, critic, dynamics = policy.actor, policy.critic, policy.dynamics
-
-        def proposal(obs: th.Tensor) -> th.Tensor:
-            return actor(normalize_obs(normalization, obs), deterministic=deterministic)
-
-        def log_prob(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-            return squashed_gaussian_log_prob(actor, normalize_obs(normalization, obs), actions)
-
-        def terminal_value(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-            return min_q(critic, normalize_obs(normalization, obs), actions)
-
-        step = dynamics.step_elite_mean
-        if normalization is not None and normalization.reward_std is not None:
-
-            def step(obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-                next_obs, reward = dynamics.step_elite_mean(obs, actions)
-                return next_obs, normalize_reward(normalization, reward)
-
-        return PlanningProblem(
-            dynamics=step,
-            terminal_value=terminal_value,
-            proposal=proposal,
-            gamma=float(self.algo.gamma),
-            termination=self.algo.termination_fn,
-            log_prob=log_prob,
-            conservative_coef=self.conservative_coef if deterministic else 0.0,
-            entropy_coef=float(self.algo._ent_coef()) if self.entropy_bonus else 0.0,
-        )
-
-    def _iterations_for_call(self, deterministic: bool) -> int | None:
-        if deterministic or self.eval_iterations is None or self.train_iterations is None:
-            return self.eval_iterations
-        if self.train_iterations == "uniform":
-            return int(th.randint(0, int(self.eval_iterations) + 1, ()).item())
-        return int(self.train_iterations)
+        """The planning problem of the policy's current model, critic and actor (:meth:`DecisionRule.problem`)."""
+        return self.rule.problem(policy_parts(policy), policy.dynamics, deterministic, normalization)
 
     def plan(
         self, policy: POMPPolicy, obs: th.Tensor, deterministic: bool, normalization: Normalization | None = None
@@ -142,20 +97,15 @@ class PlannedDecision:
         :param policy: The agent's policy.
         :param obs: Raw (unnormalised) start states ``[B, n]``.
         :param deterministic: Evaluation or data-collection mode.
-        :param normalization: ``VecNormalize`` statistics (see :meth:`problem`).
+        :param normalization: ``VecNormalize`` statistics (see :meth:`DecisionRule.problem`).
         """
-        n_iterations = self._iterations_for_call(deterministic)
-        if n_iterations == 0 and not deterministic:
+        n_iterations = self.iterations_for_call(deterministic)
+        effective = self.eval_iterations if n_iterations is None else n_iterations
+        if effective == 0 and not deterministic:
             return None
-        if n_iterations is not None:
-            self.planner.n_iterations = n_iterations
-        try:
-            with policy.dynamics.frozen_elites():
-                problem = self.problem(policy, deterministic, normalization)
-                return self.planner.plan(obs, problem, deterministic=deterministic)
-        finally:
-            if self.eval_iterations is not None:
-                self.planner.n_iterations = self.eval_iterations
+        with policy.dynamics.frozen_elites():
+            problem = self.problem(policy, deterministic, normalization)
+            return self.planner.plan(obs, problem, deterministic=deterministic, n_iterations=n_iterations)
 
     def act(self, policy: POMPPolicy, obs: th.Tensor, deterministic: bool) -> th.Tensor:
         """
@@ -183,7 +133,7 @@ class PlannedDecision:
                 "POMP planner: %d observation(s) fell back to the policy action (non-finite model or critic output).",
                 n_fallback,
             )
-        sb3_logger = getattr(self.algo, "_logger", None)
+        sb3_logger = self.sb3_logger()
         if sb3_logger is None:
             return
         sb3_logger.record_mean("planner/improvement", float(result.diagnostics["improvement"].mean()))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import torch as th
 from stable_baselines3.common.policies import ContinuousCritic
@@ -10,13 +10,19 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp.buffers import TransitionBatch
 from sb3_pomp.dynamics import ProbabilisticEnsemble
-from sb3_pomp.pomp.normalization import Normalization, normalize_obs, normalize_reward
+from sb3_pomp.normalization import Normalization, normalize_obs, normalize_reward
+from sb3_pomp.rollout import discounted_sum, rollout
+from sb3_pomp.termination import TerminationFn
 
-TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+if TYPE_CHECKING:
+    from sb3_pomp.pomp.policies import BatchedContinuousCritic
 
 
-def min_q(critic: ContinuousCritic, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-    """Minimum over the critic's Q-networks, shape ``[N]``."""
+def min_q(critic: ContinuousCritic | BatchedContinuousCritic, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """
+    Minimum over the critic's Q-networks, shape ``[N]``: POMP's batched critic in one call, any SB3
+    ``ContinuousCritic`` (SAC, TD3, CrossQ: :class:`sb3_pomp.PlannedAgent`) through its ``forward``.
+    """
     if hasattr(critic, "q_values"):
         return critic.q_values(obs, actions).min(dim=0).values
     return th.cat(critic(obs, actions), dim=1).min(dim=1).values
@@ -25,8 +31,8 @@ def min_q(critic: ContinuousCritic, obs: th.Tensor, actions: th.Tensor) -> th.Te
 def sac_critic_loss(
     batch: TransitionBatch,
     actor: Actor,
-    critic: ContinuousCritic,
-    critic_target: ContinuousCritic,
+    critic: BatchedContinuousCritic,
+    critic_target: BatchedContinuousCritic,
     ent_coef: th.Tensor,
     gamma: float,
 ) -> th.Tensor:
@@ -45,16 +51,14 @@ def sac_critic_loss(
         next_actions, next_log_prob = actor.action_log_prob(batch.next_observations)
         next_q = min_q(critic_target, batch.next_observations, next_actions) - ent_coef * next_log_prob
         target = (batch.rewards + (1.0 - batch.dones) * gamma * next_q).unsqueeze(1)
-    if hasattr(critic, "q_values"):
-        current = critic.q_values(batch.observations, batch.actions)  # [n_critics, N]
-        return 0.5 * ((current - target.squeeze(1)) ** 2).mean(dim=1).sum()
-    return 0.5 * sum(((q - target) ** 2).mean() for q in critic(batch.observations, batch.actions))
+    current = critic.q_values(batch.observations, batch.actions)  # [n_critics, N]
+    return 0.5 * ((current - target.squeeze(1)) ** 2).mean(dim=1).sum()
 
 
 def maac_actor_loss(
     obs: th.Tensor,
     actor: Actor,
-    critic: ContinuousCritic,
+    critic: BatchedContinuousCritic,
     dynamics: ProbabilisticEnsemble,
     termination_fn: TerminationFn | None,
     horizon: int,
@@ -91,25 +95,16 @@ def maac_actor_loss(
         work on raw states; the actor and the critic see normalised ones and the return sums normalised rewards.
     :return: The scalar loss and the log-probability of the first action (for the temperature update).
     """
-    ret = th.zeros(obs.shape[0], device=obs.device)
-    alive = th.ones(obs.shape[0], device=obs.device)
-    discount = 1.0
-    x = obs
-    first_log_prob = None
-    for t in range(horizon):
-        policy_x = normalize_obs(normalization, x)
-        actions, log_prob = actor.action_log_prob(policy_x)
-        if first_log_prob is None:
-            first_log_prob = log_prob
-        if t < horizon - 1:
-            next_x, reward = dynamics.step_random_elite(x, actions, sample=sample_model)
-            reward = normalize_reward(normalization, reward)
-            ret = ret + discount * alive * (reward - ent_coef * log_prob)
-            if termination_fn is not None:
-                alive = alive * (~termination_fn(x.detach(), actions.detach(), next_x.detach())).float()
-            x = next_x
-            discount *= gamma
-        else:
-            ret = ret + discount * alive * (min_q(critic, policy_x, actions) - ent_coef * log_prob)
-    assert first_log_prob is not None
-    return -ret.mean(), first_log_prob
+
+    def act(_h: int, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        return actor.action_log_prob(normalize_obs(normalization, x))
+
+    def model_step(x: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        next_x, reward = dynamics.step_random_elite(x, actions, sample=sample_model)
+        return next_x, normalize_reward(normalization, reward)
+
+    model = rollout(obs, horizon, act, model_step, termination_fn)
+    terms = [reward - ent_coef * log_prob for reward, log_prob in zip(model.rewards, model.log_probs)]
+    last_q = min_q(critic, normalize_obs(normalization, model.states[-1]), model.actions[-1])
+    terms.append(last_q - ent_coef * model.log_probs[-1])
+    return -discounted_sum(terms, model.alive, gamma).mean(), model.log_probs[0]

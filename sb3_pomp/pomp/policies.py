@@ -21,7 +21,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACP
 from torch import nn
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
-from sb3_pomp.pomp.normalization import Normalization, normalize_obs
+from sb3_pomp.normalization import Normalization, normalize_obs
 
 logger = logging.getLogger(__name__)
 
@@ -126,6 +126,23 @@ class BatchedContinuousCritic(BaseModel):
             return self.q_values(obs, actions)[0].unsqueeze(-1)
 
 
+def squashed_gaussian_log_prob(actor: Actor, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """
+    Log-density of an SB3 SAC actor's tanh-squashed Gaussian at given actions in ``[-1, 1]`` (finite on the
+    closed box): the conservative term and the entropy bonus of the planning objective (paper Sec. 4.2).
+
+    :param actor: SB3 SAC actor (:class:`SquashedGaussianActor` or SB3's own).
+    :param obs: ``[B, n]``, as the actor sees them.
+    :param actions: ``[B, m]`` in ``[-1, 1]``.
+    :return: ``[B]``.
+    """
+    mean, log_std, _ = actor.get_action_dist_params(obs)
+    a = actions.clamp(-1.0 + SQUASH_EPS, 1.0 - SQUASH_EPS)
+    u = th.atanh(a)
+    gauss = -0.5 * ((u - mean) * th.exp(-log_std)) ** 2 - log_std - HALF_LOG_2PI
+    return (gauss - th.log(1.0 - a.pow(2) + SQUASH_EPS)).sum(dim=-1)
+
+
 class SquashedGaussianActor(Actor):
     """
     SB3's SAC :class:`~stable_baselines3.sac.policies.Actor` (same networks, parameters and state dict) with
@@ -154,6 +171,10 @@ class SquashedGaussianActor(Actor):
         actions = th.tanh(th.addcmul(mean, noise, log_std.exp()))
         log_prob = -(0.5 * noise.square() + log_std + th.log(1.0 - actions.square() + SQUASH_EPS)).sum(dim=1)
         return actions, log_prob - HALF_LOG_2PI * mean.shape[1]
+
+    def log_prob(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The log-density at given actions in ``[-1, 1]``, ``[B]`` (:func:`squashed_gaussian_log_prob`)."""
+        return squashed_gaussian_log_prob(self, obs, actions)
 
 
 class POMPPolicy(SACPolicy):

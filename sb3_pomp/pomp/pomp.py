@@ -2,188 +2,60 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import logging
-import pathlib
-import pickle
-import warnings
-import zipfile
-from collections.abc import Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
+from sb3_pomp.buffers import ModelReplayBuffer, TransitionBatch
+from sb3_pomp.decision_rule import DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.normalization import Normalization, VecNormalizeSupport
+from sb3_pomp.planning import make_planner
+from sb3_pomp.pomp.arguments import (
+    check_hyperparameters,
+    check_observation_space,
+    dynamics_kwargs,
+    refuse_unsupported_sac_arguments,
+    resolve_update_rate,
+    termination_fn_for_agent,
+)
 from sb3_pomp.pomp.compilation import update_losses
-from sb3_pomp.pomp.losses import TerminationFn, maac_actor_loss, sac_critic_loss
-from sb3_pomp.pomp.normalization import (
-    Normalization,
-    VecNormalizeStats,
-    normalize_batch,
-    normalize_obs,
+from sb3_pomp.pomp.decision import PlannedDecision
+from sb3_pomp.pomp.guards import POMPGuards
+from sb3_pomp.pomp.losses import maac_actor_loss, sac_critic_loss
+from sb3_pomp.pomp.model_data import (
+    ModelData,
+    RolloutLength,
+    model_buffer_capacity,
+    validate_rollout_length,
 )
-from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES, MlpPolicy, POMPPolicy, no_distribution_validation
-from sb3_pomp.pomp.safety import (
-    _all_finite,
-    _atomic_write,
-    _check_model_zip,
-    _TensorSnapshot,
-    capture_rng_state,
-    restore_rng_state,
-)
-from sb3_pomp.termination import termination_fn_for_env
+from sb3_pomp.pomp.persistence import POMPPersistence
+from sb3_pomp.pomp.policies import MlpPolicy, POMPPolicy, no_distribution_validation
+from sb3_pomp.pomp.safety import TensorSnapshot, all_finite
+from sb3_pomp.termination import TerminationFn
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
 logger = logging.getLogger(__name__)
 
-RolloutLength = int | tuple[int, int, int, int]
-
-
-def rollout_length_at(schedule: RolloutLength, timestep: int) -> int:
-    """
-    MBPO-style linear rollout-length schedule.
-
-    :param schedule: A constant length, or ``(start_timestep, end_timestep, min_length, max_length)``:
-        ``min_length`` until ``start_timestep``, then linear up to ``max_length`` at ``end_timestep``.
-    :param timestep: Current number of environment steps.
-    :return: The rollout length (>= 1).
-    """
-    if isinstance(schedule, int):
-        return schedule
-    start, end, low, high = schedule
-    frac = float(np.clip((timestep - start) / max(end - start, 1), 0.0, 1.0))
-    return int(round(low + frac * (high - low)))
-
-
-def _validate_rollout_length(schedule: Any) -> RolloutLength:
-    if isinstance(schedule, (int, np.integer)) and int(schedule) >= 1:
-        return int(schedule)
-    if isinstance(schedule, (list, tuple)) and len(schedule) == 4:
-        start, end, low, high = (int(v) for v in schedule)
-        if end >= start >= 0 and high >= low >= 1:
-            return (start, end, low, high)
-    raise ValueError(
-        f"rollout_length must be an int >= 1 or (start_timestep, end_timestep, min_length, max_length) with "
-        f"end >= start >= 0 and max >= min >= 1, got {schedule!r}."
-    )
-
 
 @th.no_grad()
-def _soft_update(target: list[th.Tensor], source: list[th.Tensor], tau: float) -> None:
+def soft_update(target: list[th.Tensor], source: list[th.Tensor], tau: float) -> None:
     """Polyak update ``target <- (1 - tau) target + tau source`` of all tensors in one fused op (SB3's
     ``polyak_update`` runs two ops per tensor)."""
     th._foreach_lerp_(target, source, float(tau))
 
 
-def _check_observation_space(space: spaces.Space) -> None:
-    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
-        raise ValueError(
-            f"POMP needs a flat 1-D Box observation space, got {space}. Flatten Dict observations with "
-            "gymnasium.wrappers.FlattenObservation; image observations are not supported by the dynamics model."
-        )
-
-
-#: N_p when neither ``n_policy_updates`` nor ``gradient_steps`` is given (the paper's value).
-DEFAULT_N_POLICY_UPDATES = 10
-
-
-def _resolve_update_rate(gradient_steps: Any, n_policy_updates: Any) -> tuple[int, int | None]:
-    """
-    SB3's ``gradient_steps`` or POMP's ``n_policy_updates``, never both.
-
-    :param gradient_steps: SB3's meaning: critic and actor updates per ``train()`` call (one call every
-        ``train_freq`` steps or episodes); ``-1``: as many as env transitions collected since the last call;
-        ``0``: no training. ``None``: not given.
-    :param n_policy_updates: N_p updates per collected env transition (``None``: not given).
-    :return: ``(gradient_steps for SB3, n_policy_updates)``: ``(-1, N_p)`` in POMP's own mode (N_p defaults to
-        10), ``(gradient_steps, None)`` in SB3's.
-    :raises ValueError: When both are given, or ``gradient_steps`` is not an int >= -1.
-    """
-    if gradient_steps is None:
-        return -1, DEFAULT_N_POLICY_UPDATES if n_policy_updates is None else n_policy_updates
-    if n_policy_updates is not None:
-        raise ValueError(
-            f"POMP: got both gradient_steps={gradient_steps!r} and n_policy_updates={n_policy_updates!r}; give one. "
-            "gradient_steps has SB3's meaning (updates per train() call, i.e. every train_freq; -1: one per env "
-            "transition collected), n_policy_updates is POMP's N_p (updates per env transition collected, 10 by "
-            "default): n_policy_updates=N does what gradient_steps=N * k * n_envs does with train_freq=(k, 'step')."
-        )
-    if isinstance(gradient_steps, bool) or not isinstance(gradient_steps, (int, np.integer)) or gradient_steps < -1:
-        raise ValueError(
-            f"POMP: gradient_steps must be an int >= -1 (SB3's meaning: -1 = as many updates as env transitions "
-            f"collected, 0 = no training), got {gradient_steps!r}."
-        )
-    return int(gradient_steps), None
-
-
-def _refuse_unsupported_sac_arguments(
-    optimize_memory_usage: bool,
-    n_steps: int,
-    use_sde: bool,
-    replay_buffer_class: type[ReplayBuffer] | None,
-) -> None:
-    """
-    Refuse the SAC arguments POMP cannot honour, with what to do instead (their default values pass).
-
-    :raises ValueError: For ``optimize_memory_usage=True``, ``n_steps != 1`` (or an ``NStepReplayBuffer``) and
-        ``use_sde=True``.
-    """
-    if optimize_memory_usage:
-        raise ValueError(
-            "POMP: optimize_memory_usage=True is not supported. The dynamics model learns from (observation, next "
-            "observation) pairs, and SB3's memory-optimised buffer does not keep the next observation of an "
-            "episode's last step (the next episode's first observation overwrites it), so the model would learn "
-            "jumps to reset states. Leave optimize_memory_usage=False (the default; the buffer then stores the "
-            "next observations too, twice the observation memory)."
-        )
-    n_step_buffer = isinstance(replay_buffer_class, type) and issubclass(replay_buffer_class, NStepReplayBuffer)
-    if n_steps != 1 or n_step_buffer:
-        buffer_name = getattr(replay_buffer_class, "__name__", None)
-        raise ValueError(
-            f"POMP: n-step returns (n_steps={n_steps!r}, replay_buffer_class={buffer_name}) are not supported: "
-            "most critic transitions come from the learned model, one step each, and POMP reads one-step "
-            "transitions from the real buffer. Its multi-step lookahead is the MAAC horizon: leave "
-            "n_steps=1 and set horizon=H (the planner plans over the same horizon by default)."
-        )
-    if use_sde:
-        raise ValueError(
-            "POMP: use_sde=True (gSDE) is not supported. The MAAC actor loss, the model rollouts and the planner "
-            "(its conservative term and entropy bonus use the log-density of the actor's tanh-squashed Gaussian, "
-            "sb3_pomp.pomp.decision.squashed_gaussian_log_prob) all assume the squashed Gaussian with independent "
-            "noise at every step, which gSDE replaces by a state-dependent noise matrix resampled every "
-            "sde_sample_freq steps. Leave use_sde=False: POMP explores with the stochastic policy and the "
-            "planner's stochastic selection; add action_noise=... for more."
-        )
-
-
-#: ProbabilisticEnsemble arguments that POMP sets from its own constructor arguments: ensemble argument ->
-#: (POMP attribute, conversion).
-_MODEL_ARGUMENTS: dict[str, tuple[str, Any]] = {
-    "n_members": ("n_ensemble", int),
-    "n_elites": ("n_elites", int),
-    "hidden_sizes": ("model_hidden_sizes", tuple),
-    "learning_rate": ("model_learning_rate", float),
-    "batch_size": ("model_batch_size", int),
-    "holdout_ratio": ("model_holdout_ratio", float),
-    "max_holdout": ("model_max_holdout", int),
-    "max_epochs": ("model_max_epochs", None),
-}
-
-
-# ---------------------------------------------------------------------- reliability helpers (docs/reliability.md)
-class POMP(OffPolicyAlgorithm):
+class POMP(ModelData, POMPGuards, POMPPersistence, VecNormalizeSupport):
     """
     Policy Optimization with Model Planning (POMP) with the D3P planner.
 
@@ -218,8 +90,8 @@ class POMP(OffPolicyAlgorithm):
     :param actor_grad_clip_value: Clip actor gradients by value (5.0 in the authors' code, ``None`` to disable).
     :param actor_max_grad_norm: Also clip actor gradients by global norm (``None`` to disable).
     :param compile_updates: Compile the critic loss and the MAAC actor loss (forward and backward) with
-        ``torch.compile``: a one-off 10-40 s at the first update, then faster training (15-19% less time
-        per env step on CPU, see ``docs/results.md``), same results as eager mode up to float rounding (eager
+        ``torch.compile``: a one-off compilation at the first update, then faster training (measured in
+        ``docs/results.md``), same results as eager mode up to float rounding (eager
         random streams). Needs a C++ compiler on CPU (Triton on CUDA); a failure raises an error, never a silent
         fallback. Off by default.
     :param model_train_freq: Refit the dynamics ensemble every this many environment steps (250).
@@ -269,9 +141,6 @@ class POMP(OffPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
     policy: POMPPolicy
-    #: ``VecNormalize`` statistics saved with the agent (:class:`VecNormalizeStats` as a dict), used when it is
-    #: loaded without an env; ``None`` for agents trained without normalisation (and zips saved before).
-    _vec_normalize_stats: dict[str, Any] | None = None
 
     def __init__(
         self,
@@ -332,14 +201,10 @@ class POMP(OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         # SAC's arguments first: a refused one costs no env or network construction.
-        _refuse_unsupported_sac_arguments(optimize_memory_usage, n_steps, use_sde, replay_buffer_class)
-        sb3_gradient_steps, n_policy_updates = _resolve_update_rate(gradient_steps, n_policy_updates)
-        if sde_sample_freq != -1 or use_sde_at_warmup:
-            logger.info(
-                "POMP: sde_sample_freq=%s and use_sde_at_warmup=%s have no effect: gSDE (use_sde) is not supported.",
-                sde_sample_freq,
-                use_sde_at_warmup,
-            )
+        refuse_unsupported_sac_arguments(
+            optimize_memory_usage, n_steps, use_sde, replay_buffer_class, sde_sample_freq, use_sde_at_warmup
+        )
+        sb3_gradient_steps, n_policy_updates = resolve_update_rate(gradient_steps, n_policy_updates)
         super().__init__(
             policy,
             env,
@@ -416,64 +281,15 @@ class POMP(OffPolicyAlgorithm):
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
         vec_env = OffPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
-        _check_observation_space(vec_env.observation_space)
+        check_observation_space(vec_env.observation_space)
         return vec_env
 
-    def _check_hyperparameters(self) -> None:
-        def need(cond: bool, msg: str) -> None:
-            if not cond:
-                raise ValueError(f"POMP: {msg}")
-
-        need(
-            self.n_policy_updates is None or int(self.n_policy_updates) >= 1,
-            f"n_policy_updates must be >= 1, got {self.n_policy_updates}.",
-        )
-        need(int(self.horizon) >= 1, f"horizon must be >= 1, got {self.horizon}.")
-        need(0.0 <= float(self.real_ratio) <= 1.0, f"real_ratio must be in [0, 1], got {self.real_ratio}.")
-        need(int(self.model_train_freq) >= 1, f"model_train_freq must be >= 1, got {self.model_train_freq}.")
-        need(int(self.rollout_batch_size) >= 1, f"rollout_batch_size must be >= 1, got {self.rollout_batch_size}.")
-        need(int(self.model_buffer_retain) >= 1, f"model_buffer_retain must be >= 1, got {self.model_buffer_retain}.")
-        need(
-            1 <= int(self.n_elites) <= int(self.n_ensemble),
-            f"n_elites must be in [1, n_ensemble={self.n_ensemble}], got {self.n_elites}.",
-        )
-        need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}.")
-        need(
-            isinstance(self.compile_updates, (bool, np.bool_)),
-            f"compile_updates must be True or False, got {self.compile_updates!r}.",
-        )
-        need(
-            self.nonfinite_obs in NONFINITE_OBS_MODES,
-            f"nonfinite_obs must be one of {NONFINITE_OBS_MODES}, got {self.nonfinite_obs!r}.",
-        )
-        need(
-            self.max_abs_transition_value is None or float(self.max_abs_transition_value) > 0,
-            f"max_abs_transition_value must be > 0 or None, got {self.max_abs_transition_value}.",
-        )
-        self.rollout_length = _validate_rollout_length(self.rollout_length)
-        if self.optimize_memory_usage:
-            raise ValueError("POMP: optimize_memory_usage=True is not supported (the model needs next_observations).")
-        _check_observation_space(self.observation_space)
-
-    def _dynamics_kwargs(self) -> dict[str, Any]:
-        explicit = {}
-        for arg, (attr, convert) in _MODEL_ARGUMENTS.items():
-            value = getattr(self, attr)
-            explicit[arg] = value if convert is None else convert(value)
-        clash = sorted(set(explicit) & set(self.model_kwargs))
-        if clash:
-            hint = ", ".join(f"{k!r} -> POMP(..., {_MODEL_ARGUMENTS[k][0]}=...)" for k in clash)
-            raise ValueError(
-                f"model_kwargs sets {clash}, which POMP already passes to the ensemble from its own arguments: "
-                f"use those instead ({hint})."
-            )
-        return {**explicit, **self.model_kwargs}
-
     def _setup_model(self) -> None:
-        self._check_hyperparameters()
+        check_hyperparameters(self)
+        self.rollout_length = validate_rollout_length(self.rollout_length)
         # Fused Adam (one kernel per step instead of one per parameter) unless the user chose otherwise.
         self.policy_kwargs = {"optimizer_kwargs": {"fused": True}, **self.policy_kwargs}
-        self.policy_kwargs["dynamics_kwargs"] = self._dynamics_kwargs()
+        self.policy_kwargs["dynamics_kwargs"] = dynamics_kwargs(self)
         super()._setup_model()
         self._create_aliases()
         # Batch-norm running statistics, copied to the target at every target update as in SAC (empty for MLPs).
@@ -491,10 +307,12 @@ class POMP(OffPolicyAlgorithm):
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
         else:
             self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
-        self.model_buffer = ModelReplayBuffer(
-            self._model_buffer_capacity(), self._obs_dim, self._action_dim, self.device
+        capacity = model_buffer_capacity(
+            self.rollout_batch_size, self.rollout_length, self.model_buffer_retain, self.model_buffer_size
         )
-        self._resolve_termination_fn()
+        self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device)
+        if self.termination_fn is None and self.env is not None:
+            self.termination_fn = termination_fn_for_agent(self.env)
         self._critic_loss, self._actor_loss = update_losses(sac_critic_loss, maac_actor_loss, self.compile_updates)
         self.set_planner(self.planner, **self.planner_kwargs)
         self.policy.nonfinite_obs = self.nonfinite_obs
@@ -514,115 +332,33 @@ class POMP(OffPolicyAlgorithm):
     def _action_dim(self) -> int:
         return int(self.action_space.shape[0])  # type: ignore[index]
 
-    def _model_buffer_capacity(self) -> int:
-        if self.model_buffer_size is not None:
-            return int(self.model_buffer_size)
-        max_len = self.rollout_length if isinstance(self.rollout_length, int) else self.rollout_length[3]
-        return int(self.rollout_batch_size) * int(max_len) * int(self.model_buffer_retain)
-
-    def _resolve_termination_fn(self) -> None:
-        if self.termination_fn is not None or self.env is None:
-            return
-        # POMP hands termination functions raw observations, also under VecNormalize (see _normalization).
-        fn = termination_fn_for_env(self.env, allow_vec_normalize=True)
-        if fn is None:
-            env_id = self._env_id()
-            message = (
-                f"POMP: no termination function is known for env {env_id!r}; model rollouts, the MAAC loss and "
-                "the planner will assume episodes never terminate. If this env can terminate, pass "
-                "`termination_fn=fn` with fn(obs, action, next_obs) -> bool tensor."
-            )
-            warnings.warn(message, stacklevel=2)
-            logger.warning(message)
-        self.termination_fn = fn
-
-    def _env_id(self) -> str | None:
-        try:
-            spec = self.env.get_attr("spec")[0] if self.env is not None else None
-        except AttributeError:
-            spec = None
-        return getattr(spec, "id", None)
-
     def set_planner(self, planner: str | None, **planner_kwargs: Any) -> None:
         """
         Attach (or, with ``None``, detach) the decision-time planner used by ``predict`` and data collection.
 
         :param planner: Planner name or ``None``.
-        :param planner_kwargs: Planner and decision-rule keyword arguments.
+        :param planner_kwargs: The decision rule's settings (the fields of
+            :class:`~sb3_pomp.decision_rule.DecisionSettings`: ``conservative_coef``, ``train_iterations``,
+            ``entropy_bonus``, ``uncertainty_coef``, ``terminal_action``) and the planner's own arguments
+            (``horizon`` defaults to the agent's). The rule takes ``gamma`` and ``termination_fn`` as they are
+            now: call ``set_planner`` again after changing them.
         """
         self.planner = planner
         self.planner_kwargs = dict(planner_kwargs)
         if planner is None:
             self.policy.planner = None
             return
-        from sb3_pomp.pomp.decision import PlannedDecision
-
-        self.policy.planner = PlannedDecision(self, planner, **self.planner_kwargs)
+        settings, own_kwargs = DecisionSettings.split(self.planner_kwargs)
+        own_kwargs.setdefault("horizon", int(self.horizon))
+        rule = DecisionRule(settings, self.gamma, self.termination_fn, temperature=lambda: float(self._ent_coef()))
+        sb3_logger = lambda: getattr(self, "_logger", None)  # noqa: E731 - None until learn() sets it up
+        self.policy.planner = PlannedDecision(make_planner(planner, **own_kwargs), rule, sb3_logger)
 
     # ------------------------------------------------------------------ learning
     def _ent_coef(self) -> th.Tensor:
         if self.log_ent_coef is not None:
             return th.exp(self.log_ent_coef.detach())
         return self.ent_coef_tensor
-
-    def _normalization(self) -> Normalization | None:
-        """
-        The ``VecNormalize`` statistics to use now: the attached env's (current at the time of the call), else,
-        for an agent loaded without an env, the copy saved with it (``None``: nothing is normalised).
-
-        The dynamics model, the model buffer and the termination function work in raw units; the actor and the
-        critic see normalised observations and rewards, as in SB3 (see :mod:`sb3_pomp.pomp.normalization`).
-        Observations are normalised as the env normalises them now; rewards as during training (the critic's
-        units), also when an evaluation env has ``norm_reward=False``.
-        """
-        venv = self._vec_normalize_env
-        saved = None if self._vec_normalize_stats is None else VecNormalizeStats.from_dict(self._vec_normalize_stats)
-        if venv is not None:
-            stats = VecNormalizeStats.from_vec_normalize(venv)
-            if saved is not None:
-                stats.norm_reward = saved.norm_reward
-            return stats.normalization(self.device)
-        if self.env is None and saved is not None:
-            return saved.normalization(self.device)
-        return None
-
-    def _refresh_vec_normalize_stats(self, training: bool) -> None:
-        """
-        Copy the env's ``VecNormalize`` statistics into the agent (saved with it, for :meth:`_normalization`).
-
-        :param training: Called by ``train()``: the env's ``norm_reward`` becomes the agent's reward units.
-            Otherwise (``save``) the agent keeps the reward units it was trained in.
-        """
-        venv = self._vec_normalize_env
-        if venv is None:
-            if self.env is not None and self._vec_normalize_stats is not None:
-                self._vec_normalize_stats = None  # trained on without VecNormalize: nothing to map back
-            return
-        stats = VecNormalizeStats.from_vec_normalize(venv)
-        if not training and self._vec_normalize_stats is not None:
-            stats.norm_reward = bool(self._vec_normalize_stats["norm_reward"])
-        self._vec_normalize_stats = stats.to_dict()
-
-    def _check_vec_normalize(self) -> None:
-        """Check that a ``VecNormalize`` env's statistics map this agent's observations (called by ``learn``)."""
-        venv = self._vec_normalize_env
-        if venv is None:
-            saved = self._vec_normalize_stats
-            if saved is not None and VecNormalizeStats.from_dict(saved).norm_obs:
-                message = (
-                    "POMP: this agent was trained on VecNormalize(norm_obs=True) observations, but its env has no "
-                    "VecNormalize: wrap the env with VecNormalize.load('vecnormalize.pkl', env) to continue as before."
-                )
-                warnings.warn(message, stacklevel=3)
-                logger.warning(message)
-            return
-        stats = VecNormalizeStats.from_vec_normalize(venv)
-        if stats.norm_obs and (len(stats.obs_mean),) != tuple(self.observation_space.shape):  # type: ignore[arg-type]
-            raise ValueError(
-                f"POMP: the VecNormalize statistics have {len(stats.obs_mean)} observation entries, the agent's "
-                f"observations {self.observation_space.shape}: VecNormalize must be the last wrapper that changes "
-                "observations (wrap e.g. VecFrameStack inside it), so that POMP can map them back to raw ones."
-            )
 
     def _setup_learn(
         self,
@@ -632,14 +368,10 @@ class POMP(OffPolicyAlgorithm):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> Any:
-        pending_rng = self.__dict__.pop("_pending_rng_state", None)
-        if pending_rng is not None:
-            # First learn() after load(): continue the random streams of the saved run (docs/reliability.md).
-            restore_rng_state(pending_rng, self.action_space)
         if reset_num_timesteps:
             # SB3 restarts num_timesteps at 0 (rl_zoo3's `-i` does this): keep the model schedule's position.
             self._timestep_offset += int(self.num_timesteps)
-        self._check_vec_normalize()
+        # The base classes restore a loaded run's random streams and check VecNormalize's statistics.
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     @property
@@ -647,121 +379,12 @@ class POMP(OffPolicyAlgorithm):
         """Environment steps over the agent's whole life (all learn() calls), for the model schedule."""
         return int(self._timestep_offset) + int(self.num_timesteps)
 
-    def _real_view(self) -> RealBufferView:
-        assert isinstance(self.replay_buffer, ReplayBuffer)
-        return RealBufferView(self.replay_buffer, self.device, max_abs=self.max_abs_transition_value)
-
     def _model_fit_due(self) -> bool:
         return (
             not self.dynamics.is_fitted
             or self._last_model_fit_timestep is None
             or self._agent_timesteps - self._last_model_fit_timestep >= self.model_train_freq
         )
-
-    def train_dynamics(self) -> EnsembleFitInfo:
-        """Refit the ensemble on the whole real buffer (Algorithm 2, lines 5-9) and log what happened."""
-        data = self._real_view().all()
-        info = self.dynamics.fit(data.observations, data.actions, data.rewards, data.next_observations)
-        self._last_model_fit_timestep = self._agent_timesteps
-        self._last_fit_info = info
-        if info.improved:
-            self._n_model_fits += 1
-        else:
-            self._n_failed_model_fits += 1
-            message = (
-                f"POMP: the dynamics model was not updated at step {self._agent_timesteps}: {info.message}; the "
-                "previous model is kept and the fit is retried after model_train_freq steps. Likely causes: "
-                "NaN/inf or unnormalised huge rewards/observations, or a broken env wrapper."
-            )
-            logger.warning(message)
-            warnings.warn(message, RuntimeWarning, stacklevel=3)
-            self.logger.record("reliability/n_failed_model_fits", self._n_failed_model_fits)
-        self.logger.record("model/holdout_loss", info.holdout_loss)
-        self.logger.record("model/holdout_mse", info.holdout_mse)
-        self.logger.record("model/train_loss", info.train_loss)
-        self.logger.record("model/epochs", info.epochs)
-        self.logger.record("model/fit_seconds", info.seconds)
-        self.logger.record("model/n_fits", self._n_model_fits)
-        self.logger.record("model/elites", ",".join(str(e) for e in info.elites), exclude=("tensorboard",))
-        return info
-
-    @th.no_grad()
-    def generate_model_rollouts(self) -> int:
-        """
-        Branched rollouts from real states into the model buffer (Algorithm 2, line 10).
-
-        ``rollout_batch_size`` real start states, each rolled for the scheduled length through a random elite
-        (sampled from its Gaussian) with actions from the current stochastic policy. Rollouts that terminate
-        stop there. Returns the number of transitions added.
-
-        Data generation, like SB3's ``collect_rollouts``: the policy runs in eval mode (batch norm uses its
-        running statistics, dropout is off). The model buffer holds raw transitions (see :meth:`_normalization`).
-        """
-        length = rollout_length_at(self.rollout_length, self._agent_timesteps)
-        obs = self._real_view().sample(int(self.rollout_batch_size)).observations
-        with self.dynamics.frozen_elites(), self._eval_mode():
-            added, n_bad = self._rollout(obs, length)
-        if n_bad:
-            logger.warning("POMP: %d model rollout transitions were non-finite and dropped.", n_bad)
-        self.logger.record("model/rollout_length", length)
-        self.logger.record("model/buffer_size", self.model_buffer.size())
-        return added
-
-    @contextlib.contextmanager
-    def _eval_mode(self) -> Iterator[None]:
-        """The policy in eval mode inside the block, its previous mode restored after."""
-        previous = self.policy.training
-        self.policy.set_training_mode(False)
-        try:
-            yield
-        finally:
-            self.policy.set_training_mode(previous)
-
-    def _rollout(self, obs: th.Tensor, length: int) -> tuple[int, int]:
-        """Roll raw states ``length`` steps; the actor sees them normalised under ``VecNormalize``."""
-        normalization = self._normalization()
-        added, n_bad = 0, 0
-        for _ in range(length):
-            actions, _ = self.actor.action_log_prob(normalize_obs(normalization, obs))
-            next_obs, rewards = self.dynamics.step_random_elite(obs, actions, sample=True)
-            if self.termination_fn is not None:
-                dones = self.termination_fn(obs, actions, next_obs)
-            else:
-                dones = th.zeros(obs.shape[0], dtype=th.bool, device=obs.device)
-            finite = th.isfinite(next_obs).all(dim=1) & th.isfinite(rewards)
-            keep = finite
-            n_bad += int((~finite).sum())
-            self.model_buffer.add(
-                TransitionBatch(obs[keep], actions[keep], rewards[keep], next_obs[keep], dones[keep].float())
-            )
-            added += int(keep.sum())
-            alive = keep & ~dones
-            if not bool(alive.any()):
-                break
-            obs = next_obs[alive]
-        return added, n_bad
-
-    def _sample_critic_batches(
-        self, n_updates: int, normalization: Normalization | None = None
-    ) -> list[TransitionBatch]:
-        """
-        All critic batches of one ``train`` call at once: ``real_ratio`` real, the rest model data, normalised
-        with ``normalization`` (``VecNormalize``'s current statistics, as SB3's ``ReplayBuffer.sample(n, env)``).
-        """
-        if normalization is not None:
-            return [normalize_batch(normalization, b) for b in self._sample_critic_batches(n_updates)]
-        n_real = int(round(self.batch_size * self.real_ratio))
-        if self.model_buffer.size() == 0:
-            n_real = self.batch_size
-        n_model = self.batch_size - n_real
-        parts = []
-        if n_real > 0:
-            parts.append(self._real_view().sample(n_real * n_updates).split(n_updates))
-        if n_model > 0:
-            parts.append(self.model_buffer.sample(n_model * n_updates).split(n_updates))
-        if len(parts) == 1:
-            return parts[0]
-        return [TransitionBatch.cat(r, m) for r, m in zip(*parts)]
 
     def _actor_step(self, loss: th.Tensor) -> None:
         params = list(self.actor.parameters())
@@ -823,19 +446,6 @@ class POMP(OffPolicyAlgorithm):
         with self.dynamics.frozen_elites():
             self._policy_updates(critic_batches, actor_starts, normalization)
 
-    def _policy_tensors(self) -> tuple[list[th.Tensor], list[th.optim.Optimizer]]:
-        """
-        What one train() call changes besides the model: actor/critic/target weights and buffers (batch-norm
-        statistics), temperature, optimisers.
-        """
-        networks = (self.actor, self.critic, self.critic_target)
-        tensors = [p for net in networks for p in net.parameters()] + [b for net in networks for b in net.buffers()]
-        optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.critic.optimizer]
-        if self.log_ent_coef is not None and self.ent_coef_optimizer is not None:
-            tensors.append(self.log_ent_coef)
-            optimizers.append(self.ent_coef_optimizer)
-        return tensors, optimizers
-
     def _policy_updates(
         self,
         critic_batches: list[TransitionBatch],
@@ -854,7 +464,7 @@ class POMP(OffPolicyAlgorithm):
         ``reliability/n_skipped_train_calls`` and warned about.
         """
         tensors, optimizers = self._policy_tensors()
-        snapshot = _TensorSnapshot(tensors, optimizers)
+        snapshot = TensorSnapshot(tensors, optimizers)
         critic_params, target_params = list(self.critic.parameters()), list(self.critic_target.parameters())
         n_updates = len(critic_batches)
         critic_losses, actor_losses, ent_coefs, ent_coef_losses = [], [], [], []
@@ -887,33 +497,13 @@ class POMP(OffPolicyAlgorithm):
                 ent_coef_losses.append(self._temperature_step(log_prob))
 
             if step % self.target_update_interval == 0:
-                _soft_update(target_params, critic_params, self.tau)
+                soft_update(target_params, critic_params, self.tau)
                 if self.batch_norm_stats:
                     polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
         losses = [*critic_losses, *actor_losses, *ent_coef_losses]
-        if not _all_finite([*losses, *snapshot.current_tensors()]):
-            snapshot.restore()
-            self._n_skipped_train_calls += 1
-            critic_loss, actor_loss = th.stack(critic_losses).mean().item(), th.stack(actor_losses).mean().item()
-            message = (
-                "POMP: non-finite values (NaN/inf) in the critic/actor updates: the updates of this train() call "
-                "were undone. Likely causes: unnormalised or huge rewards, a termination function that misses "
-                "terminal states (the critic then bootstraps through them and explodes), a dynamics model that "
-                "blows up under the actor's actions, or a too large learning rate."
-            )
-            logger.warning(
-                "%s (step %d, %d updates, mean critic loss %.3g, actor loss %.3g, %d skipped calls so far)",
-                message,
-                self._agent_timesteps,
-                n_updates,
-                critic_loss,
-                actor_loss,
-                self._n_skipped_train_calls,
-            )
-            # Constant text: Python's default filter shows it once, the logger has every occurrence.
-            warnings.warn(message, RuntimeWarning, stacklevel=3)
-            self.logger.record("reliability/n_skipped_train_calls", self._n_skipped_train_calls)
+        if not all_finite([*losses, *snapshot.current_tensors()]):
+            self._undo_train_call(snapshot, critic_losses, actor_losses)
             return
         self._n_updates += n_updates
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -923,292 +513,3 @@ class POMP(OffPolicyAlgorithm):
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", th.stack(ent_coef_losses).mean().item())
         self.logger.record("model/buffer_size", self.model_buffer.size())
-
-    def learn(
-        self: SelfPOMP,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "POMP",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfPOMP:
-        try:
-            return super().learn(
-                total_timesteps=total_timesteps,
-                callback=callback,
-                log_interval=log_interval,
-                tb_log_name=tb_log_name,
-                reset_num_timesteps=reset_num_timesteps,
-                progress_bar=progress_bar,
-            )
-        except BaseException as error:
-            # A Ctrl-C (or an error) can land between env.step() and storing that step's transition, leaving
-            # the env one step ahead of `_last_obs`. Resetting the env at the next learn() avoids storing a
-            # transition that joins two unrelated states. The rest stays usable: an interrupted model fit
-            # restores the previous model, policy updates already applied are kept.
-            self._last_obs = None  # type: ignore[assignment]
-            logger.warning(
-                "POMP.learn stopped at step %d by %s; the agent is usable and can be saved, the next learn() "
-                "resets the env.",
-                self.num_timesteps,
-                type(error).__name__,
-            )
-            raise
-
-    def _store_transition(
-        self,
-        replay_buffer: ReplayBuffer,
-        buffer_action: np.ndarray,
-        new_obs: np.ndarray | dict[str, np.ndarray],
-        reward: np.ndarray,
-        dones: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        self._check_transition(buffer_action, new_obs, reward, dones, infos)
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
-
-    def _check_transition(
-        self,
-        action: np.ndarray,
-        new_obs: Any,
-        reward: np.ndarray,
-        dones: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        """Count and warn about real transitions holding NaN/inf or huge values (kept out of training batches)."""
-        limit = self.max_abs_transition_value
-        n_envs = len(dones)
-
-        def ok(x: Any) -> np.ndarray:
-            x = np.asarray(x, dtype=np.float64).reshape(n_envs, -1)
-            return np.isfinite(x).all(axis=1) if limit is None else (np.abs(x) <= float(limit)).all(axis=1)
-
-        ok_next = ok(new_obs)
-        for i, done in enumerate(dones):
-            terminal = infos[i].get("terminal_observation") if done else None
-            if terminal is not None:
-                ok_next[i] = ok(np.broadcast_to(np.asarray(terminal), (n_envs, *np.shape(terminal))))[0]
-        parts = {
-            "reward": ok(reward),
-            "observation": ok(self._last_obs),
-            "next observation": ok_next,
-            "action": ok(action),
-        }
-        valid = np.logical_and.reduce(list(parts.values()))
-        if valid.all():
-            return
-        n_bad = int((~valid).sum())
-        self._n_invalid_transitions += n_bad
-        which = ", ".join(name for name, good in parts.items() if not good.all())
-        bound = "NaN/inf" if limit is None else f"NaN/inf or |value| > {limit:g}"
-        message = (
-            f"POMP: the env returned {bound} in a transition's {which}: such transitions are stored but kept out "
-            "of model fits, model rollouts and critic/actor batches. Likely causes: a broken env or wrapper, "
-            "simulator instability, or unnormalised huge rewards/observations (raise max_abs_transition_value "
-            "if such values are legitimate)."
-        )
-        logger.warning(
-            "%s (step %d, env index %s, %d such transitions so far)",
-            message,
-            self.num_timesteps,
-            np.flatnonzero(~valid).tolist(),
-            self._n_invalid_transitions,
-        )
-        warnings.warn(message, RuntimeWarning, stacklevel=2)
-        if getattr(self, "_logger", None) is not None:
-            self.logger.record("reliability/n_invalid_transitions", self._n_invalid_transitions)
-
-    def predict(
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """SB3's ``predict``, with the input and output checks of :meth:`POMPPolicy.predict` (logged here)."""
-        before = (self.policy.n_nonfinite_obs, self.policy.n_nonfinite_actions)
-        try:
-            return self.policy.predict(observation, state, episode_start, deterministic)
-        finally:
-            after = (self.policy.n_nonfinite_obs, self.policy.n_nonfinite_actions)
-            if after != before and getattr(self, "_logger", None) is not None:
-                self.logger.record("reliability/n_nonfinite_obs", after[0])
-                self.logger.record("reliability/n_nonfinite_actions", after[1])
-
-    # ------------------------------------------------------------------ persistence
-    def _excluded_save_params(self) -> list[str]:
-        return [
-            *super()._excluded_save_params(),
-            "actor",
-            "critic",
-            "critic_target",
-            "dynamics",
-            "model_buffer",
-            "_pending_rng_state",
-            "_critic_loss",
-            "_actor_loss",
-            "batch_norm_stats",
-            "batch_norm_stats_target",
-        ]
-
-    def save(
-        self,
-        path: str | pathlib.Path | io.BufferedIOBase,
-        exclude: Any = None,
-        include: Any = None,
-    ) -> None:
-        """
-        SB3's ``save``, written atomically (temporary file, then ``os.replace``) and with the process-wide RNG
-        states (torch, numpy, python, action space) so that a resumed run continues the same random streams.
-        """
-        # A loaded agent that has not trained yet keeps the streams of the run it was loaded from.
-        pending = self.__dict__.get("_pending_rng_state")
-        self._saved_rng_state = pending if pending is not None else capture_rng_state(self.action_space)
-        # Integer state leaves get_parameters() (float tensors only) and travels in the zip's data instead.
-        self._policy_integer_state = self._integer_state()
-        self._refresh_vec_normalize_stats(training=False)
-        try:
-            _atomic_write(path, "zip", lambda file: super(POMP, self).save(file, exclude=exclude, include=include))
-        finally:
-            self.__dict__.pop("_saved_rng_state", None)
-            self.__dict__.pop("_policy_integer_state", None)
-
-    def _integer_state(self) -> dict[str, Any]:
-        """The policy's non-floating-point state (the ensemble's ``elites`` and ``n_fits``, batch-norm counters)."""
-        return {name: t.tolist() for name, t in self.policy.state_dict().items() if not t.is_floating_point()}
-
-    def get_parameters(self) -> dict[str, dict]:
-        """
-        SB3's ``get_parameters`` with floating-point tensors only in the policy's state dict, so that code that
-        treats every entry as a parameter (``th.rand_like(p)``, averaging, ...) works. The integer state (the
-        ensemble's ``elites`` and ``n_fits``, batch-norm ``num_batches_tracked``) is saved in the zip's data by
-        :meth:`save` and restored by :meth:`load`; ``model.policy.state_dict()`` still holds everything.
-        """
-        params = super().get_parameters()
-        params["policy"] = type(params["policy"])(
-            (name, t) for name, t in params["policy"].items() if t.is_floating_point()
-        )
-        return params
-
-    def set_parameters(
-        self,
-        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, Any],
-        exact_match: bool = True,
-        device: th.device | str = "auto",
-    ) -> None:
-        """
-        SB3's ``set_parameters``, for the float-only state dicts of :meth:`get_parameters` as well as for full ones
-        (zips saved before the integer state moved to the data still load). Integer entries missing from the
-        policy's state dict come from the zip's data when loading a zip, else keep their current values.
-
-        :param load_path_or_dict: A zip saved by :meth:`save`, or a dict as returned by :meth:`get_parameters`.
-        :param exact_match: As in SB3: every float parameter of every module must be given.
-        :param device: Device to load the tensors on.
-        """
-        integer_state = self.__dict__.pop("_policy_integer_state", None)  # set by load() from the zip's data
-        if isinstance(load_path_or_dict, dict):
-            params = dict(load_path_or_dict)
-        else:
-            data, params, _ = load_from_zip_file(load_path_or_dict, device=device)
-            integer_state = (data or {}).get("_policy_integer_state")
-        if isinstance(params.get("policy"), dict):
-            params["policy"] = self._with_integer_state(params["policy"], integer_state)
-        super().set_parameters(params, exact_match=exact_match, device=device)
-
-    def _with_integer_state(self, state: dict[str, th.Tensor], integer_state: dict[str, Any] | None) -> dict:
-        """``state`` completed with the policy's integer entries it lacks (from ``integer_state``, else current)."""
-        full = type(state)(state)
-        for name, current in self.policy.state_dict().items():
-            if current.is_floating_point() or name in full:
-                continue
-            if integer_state is not None and name in integer_state:
-                value = th.as_tensor(integer_state[name], dtype=current.dtype)
-                if value.shape != current.shape:
-                    raise ValueError(
-                        f"POMP.set_parameters: the saved {name} has shape {tuple(value.shape)}, this agent's "
-                        f"{tuple(current.shape)}: the zip was saved by an agent with other settings "
-                        "(e.g. n_elites); load it with POMP.load instead."
-                    )
-                full[name] = value
-            else:
-                full[name] = current.clone()
-        return full
-
-    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """SB3's ``save_replay_buffer``, written atomically (the model buffer is not saved: see docs/reliability.md)."""
-        assert self.replay_buffer is not None, "The replay buffer is not defined"
-        _atomic_write(path, "pkl", lambda file: save_to_pkl(file, self.replay_buffer, self.verbose))
-
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """
-        SB3's ``load_replay_buffer`` with clear errors: a truncated or corrupted file, or a buffer whose spaces
-        do not match this agent, raises a ``ValueError`` naming the file and leaves the current buffer in place.
-        """
-        try:
-            buffer = load_from_pkl(path, self.verbose)
-        except FileNotFoundError:
-            raise
-        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as e:
-            raise ValueError(f"POMP.load_replay_buffer: could not read {path} (truncated or corrupted?): {e!r}") from e
-        if not isinstance(buffer, ReplayBuffer):
-            kind = type(buffer).__name__
-            raise ValueError(f"POMP.load_replay_buffer: {path} holds a {kind}, not an SB3 ReplayBuffer.")
-        if tuple(buffer.obs_shape) != tuple(self.observation_space.shape) or buffer.action_dim != self._action_dim:
-            raise ValueError(
-                f"POMP.load_replay_buffer: {path} holds observations {tuple(buffer.obs_shape)} and actions of size "
-                f"{buffer.action_dim}, this agent has {tuple(self.observation_space.shape)} and {self._action_dim}."
-            )
-        if not hasattr(buffer, "handle_timeout_termination"):  # pragma: no cover - SB3 < 2.1 buffers
-            buffer.handle_timeout_termination = False
-            buffer.timeouts = np.zeros_like(buffer.dones)
-        buffer.device = self.device
-        self.replay_buffer = buffer
-
-    @classmethod
-    def load(  # type: ignore[override]
-        cls: type[SelfPOMP],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        resume_rng: bool | None = None,
-        **kwargs: Any,
-    ) -> SelfPOMP:
-        """
-        SB3's ``load`` with clear errors (a ``ValueError`` naming the file for a truncated or corrupted zip
-        and for a zip saved by another algorithm) and an exact resume of the random streams.
-
-        :param resume_rng: Restore the torch/numpy/python/action-space RNG states saved in the zip at the
-            next ``learn()`` (so that ``learn(N); save; load; learn(M)`` draws what ``learn(N + M)`` draws).
-            ``None`` (default): restore unless a ``seed`` is passed, which then wins.
-        :param kwargs: As in SB3 (attributes to change, e.g. ``learning_starts=0``).
-        """
-        _check_model_zip(path)
-        try:
-            model = super().load(
-                path,
-                env=env,
-                device=device,
-                custom_objects=custom_objects,
-                print_system_info=print_system_info,
-                force_reset=force_reset,
-                **kwargs,
-            )
-        except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, KeyError) as error:
-            raise ValueError(f"POMP.load: could not load {path}: {error}") from error
-        rng_state = model.__dict__.pop("_saved_rng_state", None)
-        if resume_rng is None:
-            resume_rng = "seed" not in kwargs
-        if resume_rng and isinstance(rng_state, dict):
-            model._pending_rng_state = rng_state
-        return model
-
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics.optimizer"]
-        if self.ent_coef_optimizer is not None:
-            state_dicts.append("ent_coef_optimizer")
-            return state_dicts, ["log_ent_coef"]
-        return state_dicts, ["ent_coef_tensor"]

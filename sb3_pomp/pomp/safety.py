@@ -19,6 +19,8 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from sb3_pomp.buffers import valid_rows
+
 
 def capture_rng_state(action_space: spaces.Space | None) -> dict[str, Any]:
     """The process-wide random streams a training run draws from (saved in the zip for an exact resume)."""
@@ -44,7 +46,7 @@ def restore_rng_state(state: dict[str, Any], action_space: spaces.Space | None) 
         action_space.np_random.bit_generator.state = state["action_space"]
 
 
-class _TensorSnapshot:
+class TensorSnapshot:
     """Copies of some tensors and of their optimisers' states, to undo a faulty train() call."""
 
     def __init__(self, tensors: list[th.Tensor], optimizers: list[th.optim.Optimizer]) -> None:
@@ -76,7 +78,7 @@ class _TensorSnapshot:
             opt.state.update(state)
 
 
-def _all_finite(tensors: list[th.Tensor]) -> bool:
+def all_finite(tensors: list[th.Tensor]) -> bool:
     """Whether every entry of every tensor is finite: fused norms, then a single host synchronisation."""
     tensors = [t.detach() for t in tensors if t.is_floating_point()]
     if not tensors:
@@ -90,7 +92,7 @@ def _all_finite(tensors: list[th.Tensor]) -> bool:
     return bool(th.isfinite(th.stack([n.to(device, th.float32) for n in norms]).sum()))
 
 
-def _atomic_write(path: str | pathlib.Path | io.BufferedIOBase, suffix: str, write: Callable[[Any], None]) -> None:
+def atomic_write(path: str | pathlib.Path | io.BufferedIOBase, suffix: str, write: Callable[[Any], None]) -> None:
     """
     Write a file through ``write(file_object)`` into a temporary file next to the target, then rename it over
     the target (``os.replace``, atomic on POSIX and Windows): a crash mid-write never leaves a truncated file
@@ -130,7 +132,7 @@ def _guess_algorithm(data: dict[str, Any]) -> str:
     return f"{module.split('.')[0]} ({module})" if module else "non-POMP"
 
 
-def _check_model_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
+def check_model_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
     """Refuse, with a message naming the file, a corrupted zip or one that another algorithm saved."""
     if not isinstance(path, (str, pathlib.Path)):
         return
@@ -160,3 +162,41 @@ def _check_model_zip(path: str | pathlib.Path | io.BufferedIOBase) -> None:
             f"POMP.load: {file} was not saved by POMP (it looks like a {algo} model): load it with the class "
             "that saved it."
         )
+
+
+def transition_faults(
+    obs: Any,
+    action: np.ndarray,
+    reward: np.ndarray,
+    new_obs: Any,
+    dones: np.ndarray,
+    infos: list[dict[str, Any]],
+    max_abs: float | None,
+) -> tuple[np.ndarray, str]:
+    """
+    Which of the envs' transitions of one step are valid (:func:`sb3_pomp.buffers.valid_rows`), and where the
+    invalid values were, for the warning POMP gives when it stores them.
+
+    :param obs: The observations the actions were taken in, ``[n_envs, ...]``.
+    :param action: The stored actions.
+    :param reward: The rewards.
+    :param new_obs: The next observations (the reset observation where an episode ended: the real next
+        observation is then the ``terminal_observation`` of its info, which is what SB3 stores).
+    :param dones: Episode ends, ``[n_envs]``.
+    :param infos: The envs' infos.
+    :param max_abs: Largest absolute value a valid transition may hold (``None``: only NaN/inf are invalid).
+    :return: ``(valid [n_envs] bool, names of the parts holding invalid values, comma-separated)``.
+    """
+    n_envs = len(dones)
+
+    def ok(x: Any) -> np.ndarray:
+        return valid_rows([np.asarray(x, dtype=np.float64).reshape(n_envs, -1)], max_abs)
+
+    ok_next = ok(new_obs)
+    for i, done in enumerate(dones):
+        terminal = infos[i].get("terminal_observation") if done else None
+        if terminal is not None:
+            ok_next[i] = ok(np.broadcast_to(np.asarray(terminal), (n_envs, *np.shape(terminal))))[0]
+    parts = {"reward": ok(reward), "observation": ok(obs), "next observation": ok_next, "action": ok(action)}
+    valid = np.logical_and.reduce(list(parts.values()))
+    return valid, ", ".join(name for name, good in parts.items() if not good.all())
