@@ -1,11 +1,12 @@
 """
 Planner quality on random linear-quadratic (LQ) problems with known optima.
 
-Dynamics ``x' = A x + B a``, a concave quadratic reward and a concave quadratic terminal value: the planning
-objective is a concave quadratic in the stacked action vector, whose maximiser is found in closed form (one
-linear solve) and scaled to lie inside ``[-1, 1]``. The proposal is a linear policy near the optimal first-step
-policy (plus noise). A third setting uses a random tanh-MLP model, with the best of long gradient-ascent runs
-as the reference instead of a known optimum. For each planner the "gap closed" is
+The LQ problems are those of ``sb3_pomp.planning.lq``: dynamics ``x' = A x + B a``, a concave quadratic reward
+and a concave quadratic terminal value, so the planning objective is a concave quadratic in the stacked action
+vector, whose maximiser is found in closed form (one linear solve) and scaled to lie inside ``[-1, 1]``. The
+proposal is a linear policy near the optimal first-step policy (plus noise). A third setting uses a random
+tanh-MLP model, with the best of long gradient-ascent runs as the reference instead of a known optimum. For each
+planner the "gap closed" (``sb3_pomp.planning.lq.gap_closed``) is
 ``(J(plan) - J(proposal plan)) / (J* - J(proposal plan))`` (1 = optimum, 0 = no better than the proposal,
 < 0 = worse). Medians over random problems and observations.
 
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,176 +35,9 @@ from sb3_pomp.planning import (
     RandomShootingPlanner,
 )
 from sb3_pomp.planning.base import BasePlanner
+from sb3_pomp.planning.lq import LQ_SETTINGS, gap_closed, make_lq
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-@dataclass
-class LQProblem:
-    """
-    A random LQ planning problem (float64) with its closed-form optimum.
-
-    :param a_mat: ``A``, ``[n, n]``.
-    :param b_mat: ``B``, ``[n, m]``.
-    :param w_reward: Reward Hessian (negated) over ``z = [x, a]``, ``[n + m, n + m]``, positive definite.
-    :param c_reward: Reward linear term, ``[n + m]``.
-    :param w_value: Terminal value Hessian (negated), ``[n + m, n + m]``.
-    :param c_value: Terminal value linear term, ``[n + m]``.
-    :param policy_gain: Proposal ``a = clamp(policy_gain x + policy_bias)``, ``[m, n]``.
-    :param policy_bias: ``[m]``.
-    :param obs: Observations to plan from, ``[B, n]``.
-    :param horizon: ``H``.
-    :param gamma: Discount.
-    """
-
-    a_mat: Tensor
-    b_mat: Tensor
-    w_reward: Tensor
-    c_reward: Tensor
-    w_value: Tensor
-    c_value: Tensor
-    policy_gain: Tensor
-    policy_bias: Tensor
-    obs: Tensor
-    horizon: int
-    gamma: float
-
-    @staticmethod
-    def quadratic(z: Tensor, w: Tensor, c: Tensor) -> Tensor:
-        """``-1/2 z^T W z + c^T z`` per row."""
-        return -0.5 * ((z @ w) * z).sum(-1) + z @ c
-
-    def dynamics(self, x: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
-        """``(A x + B a, r(x, a))``."""
-        z = torch.cat([x, a], dim=-1)
-        return x @ self.a_mat.T + a @ self.b_mat.T, self.quadratic(z, self.w_reward, self.c_reward)
-
-    def terminal_value(self, x: Tensor, a: Tensor) -> Tensor:
-        """The concave quadratic terminal value."""
-        return self.quadratic(torch.cat([x, a], dim=-1), self.w_value, self.c_value)
-
-    def proposal(self, x: Tensor) -> Tensor:
-        """The linear proposal policy."""
-        return (x @ self.policy_gain.T + self.policy_bias).clamp(-1.0, 1.0)
-
-    def problem(self) -> PlanningProblem:
-        """The planning problem."""
-        return PlanningProblem(self.dynamics, self.terminal_value, self.proposal, gamma=self.gamma)
-
-    @property
-    def n_actions(self) -> int:
-        return self.b_mat.shape[1]
-
-    def state_maps(self) -> tuple[list[Tensor], list[Tensor]]:
-        """``z_h = S_h u + T_h x_0`` for the stacked actions ``u`` (``[H m]``): the lists of ``S_h``, ``T_h``."""
-        n, m, horizon = self.a_mat.shape[0], self.n_actions, self.horizon
-        dtype = self.a_mat.dtype
-        s_x = torch.zeros(n, horizon * m, dtype=dtype)
-        t_x = torch.eye(n, dtype=dtype)
-        s_list, t_list = [], []
-        for h in range(horizon):
-            s_a = torch.zeros(m, horizon * m, dtype=dtype)
-            s_a[:, h * m : (h + 1) * m] = torch.eye(m, dtype=dtype)
-            s_list.append(torch.cat([s_x, s_a], dim=0))
-            t_list.append(torch.cat([t_x, torch.zeros(m, n, dtype=dtype)], dim=0))
-            s_x = self.a_mat @ s_x + self.b_mat @ s_a
-            t_x = self.a_mat @ t_x
-        return s_list, t_list
-
-    def optimum(self) -> tuple[Tensor, Tensor]:
-        """
-        The unconstrained maximiser of the objective over the stacked actions, for every observation.
-
-        ``J(u) = sum_h gamma^h (-1/2 z_h^T W_h z_h + c_h^T z_h)`` with ``z_h = S_h u + T_h x_0`` is
-        ``-1/2 u^T M u + v^T u + const`` with ``M = sum_h gamma^h S_h^T W_h S_h`` and
-        ``v = sum_h gamma^h S_h^T (c_h - W_h T_h x_0)``; the maximiser solves ``M u = v``.
-
-        :return: ``(plans [B, H, m], objectives [B])``.
-        """
-        s_list, t_list = self.state_maps()
-        hess = torch.zeros(s_list[0].shape[1], s_list[0].shape[1], dtype=self.a_mat.dtype)
-        lin = torch.zeros(self.obs.shape[0], s_list[0].shape[1], dtype=self.a_mat.dtype)
-        for h, (s_h, t_h) in enumerate(zip(s_list, t_list)):
-            last = h == self.horizon - 1
-            w_h, c_h = (self.w_value, self.c_value) if last else (self.w_reward, self.c_reward)
-            disc = self.gamma**h
-            hess = hess + disc * s_h.T @ w_h @ s_h
-            lin = lin + disc * (c_h[None] - self.obs @ (w_h @ t_h).T) @ s_h
-        u_star = torch.linalg.solve(hess, lin.T).T
-        plans = u_star.reshape(-1, self.horizon, self.n_actions)
-        return plans, self.problem().evaluate(self.obs, plans)
-
-    def reference(self) -> Tensor:
-        """The optimal objective per observation."""
-        return self.optimum()[1]
-
-
-def _random_psd(dim: int, scale: float, generator: torch.Generator) -> Tensor:
-    root = torch.randn(dim, dim, generator=generator, dtype=torch.float64) / math.sqrt(dim)
-    return scale * (root @ root.T + 0.2 * torch.eye(dim, dtype=torch.float64))
-
-
-def make_lq(
-    seed: int,
-    n_obs: int = 4,
-    n_states: int = 4,
-    n_actions: int = 2,
-    horizon: int = 4,
-    gamma: float = 0.99,
-    coupling: float = 0.5,
-    action_gain: float = 1.0,
-    proposal_noise: float = 0.1,
-    optimum_scale: float = 0.6,
-) -> LQProblem:
-    """
-    A random LQ problem whose optimal plans lie inside ``[-optimum_scale, optimum_scale]``.
-
-    :param seed: Random seed.
-    :param n_obs: Observations per problem.
-    :param n_states: ``n``.
-    :param n_actions: ``m``.
-    :param horizon: ``H``.
-    :param gamma: Discount.
-    :param coupling: Scale of the random part of ``A`` (``A = 0.9 I + coupling * G / sqrt(n)``): how much a state
-        change propagates and mixes.
-    :param action_gain: Scale of ``B``: how much an action moves the state (bigger = more coupling between steps).
-    :param proposal_noise: Scale of the perturbation of the proposal policy away from the optimal first-step
-        linear policy (in action units per unit of state / per dimension).
-    :param optimum_scale: The largest ``|u*|`` entry over the observations after rescaling.
-    :return: The problem (float64).
-    """
-    gen = torch.Generator().manual_seed(seed)
-    n, m = n_states, n_actions
-
-    def randn(*shape: int) -> Tensor:
-        return torch.randn(*shape, generator=gen, dtype=torch.float64)
-
-    a_mat = 0.9 * torch.eye(n, dtype=torch.float64) + coupling * randn(n, n) / math.sqrt(n)
-    b_mat = action_gain * randn(n, m) / math.sqrt(m)
-    w_reward = _random_psd(n + m, 1.0, gen)
-    w_value = _random_psd(n + m, 3.0, gen)
-    c_reward, c_value = randn(n + m), randn(n + m)
-    obs = randn(n_obs, n)
-    lq = LQProblem(
-        a_mat, b_mat, w_reward, c_reward, w_value, c_value, torch.zeros(m, n), torch.zeros(m), obs, horizon, gamma
-    )
-    plans, _ = lq.optimum()
-    # The optimum is linear in (c_reward, c_value, obs): scale them together to put it inside the box.
-    scale = optimum_scale / plans.abs().max()
-    lq.c_reward, lq.c_value, lq.obs = c_reward * scale, c_value * scale, obs * scale
-    plans, _ = lq.optimum()
-    # The optimal first action is affine in x_0: fit it exactly from n + 1 points, then perturb.
-    probe = torch.cat([torch.zeros(1, n, dtype=torch.float64), torch.eye(n, dtype=torch.float64)], dim=0)
-    probe_lq = LQProblem(
-        a_mat, b_mat, w_reward, lq.c_reward, w_value, lq.c_value, lq.policy_gain, lq.policy_bias, probe, horizon, gamma
-    )
-    first = probe_lq.optimum()[0][:, 0]
-    bias = first[0]
-    gain = (first[1:] - bias).T
-    obs_scale = lq.obs.abs().mean()
-    lq.policy_gain = gain + proposal_noise * randn(m, n) / (obs_scale * math.sqrt(n))
-    lq.policy_bias = bias + proposal_noise * randn(m)
-    return lq
 
 
 @dataclass
@@ -259,24 +92,6 @@ def make_nonlinear(seed: int, n_obs: int = 8, n_states: int = 6, n_actions: int 
         ]
     ).amax(dim=0)
     return NonlinearCase(problem, obs, j_ref, horizon)
-
-
-def gap_closed(case: LQProblem | NonlinearCase, planner: BasePlanner, generator_seed: int = 0) -> tuple[Tensor, Tensor]:
-    """
-    ``(gap closed [B], result.n_fallback)`` of one planner on one problem (plans re-scored with ``evaluate``).
-
-    :param case: The problem (with its optimal or reference objective).
-    :param planner: The planner.
-    :param generator_seed: Seed of the planner's generator.
-    :return: The gap closed per observation and the fallback count.
-    """
-    problem = case.problem()
-    gen = torch.Generator().manual_seed(generator_seed)
-    result = planner.plan(case.obs, problem, deterministic=True, generator=gen)
-    with torch.no_grad():
-        j_plan = problem.evaluate(case.obs, result.actions)
-    j_init = result.initial_objective
-    return (j_plan - j_init) / (case.reference() - j_init), result.n_fallback
 
 
 D3P_VARIANTS: dict[str, dict] = {
@@ -389,11 +204,7 @@ def write_outputs(rows: list[dict], iterations: list[int]) -> None:
     fig.savefig(RESULTS / "planner_lq.png", dpi=110)
 
 
-SETTINGS: dict[str, dict] = {
-    "standard": {},
-    "coupled": {"coupling": 1.0, "action_gain": 2.0},
-    "nonlinear": {},
-}
+SETTINGS: dict[str, dict] = {**LQ_SETTINGS, "nonlinear": {}}
 
 
 def main() -> None:

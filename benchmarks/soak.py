@@ -13,7 +13,8 @@ To keep the run affordable on a small CPU machine the defaults differ from the p
 not change what is measured (the code paths and every allocation pattern are the same, only sizes shrink):
 ``n_policy_updates=1``, no decision-time planner (``--planner d3p`` adds it), a real buffer of 5000
 transitions (full at step 5000), 5000 model rollouts per refit and at most 10 epochs per model fit. RSS
-is sampled after a ``gc.collect()`` so that it reflects what is retained, not garbage waiting for collection.
+is sampled after a ``gc.collect()`` so that it reflects what is retained, not garbage waiting for collection
+(``sb3_pomp.memory_check.RSSRecorder``; the same helpers check any other agent's memory).
 The CI-sized version of this check is ``tests/test_reliability.py::test_short_soak_memory_is_flat``.
 """
 
@@ -21,68 +22,18 @@ from __future__ import annotations
 
 import argparse
 import csv
-import gc
 import os
 import sys
-import time
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-
 from sb3_pomp import POMP  # noqa: E402
+from sb3_pomp.memory_check import RSSRecorder, buffers_full_step, rss_slope  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def rss_mib() -> float:
-    """Current resident set size of this process in MiB (Linux ``/proc``; peak RSS elsewhere)."""
-    try:
-        with open("/proc/self/statm") as f:
-            resident_pages = int(f.read().split()[1])
-        return resident_pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError, IndexError):  # pragma: no cover - not Linux
-        import resource
-
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
-
-
-class RSSRecorder(BaseCallback):
-    """Samples RSS (after a full garbage collection) every ``every`` environment steps."""
-
-    def __init__(self, every: int) -> None:
-        super().__init__()
-        self.every = int(every)
-        self.records: list[dict[str, float]] = []
-        self._start = time.perf_counter()
-
-    def _sample(self) -> None:
-        gc.collect()
-        model: Any = self.model
-        self.records.append(
-            {
-                "step": int(model.num_timesteps),
-                "rss_mib": round(rss_mib(), 2),
-                "real_buffer": int(model.replay_buffer.size() * model.replay_buffer.n_envs),
-                "model_buffer": int(model.model_buffer.size()),
-                "seconds": round(time.perf_counter() - self._start, 2),
-            }
-        )
-
-    def _on_training_start(self) -> None:
-        self._start = time.perf_counter()
-        self._sample()
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps % self.every == 0:
-            self._sample()
-        return True
 
 
 def soak_kwargs(
@@ -112,26 +63,6 @@ def run_soak(env_id: str, steps: int, every: int, seed: int = 0, **kwargs: Any) 
     recorder = RSSRecorder(every)
     model.learn(steps, callback=recorder)
     return recorder.records
-
-
-def rss_slope(records: list[dict[str, float]], from_step: int) -> float:
-    """Least-squares RSS slope in MiB per 1000 env steps over the samples at or after ``from_step``."""
-    points = [(r["step"], r["rss_mib"]) for r in records if r["step"] >= from_step]
-    if len(points) < 2:
-        return float("nan")
-    x, y = np.array(points, dtype=float).T
-    return float(np.polyfit(x / 1000.0, y, 1)[0])
-
-
-def full_from(records: list[dict[str, float]], buffer_size: int, learning_starts: int, warmup: int = 0) -> int:
-    """
-    First sampled step at which the real buffer is full and training has run for ``warmup`` steps (the
-    first updates and model fits allocate their workspaces: that is a one-off, not growth).
-    """
-    for r in records:
-        if r["real_buffer"] >= buffer_size and r["step"] >= learning_starts + warmup:
-            return int(r["step"])
-    return int(records[-1]["step"])
 
 
 def write_results(records: list[dict[str, float]], env_id: str, start: int, slope: float) -> tuple[Path, Path]:
@@ -179,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     kwargs = soak_kwargs(args.buffer_size, args.rollout_batch_size, args.n_policy_updates, args.planner)
     records = run_soak(args.env, args.steps, args.every, args.seed, **kwargs)
-    start = full_from(records, args.buffer_size, kwargs["learning_starts"], warmup=2 * kwargs["model_train_freq"])
+    start = buffers_full_step(
+        records, args.buffer_size, kwargs["learning_starts"], warmup=2 * kwargs["model_train_freq"]
+    )
     slope = rss_slope(records, start)
     csv_path, png_path = write_results(records, args.env, start, slope)
     try:

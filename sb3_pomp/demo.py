@@ -1,6 +1,6 @@
 """The main job: a short POMP training with a progress bar, then a planner-vs-policy evaluation.
 
-python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2000 steps (about 12 minutes on 2 cores)
+python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2000 steps (minutes on a CPU, see README.md)
 python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --save pomp_hopper.zip
 """
 

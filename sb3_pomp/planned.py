@@ -229,7 +229,7 @@ class PlannedAgent:
     def _lookup_termination(self, env: Any) -> Callable | None:
         import gymnasium as gym
 
-        from sb3_pomp.termination import termination_fn_for_env
+        from sb3_pomp.termination_lookup import termination_fn_for_env
 
         source = env if env is not None else self.agent.get_env()
         if source is None:

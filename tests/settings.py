@@ -1,10 +1,5 @@
 """Settings shared by the test modules (importable: the tests folder is on sys.path under pytest)."""
 
-import importlib.util
-import sys
-from pathlib import Path
-from types import ModuleType
-
 #: Small but real POMP settings so that agent-level tests run in seconds (refits at steps 101, 151, 201, ...).
 TINY_POMP_KWARGS = dict(
     learning_starts=100,
@@ -20,14 +15,3 @@ TINY_POMP_KWARGS = dict(
     buffer_size=5000,
     policy_kwargs=dict(net_arch=[32, 32]),
 )
-
-
-def load_benchmark(name: str) -> ModuleType:
-    """Load ``benchmarks/<name>.py`` by path (the tests reuse its problem generators and helpers)."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the file executes
-    spec.loader.exec_module(module)
-    return module

@@ -7,7 +7,6 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from settings import load_benchmark
 from torch import Tensor, nn
 
 from sb3_pomp.planning import (
@@ -26,11 +25,9 @@ from sb3_pomp.planning import (
 )
 from sb3_pomp.planning.base import BasePlanner
 from sb3_pomp.planning.d3p import StepSchedule
+from sb3_pomp.planning.lq import LQ_SETTINGS, gap_closed, make_lq
 
 torch.set_num_threads(1)
-
-
-lq_bench = load_benchmark("planner_lq")  # the LQ problem generator lives in the benchmark
 
 
 # --------------------------------------------------------------------------------------------- test problems
@@ -292,17 +289,17 @@ PAPER20 = {**PAPER, "n_iterations": 20}
 
 
 def gaps(planner: BasePlanner, problems: list) -> Tensor:
-    return torch.cat([lq_bench.gap_closed(lq, planner, i)[0] for i, lq in enumerate(problems)])
+    return torch.cat([gap_closed(lq, planner, i)[0] for i, lq in enumerate(problems)])
 
 
 @pytest.fixture(scope="module")
 def standard_lq() -> list:
-    return [lq_bench.make_lq(seed) for seed in range(12)]
+    return [make_lq(seed) for seed in range(12)]
 
 
 @pytest.fixture(scope="module")
 def coupled_lq() -> list:
-    return [lq_bench.make_lq(seed, **lq_bench.SETTINGS["coupled"]) for seed in range(12)]
+    return [make_lq(seed, **LQ_SETTINGS["coupled"]) for seed in range(12)]
 
 
 def test_lq_optimum_is_interior_and_stationary(standard_lq: list) -> None:

@@ -32,7 +32,7 @@ from torch import nn
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.losses import min_q
-from sb3_pomp.termination import termination_fn_for_env
+from sb3_pomp.termination_lookup import termination_fn_for_env
 
 DATA = Path(__file__).resolve().parent / "data"
 BEFORE_ZIP = DATA / "pomp_before_issue15.zip"  # saved by commit 69c6e1e (before this issue), 200 KB

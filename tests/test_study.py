@@ -20,17 +20,17 @@ import pandas as pd
 import pytest
 import torch as th
 import yaml
-from settings import TINY_POMP_KWARGS, load_benchmark
+from settings import TINY_POMP_KWARGS
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
+import benchmarks.study as study
 from sb3_pomp import POMP
 from sb3_pomp.envstate import capture_env_state, restore_env_state
 from sb3_pomp.planning.d3p import D3PPlanner
 
-study = load_benchmark("study")
 REPO = Path(__file__).resolve().parents[1]
 ENV = "Hopper-v5"
 

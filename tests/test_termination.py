@@ -1,7 +1,12 @@
-"""Termination functions agree with the real gymnasium envs' ``terminated`` flag (no mocks)."""
+"""
+Termination functions agree with the real gymnasium envs' ``terminated`` flag (no mocks): the rules of
+``sb3_pomp.termination`` as built for each env by ``sb3_pomp.termination_lookup``.
+"""
 
 from __future__ import annotations
 
+import ast
+import inspect
 from functools import partial
 from typing import Any
 
@@ -13,19 +18,17 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecFrameStack, VecMonitor, VecNormalize
 
 from sb3_pomp.termination import (
-    SUPPORTED_VERSIONS,
-    TERMINATION_FNS,
     AntTermination,
-    EnvConfig,
     HopperTermination,
     HumanoidTermination,
     InvertedDoublePendulumTermination,
     InvertedPendulumTermination,
     TerminationFunction,
     Walker2dTermination,
+    finite_rows,
     never_terminates,
-    termination_fn_for_env,
 )
+from sb3_pomp.termination_lookup import SUPPORTED_VERSIONS, TERMINATION_FNS, EnvConfig, termination_fn_for_env
 
 INF = float("inf")
 ENV_IDS = [
@@ -427,3 +430,37 @@ def test_repr_shows_ranges() -> None:
         repr(termination_fn_for_env(gym.make("Ant-v5")))
         == "AntTermination(obs_dim=105, z_index=0, healthy_z_range=(0.2, 1.0))"
     )
+
+
+def test_finite_rows() -> None:
+    x = torch.zeros(2, 3, 4)
+    x[0, 1, 2] = float("nan")
+    x[1, 2, 0] = -float("inf")
+    assert finite_rows(x).tolist() == [[True, False, True], [True, True, False]]
+    assert finite_rows(torch.zeros(5, 0)).tolist() == [True] * 5  # no entries: nothing non-finite
+
+
+def test_rules_do_not_import_the_lookup() -> None:
+    """The rules are plain torch: the lookup imports them, never the reverse (no import cycle)."""
+    import sb3_pomp.termination as rules
+
+    tree = ast.parse(inspect.getsource(rules))
+    top_level = [node for node in tree.body if isinstance(node, (ast.Import, ast.ImportFrom))]
+    modules = {alias.name for node in top_level if isinstance(node, ast.Import) for alias in node.names}
+    modules |= {node.module for node in top_level if isinstance(node, ast.ImportFrom)}
+    assert modules == {"__future__", "collections.abc", "typing", "torch"}
+
+
+def test_old_import_path_still_works() -> None:
+    """``sb3_pomp.termination.termination_fn_for_env`` (the pre-split path) resolves lazily, with a warning."""
+    import sb3_pomp.termination as rules
+
+    with pytest.warns(DeprecationWarning, match="sb3_pomp.termination_lookup"):
+        assert rules.termination_fn_for_env is termination_fn_for_env
+    with pytest.warns(DeprecationWarning):
+        from sb3_pomp.termination import TERMINATION_FNS as old_registry
+    assert old_registry is TERMINATION_FNS
+    with pytest.raises(AttributeError):
+        rules.no_such_name  # noqa: B018
+    with pytest.raises(AttributeError):
+        rules._skipped_qpos  # noqa: B018  (private helpers of the lookup are not re-exported)

@@ -1,4 +1,8 @@
-"""Batched model-based planners for POMP: D3P and the paper's baselines, on a shared planning problem."""
+"""
+Batched model-based planners for POMP: D3P and the paper's baselines, on a shared planning problem.
+
+:mod:`sb3_pomp.planning.lq` has random linear-quadratic problems with a known optimum, to test planners.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from typing import Any
 from sb3_pomp.planning.base import BasePlanner, rollout_cost
 from sb3_pomp.planning.d3p import D3P_PAPER_SETTINGS, D3PPlanner, d3p_backward_pass, d3p_forward_pass
 from sb3_pomp.planning.gradient import GradientPlanner
+from sb3_pomp.planning.lq import LQProblem, make_lq
 from sb3_pomp.planning.problem import PlanningProblem, PlanResult, Trajectory
 from sb3_pomp.planning.sampling import CEMPlanner, MPPIPlanner, RandomShootingPlanner
 
@@ -41,6 +46,7 @@ __all__ = [
     "CEMPlanner",
     "D3PPlanner",
     "GradientPlanner",
+    "LQProblem",
     "MPPIPlanner",
     "PlanResult",
     "PlanningProblem",
@@ -48,6 +54,7 @@ __all__ = [
     "Trajectory",
     "d3p_backward_pass",
     "d3p_forward_pass",
+    "make_lq",
     "make_planner",
     "rollout_cost",
 ]

@@ -1,9 +1,9 @@
 """Optional ``torch.compile`` of POMP's two update losses (``POMP(..., compile_updates=True)``).
 
-POMP does 2 x N_p network updates per environment step, and on CPU about half of each update is the fixed
-cost of its ~550 small tensor ops (dispatch, autograd bookkeeping), not arithmetic. Compiling the critic loss
-and the MAAC actor loss (forward and, through AOTAutograd, backward) with inductor fuses the elementwise
-ops around the matmuls and removes most of that cost (see ``docs/results.md`` for the measured gain).
+POMP does 2 x N_p network updates per environment step, and on CPU a large part of each update is the fixed
+cost of its hundreds of small tensor ops (dispatch, autograd bookkeeping), not arithmetic. Compiling the critic
+loss and the MAAC actor loss (forward and, through AOTAutograd, backward) with inductor fuses the elementwise
+ops around the matmuls and removes most of that cost (``docs/results.md`` has the measurements).
 
 Compiled losses are the same functions as the eager ones: inductor runs with ``fallback_random=True``, so
 the random draws (policy noise, model noise, elite assignment) come from torch's global generator in the
@@ -46,7 +46,11 @@ class CompiledLoss:
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if self._n_calls == 0:
-            logger.info("POMP: compiling the %s with torch.compile (one-off cost, 10-40 s on CPU).", self.name)
+            logger.info(
+                "POMP: compiling the %s with torch.compile (a one-off compile at the first update, "
+                "see docs/results.md).",
+                self.name,
+            )
         self._n_calls += 1
         try:
             return self._compiled(*args, **kwargs)

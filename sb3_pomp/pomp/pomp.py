@@ -43,7 +43,7 @@ from sb3_pomp.pomp.safety import (
     capture_rng_state,
     restore_rng_state,
 )
-from sb3_pomp.termination import termination_fn_for_env
+from sb3_pomp.termination_lookup import termination_fn_for_env
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
 logger = logging.getLogger(__name__)
