@@ -12,7 +12,8 @@ from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES
-from sb3_pomp.termination import TerminationFn, termination_fn_for_env
+from sb3_pomp.termination import TerminationFn
+from sb3_pomp.termination_lookup import termination_fn_for_env
 
 if TYPE_CHECKING:
     from sb3_pomp.pomp.pomp import POMP

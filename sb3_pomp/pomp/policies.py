@@ -121,9 +121,11 @@ class BatchedContinuousCritic(BaseModel):
         return tuple(q.unsqueeze(-1) for q in self.q_values(obs, actions))
 
     def q1_forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """Q-value of the first network only, ``[N, 1]``."""
-        with th.no_grad():
-            return self.q_values(obs, actions)[0].unsqueeze(-1)
+        """
+        Q-value of the first network only, ``[N, 1]`` (SB3's ``ContinuousCritic.q1_forward``, e.g. for a TD3-style
+        actor loss): the gradient reaches the actions and the first network's weights, as in SB3.
+        """
+        return self.q_values(obs, actions)[0].unsqueeze(-1)
 
 
 def squashed_gaussian_log_prob(actor: Actor, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
