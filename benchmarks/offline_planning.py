@@ -113,6 +113,7 @@ def fit_models(sizes: tuple[int, ...] = MODEL_SIZES, seed: int = 0) -> list[dict
 
     from stable_baselines3 import SAC
 
+    from sb3_pomp.model_trainer import EnsembleTrainer
     from sb3_pomp.planned import PlannedAgent
 
     out = []
@@ -120,10 +121,10 @@ def fit_models(sizes: tuple[int, ...] = MODEL_SIZES, seed: int = 0) -> list[dict
     agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{max(snapshots)}_steps.zip"
     agent = SAC.load(agent_zip, device="cpu")
     agent.load_replay_buffer(_buffer_path())
-    previous = None
+    previous: EnsembleTrainer | None = None  # the last model with its trainer (settings and Adam state)
     for n in sizes:
         if model_path(n).exists():
-            previous = PlannedAgent.load(model_path(n), agent=agent, env=ENV_ID).dynamics
+            previous = PlannedAgent.load(model_path(n), agent=agent, env=ENV_ID).dynamics_trainer
             continue
         if agent.replay_buffer.size() < n:
             print(f"model {n}: the buffer holds only {agent.replay_buffer.size()} transitions, skipped")
@@ -133,11 +134,13 @@ def fit_models(sizes: tuple[int, ...] = MODEL_SIZES, seed: int = 0) -> list[dict
         if previous is None:
             planned = PlannedAgent(agent, env=ENV_ID, n_transitions=n, seed=seed)
         else:
-            planned = PlannedAgent(agent, copy.deepcopy(previous), env=ENV_ID)
+            trainer = copy.deepcopy(previous)  # a copy of the model and of its optimiser state
+            planned = PlannedAgent(agent, trainer.ensemble, env=ENV_ID)
+            planned.dynamics_trainer = trainer
             planned.fit_dynamics(n_transitions=n, seed=seed)
         info = planned.fit_info
         planned.save(model_path(n), agent_path=agent_zip)
-        previous = planned.dynamics
+        previous = planned.dynamics_trainer
         record = dict(
             model=n,
             warm_start=warm,

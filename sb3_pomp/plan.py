@@ -162,7 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--save-model", type=pathlib.Path, help="save the fitted PlannedAgent here")
     parser.add_argument("--planner", default="d3p")
     parser.add_argument("--planner-kwargs", help='e.g. "dict(n_iterations=10, n_step_sizes=64, step_clip=0.025)"')
-    parser.add_argument("--model-kwargs", help='ensemble arguments, e.g. "dict(n_members=7, max_epochs=50)"')
+    parser.add_argument(
+        "--model-kwargs", help='ensemble and training arguments, e.g. "dict(n_members=7, max_epochs=50)"'
+    )
     parser.add_argument("--horizon", type=int, help="plan length (default 3; a POMP agent's own horizon)")
     parser.add_argument("--conservative-coef", type=float, default=0.1)
     parser.add_argument("--uncertainty-coef", type=float, default=0.0)

@@ -26,7 +26,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
-from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.dynamics import ProbabilisticEnsemble
+from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer, split_model_kwargs
 from sb3_pomp.planning import BasePlanner, PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.decision import squashed_gaussian_log_prob
 from sb3_pomp.pomp.losses import min_q
@@ -37,19 +38,8 @@ logger = logging.getLogger(__name__)
 MIN_TRANSITIONS = 1000
 #: Format version of :meth:`PlannedAgent.save` files.
 SAVE_FORMAT = 1
-_ENSEMBLE_FIELDS = (
-    "n_members",
-    "n_elites",
-    "weight_decays",
-    "learning_rate",
-    "batch_size",
-    "holdout_ratio",
-    "max_holdout",
-    "max_epochs_since_update",
-    "improvement_threshold",
-    "max_epochs",
-    "logvar_bound_coef",
-)
+#: The ensemble's constructor arguments saved with its state dict (its trainer's go under ``"trainer"``).
+_ENSEMBLE_FIELDS = ("obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes")
 
 
 def _agent_kind(agent: BaseAlgorithm) -> str:
@@ -103,9 +93,8 @@ def _ensemble_config(ensemble: ProbabilisticEnsemble) -> dict[str, Any]:
     if type(ensemble.activation) is not th.nn.SiLU:
         raise ValueError("PlannedAgent.save: only ensembles with the default SiLU activation can be saved.")
     config = {name: getattr(ensemble, name) for name in _ENSEMBLE_FIELDS}
-    config["weight_decays"] = list(config["weight_decays"])
-    config["hidden_sizes"] = [layer.out_features for layer in ensemble.hidden_layers]
-    return {"obs_dim": ensemble.obs_dim, "action_dim": ensemble.action_dim, **config}
+    config["hidden_sizes"] = list(config["hidden_sizes"])
+    return config
 
 
 def transitions_from_buffer(
@@ -141,7 +130,8 @@ class PlannedAgent:
     :param planner_kwargs: Passed to the planner (e.g. ``n_iterations``, ``n_step_sizes``,
         ``max_improvement``, ``budget``); ``horizon`` defaults to ``horizon``.
     :param model_kwargs: :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` arguments for a fitted model
-        (``n_members``, ``n_elites``, ``hidden_sizes``, ``max_epochs``, ...).
+        (``n_members``, ``n_elites``, ``hidden_sizes``) and :class:`~sb3_pomp.model_trainer.EnsembleTrainer`
+        arguments for its fits (``max_epochs``, ``learning_rate``, ...), mixed.
     :param horizon: Plan length H (the critic scores the last step). ``None``: a POMP agent's ``horizon``,
         else 3 (the paper's Hopper value).
     :param conservative_coef: Weight of the conservative term ``c * log pi(a_0 | x_0)`` at evaluation
@@ -200,6 +190,9 @@ class PlannedAgent:
         self.planner_name = planner
         self.planner_kwargs = dict(planner_kwargs or {})
         self.model_kwargs = dict(model_kwargs or {})
+        self._ensemble_kwargs, self._trainer_kwargs = split_model_kwargs(
+            {k: v for k, v in self.model_kwargs.items() if k not in ("obs_dim", "action_dim")}
+        )
         self.conservative_coef = float(conservative_coef)
         self.entropy_bonus = bool(entropy_bonus)
         self.uncertainty_coef = float(uncertainty_coef)
@@ -217,6 +210,9 @@ class PlannedAgent:
         self.termination_fn = termination_fn if termination_fn is not None else self._lookup_termination(env)
         self.planner: BasePlanner = make_planner(planner, **{"horizon": self.horizon, **self.planner_kwargs})
         self.fit_info: EnsembleFitInfo | None = None
+        #: The trainer of the last fit of :attr:`dynamics` (set one of that model to refit it with its settings and
+        #: optimiser state; ``None``: :meth:`fit_dynamics` makes one from ``model_kwargs``).
+        self.dynamics_trainer: EnsembleTrainer | None = None
         self.n_fallback_total = 0
         if dynamics is None and getattr(agent.policy, "dynamics", None) is not None and transitions is None:
             dynamics = agent.policy.dynamics  # a POMP agent plans with its own model
@@ -257,9 +253,17 @@ class PlannedAgent:
         return fn
 
     def _new_ensemble(self) -> ProbabilisticEnsemble:
-        kwargs = dict(self.model_kwargs)
-        kwargs.pop("obs_dim", None), kwargs.pop("action_dim", None)
-        return ProbabilisticEnsemble(self.obs_dim, self.action_dim, **kwargs).to(self.device)
+        return ProbabilisticEnsemble(self.obs_dim, self.action_dim, **self._ensemble_kwargs).to(self.device)
+
+    def _trainer_for(self, ensemble: ProbabilisticEnsemble) -> EnsembleTrainer:
+        """
+        The trainer that fits ``ensemble``: :attr:`dynamics_trainer` or a POMP agent's own when it trains that
+        model, else a new one with the training arguments of ``model_kwargs``.
+        """
+        for trainer in (self.dynamics_trainer, getattr(self.agent.policy, "dynamics_trainer", None)):
+            if trainer is not None and trainer.ensemble is ensemble:
+                return trainer
+        return EnsembleTrainer(ensemble, **self._trainer_kwargs)
 
     def _set_dynamics(self, dynamics: ProbabilisticEnsemble) -> None:
         if (dynamics.obs_dim, dynamics.action_dim) != (self.obs_dim, self.action_dim):
@@ -294,10 +298,11 @@ class PlannedAgent:
             )
         ensemble = getattr(self, "dynamics", None)
         ensemble = self._new_ensemble() if ensemble is None else ensemble
+        trainer = self._trainer_for(ensemble)
         generator = th.Generator().manual_seed(seed) if seed is not None else None
         bar = _EpochBar(n) if progress_bar else None
         try:
-            info = ensemble.fit(
+            info = trainer.fit(
                 data.observations,
                 data.actions,
                 data.rewards,
@@ -312,6 +317,7 @@ class PlannedAgent:
             raise RuntimeError(f"PlannedAgent: the model fit failed: {info.message}")
         self.fit_info = info
         self._set_dynamics(ensemble)
+        self.dynamics_trainer = trainer
         logger.info(
             "PlannedAgent: model fitted on %d transitions in %d epochs (%.1f s), holdout MSE %.4g",
             n,
@@ -463,6 +469,7 @@ class PlannedAgent:
             "terminal_action": self.terminal_action,
             "env_id": self.env_id,
             "ensemble": _ensemble_config(self.dynamics),
+            "trainer": self._trainer_for(self.dynamics).config(),
         }
 
     def save(self, path: str | pathlib.Path, agent_path: str | pathlib.Path | None = None) -> None:
@@ -533,7 +540,10 @@ class PlannedAgent:
                 )
         config = dict(settings["ensemble"])
         obs_dim, action_dim = config.pop("obs_dim"), config.pop("action_dim")
-        ensemble = ProbabilisticEnsemble(obs_dim, action_dim, **config)
+        # Files saved before issue 14 hold the training arguments in the ensemble's config.
+        ensemble_config, trainer_config = split_model_kwargs(config)
+        trainer_config = settings.get("trainer", trainer_config)
+        ensemble = ProbabilisticEnsemble(obs_dim, action_dim, **ensemble_config)
         ensemble.load_state_dict(state)
         options = {
             key: settings[key]
@@ -545,6 +555,7 @@ class PlannedAgent:
         options.update(kwargs)
         planned = cls(agent, ensemble.to(agent.device), **options)
         planned.agent_path = agent_path
+        planned.dynamics_trainer = EnsembleTrainer(planned.dynamics, **trainer_config)
         return planned
 
 

@@ -5,6 +5,10 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+import torch as th
+
+from sb3_pomp.dynamics import ProbabilisticEnsemble
+
 #: Small but real POMP settings so that agent-level tests run in seconds (refits at steps 101, 151, 201, ...).
 TINY_POMP_KWARGS = dict(
     learning_starts=100,
@@ -31,3 +35,23 @@ def load_benchmark(name: str) -> ModuleType:
     sys.modules[spec.name] = module  # dataclasses look their module up while the file executes
     spec.loader.exec_module(module)
     return module
+
+
+def predict_members(
+    model: ProbabilisticEnsemble, obs: th.Tensor, actions: th.Tensor, members: th.Tensor | None = None
+) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """
+    The mean predictions of a :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble`'s members (all, or the given
+    ones) on the same inputs, through its public forward pass and normalisers.
+
+    :param model: The ensemble.
+    :param obs: ``[N, obs_dim]``.
+    :param actions: ``[N, action_dim]``.
+    :param members: Member indices ``[M]`` (``None``: every member).
+    :return: ``next_obs [M, N, obs_dim]``, ``reward [M, N]`` and the standardised log-variance ``[M, N, obs_dim + 1]``.
+    """
+    n_members = model.n_members if members is None else len(members)
+    x = ((th.cat([obs, actions], dim=-1) - model.input_mean) / model.input_std).unsqueeze(0)
+    mean, logvar = model(x.expand(n_members, -1, -1), members)
+    out = mean * model.target_std + model.target_mean
+    return obs + out[..., 1:], out[..., 0], logvar

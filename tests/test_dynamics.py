@@ -1,9 +1,11 @@
-"""The probabilistic ensemble: fitting, noise level, elites, batched vs per-member, random elites."""
+"""The probabilistic ensemble and its trainer: fitting, noise level, elites, batched vs per-member, random elites."""
 
 import pytest
 import torch as th
+from settings import predict_members
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
+from sb3_pomp.model_trainer import EnsembleTrainer, gaussian_nll, split_model_kwargs
 
 
 def _toy_data(n: int, noise: float, seed: int = 0):
@@ -22,7 +24,7 @@ def fitted():
     th.manual_seed(0)
     model = ProbabilisticEnsemble(3, 1, n_members=5, n_elites=3, hidden_sizes=(64, 64))
     obs, act, rew, next_obs, _ = _toy_data(4000, noise=0.05)
-    info = model.fit(obs, act, rew, next_obs)
+    info = EnsembleTrainer(model).fit(obs, act, rew, next_obs)
     return model, info
 
 
@@ -35,7 +37,7 @@ def test_fits_nonlinear_function_and_noise(fitted):
     assert ((next_obs - obs - delta) ** 2).mean() < 0.01
     assert ((reward - obs[:, 0] * act[:, 0]) ** 2).mean() < 0.01
     # The predicted standard deviation recovers the noise level (0.05) within a factor of 2.
-    _, _, logvar = model.predict_all(obs, act)
+    _, _, logvar = predict_members(model, obs, act)
     std = (th.exp(0.5 * logvar) * model.target_std).mean(dim=(0, 1))
     assert ((std > 0.025) & (std < 0.1)).all(), std
 
@@ -49,20 +51,20 @@ def test_elites_are_best_holdout_members(fitted):
 
 
 def test_holdout_is_capped():
-    model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(8,), max_holdout=100, max_epochs=1)
+    model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(8,))
     obs, act, rew, next_obs, _ = _toy_data(1000, noise=0.05)
-    info = model.fit(obs, act, rew, next_obs)
+    info = EnsembleTrainer(model, max_holdout=100, max_epochs=1).fit(obs, act, rew, next_obs)
     assert info.n_holdout == 100 and info.epochs == 1
 
 
 def test_batched_equals_per_member(fitted):
     model, _ = fitted
     obs, act, *_ = _toy_data(64, noise=0.0, seed=2)
-    all_next, all_rew, _ = model.predict_all(obs, act)
+    all_next, all_rew, _ = predict_members(model, obs, act)
     for m in range(model.n_members):
-        next_obs, rew = model.step_member(obs, act, m)
-        th.testing.assert_close(next_obs, all_next[m], rtol=1e-5, atol=1e-5)
-        th.testing.assert_close(rew, all_rew[m], rtol=1e-5, atol=1e-5)
+        next_obs, rew, _ = predict_members(model, obs, act, th.tensor([m]))
+        th.testing.assert_close(next_obs[0], all_next[m], rtol=1e-5, atol=1e-5)
+        th.testing.assert_close(rew[0], all_rew[m], rtol=1e-5, atol=1e-5)
     elite_next, elite_rew = model.step_elite_mean(obs, act)
     th.testing.assert_close(elite_next, all_next[model.elites].mean(0), rtol=1e-5, atol=1e-5)
     with model.frozen_elites():
@@ -82,7 +84,7 @@ def test_ensemble_linear_matches_loop():
 def test_random_elite_uses_one_elite_per_sample_uniformly(fitted):
     model, _ = fitted
     obs, act, *_ = _toy_data(300, noise=0.0, seed=3)
-    all_next, _, _ = model.predict_all(obs, act)
+    all_next, _, _ = predict_members(model, obs, act)
     counts = th.zeros(model.n_members)
     for _ in range(30):
         next_obs, _ = model.step_random_elite(obs, act, sample=False)
@@ -107,13 +109,14 @@ def test_frozen_elites_give_no_model_gradient(fitted):
 
 
 def test_non_finite_data_is_dropped_and_bad_fit_keeps_previous_model():
-    model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(8,), max_epochs=2)
+    model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(8,))
+    trainer = EnsembleTrainer(model, max_epochs=2)
     obs, act, rew, next_obs, _ = _toy_data(500, noise=0.05)
     rew[:10] = float("nan")
-    info = model.fit(obs, act, rew, next_obs)
+    info = trainer.fit(obs, act, rew, next_obs)
     assert info.improved and info.n_train + info.n_holdout == 490
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    info = model.fit(obs[:1], act[:1], rew[-1:], next_obs[:1])
+    info = trainer.fit(obs[:1], act[:1], rew[-1:], next_obs[:1])
     assert not info.improved and "not enough" in info.message
     for k, v in model.state_dict().items():
         th.testing.assert_close(v, before[k])
@@ -122,14 +125,54 @@ def test_non_finite_data_is_dropped_and_bad_fit_keeps_previous_model():
 def test_bad_arguments():
     with pytest.raises(ValueError, match="n_elites"):
         ProbabilisticEnsemble(3, 1, n_members=2, n_elites=3)
-    with pytest.raises(ValueError, match="weight_decays"):
-        ProbabilisticEnsemble(3, 1, hidden_sizes=(8, 8), weight_decays=(0.1,))
+    model = ProbabilisticEnsemble(3, 1, hidden_sizes=(8, 8))
+    with pytest.raises(ValueError, match=r"weight_decays needs one value per layer \(3 for hidden_sizes=\(8, 8\)\)"):
+        EnsembleTrainer(model, weight_decays=(0.1,))
+    with pytest.raises(ValueError, match="holdout_ratio"):
+        EnsembleTrainer(model, holdout_ratio=1.0)
+    assert EnsembleTrainer(model).weight_decays == pytest.approx((2.5e-5, 6.25e-5, 1e-4))
+    assert EnsembleTrainer(ProbabilisticEnsemble(3, 1)).weight_decays == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+
+
+def test_model_arguments_split_by_name_and_unknown_ones_are_named():
+    kwargs = dict(n_members=3, hidden_sizes=(8,), activation_fn=th.nn.ReLU, max_epochs=2, learning_rate=0.1)
+    model, trainer = split_model_kwargs(kwargs)
+    assert model == dict(n_members=3, hidden_sizes=(8,), activation_fn=th.nn.ReLU)
+    assert trainer == dict(max_epochs=2, learning_rate=0.1)
+    with pytest.raises(ValueError, match=r"Unknown model argument\(s\) \['lr', 'n_member'\]\. Valid keys: n_members,"):
+        split_model_kwargs(dict(lr=0.1, n_member=3, n_elites=2))
+    with pytest.raises(ValueError, match=r"max_epochs_since_update, .*logvar_bound_coef \(its training\)"):
+        split_model_kwargs(dict(obs_dim=3))  # given apart, not a keyword argument
+
+
+def test_the_model_has_no_optimiser_and_a_new_trainer_refits_a_fitted_model():
+    th.manual_seed(0)
+    model = ProbabilisticEnsemble(3, 1, n_members=3, n_elites=2, hidden_sizes=(16,))
+    assert not hasattr(model, "optimizer") and not hasattr(model, "fit")
+    assert not any(isinstance(v, th.optim.Optimizer) for v in vars(model).values())
+    obs, act, rew, next_obs, _ = _toy_data(600, noise=0.05)
+    assert EnsembleTrainer(model).fit(obs, act, rew, next_obs).improved and model.n_fits.item() == 1
+    # A second trainer attached to the fitted model (a fresh Adam) trains on from the fitted weights: one epoch
+    # of it is far better than one epoch of the same trainer settings on a fresh model.
+    data = (obs[:400], act[:400], rew[:400], next_obs[:400])
+    second = EnsembleTrainer(model, learning_rate=3e-3, max_epochs=1)
+    assert second.ensemble is model and not second.optimizer.state
+    info = second.fit(*data, generator=th.Generator().manual_seed(0))
+    assert info.improved and info.epochs == 1 and info.n_train + info.n_holdout == 400
+    assert model.n_fits.item() == 2 and model.elites.tolist() == info.elites
+    assert len(second.optimizer.state) == len(list(model.parameters()))
+    fresh = ProbabilisticEnsemble(3, 1, n_members=3, n_elites=2, hidden_sizes=(16,))
+    scratch = EnsembleTrainer(fresh, learning_rate=3e-3, max_epochs=1).fit(
+        *data, generator=th.Generator().manual_seed(0)
+    )
+    assert info.holdout_mse < 0.5 * scratch.holdout_mse, (info.holdout_mse, scratch.holdout_mse)
 
 
 def test_weight_decay_gradient_equals_the_l2_term_gradient():
     """Fit adds ``wd_l W_l`` to the weight gradients after backward: the gradient of ``sum wd_l / 2 ||W_l||^2``."""
     th.manual_seed(0)
-    model = ProbabilisticEnsemble(3, 1, n_members=3, n_elites=2, hidden_sizes=(16, 16), weight_decays=(0.1, 0.2, 0.3))
+    model = ProbabilisticEnsemble(3, 1, n_members=3, n_elites=2, hidden_sizes=(16, 16))
+    trainer = EnsembleTrainer(model, weight_decays=(0.1, 0.2, 0.3))
     obs, act, rew, next_obs, _ = _toy_data(64, noise=0.05)
     x = th.cat([obs, act], dim=1).expand(3, -1, -1)
     target = th.cat([rew[:, None], next_obs - obs], dim=1)
@@ -137,17 +180,17 @@ def test_weight_decay_gradient_equals_the_l2_term_gradient():
     def grads(l2_in_graph: bool) -> list[th.Tensor]:
         model.zero_grad(set_to_none=True)
         mean, logvar = model(x)
-        loss = model.gaussian_nll(mean, logvar, target).sum()
+        loss = gaussian_nll(mean, logvar, target).sum()
         if l2_in_graph:
             layers = [*model.hidden_layers, model.output_layer]
-            loss = loss + sum(0.5 * wd * layer.weight.pow(2).sum() for wd, layer in zip(model.weight_decays, layers))
+            loss = loss + sum(0.5 * wd * layer.weight.pow(2).sum() for wd, layer in zip(trainer.weight_decays, layers))
         loss.backward()
         if not l2_in_graph:
-            model._add_weight_decay_grads()
+            trainer.add_weight_decay_grads()
         return [p.grad.clone() for p in model.parameters() if p.grad is not None]
 
     for reference, fused in zip(grads(True), grads(False)):
         th.testing.assert_close(fused, reference)
     weights = [layer.weight.detach() for layer in [*model.hidden_layers, model.output_layer]]
-    expected = sum(0.5 * wd * w.pow(2).sum() for wd, w in zip(model.weight_decays, weights))
-    th.testing.assert_close(model._weight_decay_loss(), expected)
+    expected = sum(0.5 * wd * w.pow(2).sum() for wd, w in zip(trainer.weight_decays, weights))
+    th.testing.assert_close(trainer.weight_decay_loss(), expected)

@@ -165,8 +165,8 @@ def test_save_load_round_trip(trained_hopper, tmp_path):
     assert loaded.dynamics.elites.tolist() == model.dynamics.elites.tolist()
     assert loaded._last_model_fit_timestep == model._last_model_fit_timestep
     assert loaded.model_buffer.size() == 0  # not saved, regenerated at the next training step
-    opt_a = model.policy.dynamics.optimizer.state_dict()["state"]
-    opt_b = loaded.policy.dynamics.optimizer.state_dict()["state"]
+    opt_a = model.policy.dynamics_trainer.optimizer.state_dict()["state"]
+    opt_b = loaded.policy.dynamics_trainer.optimizer.state_dict()["state"]
     th.testing.assert_close(opt_a[0]["exp_avg"], opt_b[0]["exp_avg"])
     th.testing.assert_close(model.log_ent_coef, loaded.log_ent_coef)
     # The loaded agent keeps training: the model buffer is regenerated from the restored model.
@@ -251,6 +251,7 @@ def test_unsupported_spaces():
         (dict(ent_coef="auto_0"), "ent_coef"),
         (dict(compile_updates="yes"), "compile_updates must be True or False"),
         (dict(model_kwargs=dict(max_epochs=2)), r"model_kwargs sets \['max_epochs'\].*model_max_epochs="),
+        (dict(model_kwargs=dict(max_epoch=2)), r"Unknown model argument\(s\) \['max_epoch'\]\. Valid keys: n_members"),
     ],
 )
 def test_bad_hyperparameters(kwargs, match):

@@ -9,8 +9,10 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from settings import predict_members
 
 from sb3_pomp.dynamics import ProbabilisticEnsemble
+from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer
 from sb3_pomp.planning import PLANNERS, PlanningProblem, make_planner
 
 torch.set_num_threads(1)
@@ -174,9 +176,12 @@ class EnsembleCase:
             n_members=self.members,
             n_elites=self.elites,
             hidden_sizes=(self.hidden,) * self.n_layers,
-            batch_size=32,
-            max_epochs=2,
         )
+
+    def fit(self, ensemble: ProbabilisticEnsemble, *transitions: torch.Tensor) -> EnsembleFitInfo:
+        """Fit ``ensemble`` with small training settings and a generator seeded with the case's seed."""
+        trainer = EnsembleTrainer(ensemble, batch_size=32, max_epochs=2)
+        return trainer.fit(*transitions, generator=torch.Generator().manual_seed(self.seed))
 
     def inputs(self, n: int | None = None, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
         g = torch.Generator().manual_seed(self.seed + seed)
@@ -210,7 +215,7 @@ def _check_predictions(ensemble: ProbabilisticEnsemble, case: EnsembleCase) -> N
     obs, actions = case.inputs()
     n, e, b = case.obs_dim, case.members, case.batch
     with torch.no_grad():
-        next_all, reward_all, logvar = ensemble.predict_all(obs, actions)
+        next_all, reward_all, logvar = predict_members(ensemble, obs, actions)
         assert next_all.shape == (e, b, n) and reward_all.shape == (e, b) and logvar.shape == (e, b, n + 1)
         mean_next, mean_reward = ensemble.step_elite_mean(obs, actions)
         assert mean_next.shape == (b, n) and mean_reward.shape == (b,)
@@ -226,8 +231,8 @@ def _check_predictions(ensemble: ProbabilisticEnsemble, case: EnsembleCase) -> N
         gap = (next_obs.unsqueeze(0) - next_all[elites]).abs().amax(dim=2).amin(dim=0)
         assert (gap <= 1e-4 * (1 + next_obs.abs().amax(dim=1))).all()
         for member in range(e):
-            one_next, one_reward = ensemble.step_member(obs, actions, member)
-            torch.testing.assert_close(one_next, next_all[member], rtol=1e-5, atol=1e-5)
+            one_next, one_reward, _ = predict_members(ensemble, obs, actions, torch.tensor([member]))
+            torch.testing.assert_close(one_next[0], next_all[member], rtol=1e-5, atol=1e-5)
     assert all(torch.isfinite(t).all() for t in (next_all, reward_all, logvar, mean_next, mean_reward))
 
 
@@ -254,7 +259,7 @@ def test_ensemble_fit_properties(case, n_bad):
     n = 40
     clean = case.transitions(n)
     ensemble = case.build()
-    info = ensemble.fit(*clean, generator=torch.Generator().manual_seed(case.seed))
+    info = case.fit(ensemble, *clean)
     assert info.improved and ensemble.is_fitted
     elites = ensemble.elites.tolist()
     assert len(elites) == case.elites and len(set(elites)) == case.elites
@@ -271,7 +276,7 @@ def test_ensemble_fit_properties(case, n_bad):
     keep = torch.ones(n, dtype=torch.bool)
     keep[rows] = False
     reference, polluted = case.build(), case.build()
-    reference.fit(*(t[keep] for t in clean), generator=torch.Generator().manual_seed(case.seed))
-    polluted.fit(*dirty, generator=torch.Generator().manual_seed(case.seed))
+    case.fit(reference, *(t[keep] for t in clean))
+    case.fit(polluted, *dirty)
     for (key, a), b in zip(reference.state_dict().items(), polluted.state_dict().values()):
         assert torch.equal(a, b), key

@@ -23,6 +23,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_pomp import POMP
 from sb3_pomp.dynamics import ProbabilisticEnsemble
+from sb3_pomp.model_trainer import EnsembleTrainer
 from sb3_pomp.pomp.pomp import rollout_length_at
 
 ENV = "InvertedPendulum-v5"
@@ -38,7 +39,7 @@ def agent_state(model: POMP) -> dict[str, th.Tensor]:
     optimizers = {
         "actor": model.actor.optimizer,
         "critic": model.critic.optimizer,
-        "dynamics": model.dynamics.optimizer,
+        "dynamics": model.policy.dynamics_trainer.optimizer,
         "ent_coef": model.ent_coef_optimizer,
     }
     for name, opt in optimizers.items():
@@ -285,24 +286,25 @@ def _random_transitions(n: int, seed: int, obs_dim: int = 3, action_dim: int = 2
     return obs, actions, obs.sum(dim=1) + actions[:, 0], next_obs
 
 
-def _ensemble(seed: int = 0) -> ProbabilisticEnsemble:
+def _trainer(seed: int = 0) -> EnsembleTrainer:
     th.manual_seed(seed)
-    return ProbabilisticEnsemble(3, 2, n_members=3, n_elites=2, hidden_sizes=(16, 16), max_epochs=5)
+    return EnsembleTrainer(ProbabilisticEnsemble(3, 2, n_members=3, n_elites=2, hidden_sizes=(16, 16)), max_epochs=5)
 
 
-def _ensemble_state(ensemble: ProbabilisticEnsemble) -> dict[str, th.Tensor]:
-    state = {k: v.clone() for k, v in ensemble.state_dict().items()}
-    for pid, st in ensemble.optimizer.state_dict()["state"].items():
+def _ensemble_state(trainer: EnsembleTrainer) -> dict[str, th.Tensor]:
+    """The model's state dict and its trainer's Adam moments."""
+    state = {k: v.clone() for k, v in trainer.ensemble.state_dict().items()}
+    for pid, st in trainer.optimizer.state_dict()["state"].items():
         state.update({f"opt.{pid}.{k}": th.as_tensor(v).clone() for k, v in st.items()})
     return state
 
 
 def test_ctrl_c_during_a_model_fit_keeps_the_previous_model():
     """A real Ctrl-C (SIGINT to this process) lands in the middle of a fit that would otherwise run for minutes."""
-    ensemble = _ensemble()
-    assert ensemble.fit(*_random_transitions(300, seed=0)).improved
-    before = _ensemble_state(ensemble)
-    ensemble.max_epochs, ensemble.max_epochs_since_update = 10_000, 10_000
+    trainer = _trainer()
+    assert trainer.fit(*_random_transitions(300, seed=0)).improved
+    before = _ensemble_state(trainer)
+    trainer.max_epochs, trainer.max_epochs_since_update = 10_000, 10_000
     ctrl_c = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
     # A shell starts background jobs with SIGINT ignored; make Ctrl-C raise KeyboardInterrupt as in a terminal.
     previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -310,12 +312,12 @@ def test_ctrl_c_during_a_model_fit_keeps_the_previous_model():
     ctrl_c.start()
     try:
         with pytest.raises(KeyboardInterrupt):
-            ensemble.fit(*(2.0 * t for t in _random_transitions(5000, seed=1)))  # new normalisers, many epochs
+            trainer.fit(*(2.0 * t for t in _random_transitions(5000, seed=1)))  # new normalisers, many epochs
     finally:
         ctrl_c.cancel()
         signal.signal(signal.SIGINT, previous_handler)
     assert time.perf_counter() - start >= 0.5  # it was inside the fit, after the normalisers had been refit
-    assert_same(_ensemble_state(ensemble), before)
+    assert_same(_ensemble_state(trainer), before)
 
 
 def test_ctrl_c_inside_train_leaves_the_agent_consistent(tmp_path):
@@ -599,31 +601,31 @@ def _set_lr(optimizer: th.optim.Optimizer, lr: float) -> float:
 
 def test_a_nan_model_loss_leaves_a_trainable_model():
     """A real fault, no patched code: a learning rate so large that the first step sends the weights to inf."""
-    ensemble = _ensemble()
+    trainer = _trainer()
     data = _random_transitions(400, seed=0)
-    assert ensemble.fit(*data).improved
-    before = _ensemble_state(ensemble)
-    lr = _set_lr(ensemble.optimizer, 1e35)
-    info = ensemble.fit(*(2.0 * t for t in data))  # new normalisers too
+    assert trainer.fit(*data).improved
+    before = _ensemble_state(trainer)
+    lr = _set_lr(trainer.optimizer, 1e35)
+    info = trainer.fit(*(2.0 * t for t in data))  # new normalisers too
     assert not info.improved and "non-finite holdout loss in epoch 1" in info.message
-    _set_lr(ensemble.optimizer, lr)
-    after = _ensemble_state(ensemble)
+    _set_lr(trainer.optimizer, lr)
+    after = _ensemble_state(trainer)
     assert_same(after, before)  # weights, normalisers, elites, Adam moments
     # The next fit trains normally (with NaN Adam moments every later fit would stop after one epoch).
-    info = ensemble.fit(*data)
+    info = trainer.fit(*data)
     assert info.improved and info.message == "" and info.epochs == 5
-    assert all(bool(th.isfinite(p).all()) for p in ensemble.parameters())
+    assert all(bool(th.isfinite(p).all()) for p in trainer.ensemble.parameters())
 
 
 def test_a_failed_model_retrain_keeps_the_previous_model(fitted):
     before = {k: v.clone() for k, v in fitted.dynamics.state_dict().items()}
     fits, failed = fitted._n_model_fits, fitted._n_failed_model_fits
-    lr = _set_lr(fitted.dynamics.optimizer, 1e35)  # a real failing fit: the first step overflows the weights
+    lr = _set_lr(fitted.policy.dynamics_trainer.optimizer, 1e35)  # a real failing fit: the first step overflows
     try:
         with pytest.warns(RuntimeWarning, match="previous model is kept.*Likely causes: NaN/inf or unnormalised"):
             fitted.train_dynamics()
     finally:
-        _set_lr(fitted.dynamics.optimizer, lr)
+        _set_lr(fitted.policy.dynamics_trainer.optimizer, lr)
     assert fitted._n_model_fits == fits and fitted._n_failed_model_fits == failed + 1
     assert_same({k: v for k, v in fitted.dynamics.state_dict().items()}, before)
     assert fitted.train_dynamics().improved  # and the next refit works

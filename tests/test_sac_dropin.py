@@ -285,6 +285,7 @@ def test_zip_saved_before_issue15_loads_predicts_and_trains(tmp_path):
     obs = np.asarray(reference["observations"], dtype=np.float32)
     model = POMP.load(BEFORE_ZIP, device="cpu")
     assert model.dynamics.is_fitted and model.dynamics.n_fits.item() == 4  # integer state from the old layout
+    assert model.policy.dynamics_trainer.optimizer.state  # the ensemble's Adam moments, saved before issue 14
     model.set_planner(None)
     policy_actions, _ = model.predict(obs, deterministic=True)
     np.testing.assert_allclose(policy_actions, reference["policy_actions"], atol=1e-5)

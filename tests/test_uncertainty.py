@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from settings import predict_members
 from torch import Tensor, nn
 
 from sb3_pomp.dynamics import ProbabilisticEnsemble
@@ -180,7 +181,7 @@ def test_ensemble_disagreement_matches_its_definition() -> None:
     next_obs, reward, disagreement = model.step_elite_mean_with_disagreement(obs, actions)
     ref_next, ref_reward = model.step_elite_mean(obs, actions)
     assert torch.equal(next_obs, ref_next) and torch.equal(reward, ref_reward)
-    all_next, all_reward, _ = model.predict_all(obs, actions)
+    all_next, all_reward, _ = predict_members(model, obs, actions)
     targets = torch.cat([all_reward[..., None], all_next - obs], dim=-1)[model.elites]  # [elites, N, 1 + n]
     expected = (targets / model.target_std).std(dim=0, correction=0).norm(dim=-1)
     assert disagreement.shape == (16,) and (disagreement > 0).all()

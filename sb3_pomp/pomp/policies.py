@@ -21,6 +21,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACP
 from torch import nn
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
+from sb3_pomp.model_trainer import EnsembleTrainer, split_model_kwargs
 from sb3_pomp.pomp.normalization import Normalization, normalize_obs
 
 logger = logging.getLogger(__name__)
@@ -178,7 +179,8 @@ class POMPPolicy(SACPolicy):
     :param observation_space: Observation space (1-D Box).
     :param action_space: Action space (Box).
     :param lr_schedule: Learning rate schedule for actor and critic.
-    :param dynamics_kwargs: Keyword arguments of :class:`sb3_pomp.dynamics.ProbabilisticEnsemble`.
+    :param dynamics_kwargs: Keyword arguments of :class:`sb3_pomp.dynamics.ProbabilisticEnsemble` and of its
+        :class:`sb3_pomp.model_trainer.EnsembleTrainer` (``policy.dynamics_trainer``), mixed (split by name).
     :param kwargs: Everything :class:`stable_baselines3.sac.policies.SACPolicy` accepts.
     """
 
@@ -212,7 +214,9 @@ class POMPPolicy(SACPolicy):
         super()._build(lr_schedule)
         obs_dim = int(self.observation_space.shape[0])
         action_dim = int(self.action_space.shape[0])  # type: ignore[index]
-        self.dynamics = ProbabilisticEnsemble(obs_dim, action_dim, **self.dynamics_kwargs).to(self.device)
+        model_kwargs, training_kwargs = split_model_kwargs(self.dynamics_kwargs)
+        self.dynamics = ProbabilisticEnsemble(obs_dim, action_dim, **model_kwargs).to(self.device)
+        self.dynamics_trainer = EnsembleTrainer(self.dynamics, **training_kwargs)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> SquashedGaussianActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)

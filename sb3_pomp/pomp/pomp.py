@@ -661,7 +661,7 @@ class POMP(OffPolicyAlgorithm):
     def train_dynamics(self) -> EnsembleFitInfo:
         """Refit the ensemble on the whole real buffer (Algorithm 2, lines 5-9) and log what happened."""
         data = self._real_view().all()
-        info = self.dynamics.fit(data.observations, data.actions, data.rewards, data.next_observations)
+        info = self.policy.dynamics_trainer.fit(data.observations, data.actions, data.rewards, data.next_observations)
         self._last_model_fit_timestep = self._agent_timesteps
         self._last_fit_info = info
         if info.improved:
@@ -1112,6 +1112,8 @@ class POMP(OffPolicyAlgorithm):
         else:
             data, params, _ = load_from_zip_file(load_path_or_dict, device=device)
             integer_state = (data or {}).get("_policy_integer_state")
+        if "policy.dynamics.optimizer" in params:  # zips saved before the trainer left the ensemble (issue 14)
+            params["policy.dynamics_trainer.optimizer"] = params.pop("policy.dynamics.optimizer")
         if isinstance(params.get("policy"), dict):
             params["policy"] = self._with_integer_state(params["policy"], integer_state)
         super().set_parameters(params, exact_match=exact_match, device=device)
@@ -1207,7 +1209,7 @@ class POMP(OffPolicyAlgorithm):
         return model
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics.optimizer"]
+        state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics_trainer.optimizer"]
         if self.ent_coef_optimizer is not None:
             state_dicts.append("ent_coef_optimizer")
             return state_dicts, ["log_ent_coef"]

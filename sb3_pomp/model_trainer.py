@@ -1,0 +1,430 @@
+"""
+Training of a :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` on real transitions (the model / model-trainer
+split of mbrl-lib): the model predicts, the :class:`EnsembleTrainer` owns the optimiser and fits it.
+
+Paper / authors' code facts matched here (see ``docs/design.md``): Gaussian NLL with a penalty on the learned
+log-variance bounds, per-layer weight decay (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4), Adam with lr 1e-3, batch
+256, inputs and targets standardised with statistics refit at each retrain, 20% holdout capped at 5000, MBPO
+early stopping (stop after 5 epochs without a >1% relative holdout improvement of any member, restore each
+member's best snapshot) and elites chosen by holdout MSE.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from torch import nn
+
+from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+
+__all__ = ["EnsembleFitInfo", "EnsembleTrainer", "gaussian_nll", "split_model_kwargs"]
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+
+EpochCallback = Callable[[int, float], None]
+
+
+def _argument_names(cls: type, positional: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(name for name in inspect.signature(cls).parameters if name not in positional)
+
+
+def split_model_kwargs(kwargs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """
+    Split model arguments by name into those of the ensemble and those of its trainer (POMP's
+    ``dynamics_kwargs`` and ``PlannedAgent``'s ``model_kwargs`` hold both).
+
+    :param kwargs: Keyword arguments of :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` (except ``obs_dim``
+        and ``action_dim``) and of :class:`EnsembleTrainer` (except ``ensemble``), mixed.
+    :return: The ensemble's arguments and the trainer's.
+    :raises ValueError: For a name that is neither, listing the valid ones.
+    """
+    model_names = _argument_names(ProbabilisticEnsemble, ("obs_dim", "action_dim"))
+    trainer_names = _argument_names(EnsembleTrainer, ("ensemble",))
+    unknown = sorted(set(kwargs) - set(model_names) - set(trainer_names))
+    if unknown:
+        raise ValueError(
+            f"Unknown model argument(s) {unknown}. Valid keys: {', '.join(model_names)} (the ensemble) and "
+            f"{', '.join(trainer_names)} (its training)."
+        )
+    model = {k: v for k, v in kwargs.items() if k in model_names}
+    trainer = {k: v for k, v in kwargs.items() if k in trainer_names}
+    return model, trainer
+
+
+def default_weight_decays(n_layers: int) -> tuple[float, ...]:
+    """The paper's per-layer L2 coefficients for 5 layers (4 hidden), else the same range spread linearly.
+
+    :param n_layers: Number of weight layers (hidden layers plus the output layer).
+    """
+    return DEFAULT_WEIGHT_DECAYS if n_layers == 5 else tuple(np.linspace(2.5e-5, 1e-4, n_layers).tolist())
+
+
+def gaussian_nll(mean: th.Tensor, logvar: th.Tensor, target: th.Tensor) -> th.Tensor:
+    """
+    Per-member Gaussian negative log-likelihood (up to a constant), averaged over samples and dims.
+
+    :param mean: Predicted means ``[E, N, D]``.
+    :param logvar: Predicted log-variances ``[E, N, D]``.
+    :param target: Targets, ``[E, N, D]`` or broadcastable to it.
+    :return: ``[E]``.
+    """
+    inv_var = th.exp(-logvar)
+    return (((mean - target) ** 2) * inv_var + logvar).mean(dim=(1, 2))
+
+
+class _Split(NamedTuple):
+    """Standardised training and holdout inputs and targets."""
+
+    train_in: th.Tensor
+    train_tg: th.Tensor
+    hold_in: th.Tensor
+    hold_tg: th.Tensor
+
+
+class _FitRollback(Exception):
+    """Raised inside a fit that must keep the previous model whole; carries the message for the fit info."""
+
+
+class EnsembleTrainer:
+    """
+    Fits a :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` on real transitions until MBPO's early-stopping
+    rule fires, then sets its elites. Owns the (fused) Adam optimiser, whose state carries over from fit to fit.
+
+    :param ensemble: The model to train (a fitted one is trained on from its current weights).
+    :param learning_rate: Adam learning rate.
+    :param batch_size: Minibatch size.
+    :param holdout_ratio: Fraction of the data kept out for early stopping and elite selection.
+    :param max_holdout: Cap on the holdout size (MBPO: 5000).
+    :param max_epochs_since_update: Early stopping patience in epochs (MBPO: 5).
+    :param improvement_threshold: Relative holdout improvement that counts as progress (MBPO: 1%).
+    :param max_epochs: Hard cap on epochs per fit (``None``: no cap).
+    :param weight_decays: One L2 coefficient per layer (hidden layers then output layer); ``None`` uses the
+        authors' values (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4) for 4 hidden layers, else a linear spread of that range.
+    :param logvar_bound_coef: Coefficient of the penalty on the learned log-variance bounds.
+    """
+
+    def __init__(
+        self,
+        ensemble: ProbabilisticEnsemble,
+        learning_rate: float = 1e-3,
+        batch_size: int = 256,
+        holdout_ratio: float = 0.2,
+        max_holdout: int = 5000,
+        max_epochs_since_update: int = 5,
+        improvement_threshold: float = 0.01,
+        max_epochs: int | None = None,
+        weight_decays: Sequence[float] | None = None,
+        logvar_bound_coef: float = 0.01,
+    ) -> None:
+        if not 0.0 < holdout_ratio < 1.0:
+            raise ValueError(f"holdout_ratio must be in (0, 1), got {holdout_ratio}.")
+        n_layers = len(ensemble.hidden_layers) + 1
+        if weight_decays is None:
+            weight_decays = default_weight_decays(n_layers)
+        if len(weight_decays) != n_layers:
+            raise ValueError(
+                f"weight_decays needs one value per layer ({n_layers} for hidden_sizes={ensemble.hidden_sizes}),"
+                f" got {len(weight_decays)}."
+            )
+        self.ensemble = ensemble
+        self.learning_rate = learning_rate
+        self.batch_size = batch_size
+        self.holdout_ratio = holdout_ratio
+        self.max_holdout = max_holdout
+        self.max_epochs_since_update = max_epochs_since_update
+        self.improvement_threshold = improvement_threshold
+        self.max_epochs = max_epochs
+        self.weight_decays = tuple(float(w) for w in weight_decays)
+        self.logvar_bound_coef = logvar_bound_coef
+        self.optimizer = th.optim.Adam(ensemble.parameters(), lr=learning_rate, fused=True)
+
+    def config(self) -> dict[str, Any]:
+        """The constructor arguments other than ``ensemble`` (plain Python values, for saving)."""
+        names = _argument_names(EnsembleTrainer, ("ensemble",))
+        config = {name: getattr(self, name) for name in names}
+        config["weight_decays"] = list(self.weight_decays)
+        return config
+
+    # ------------------------------------------------------------------ loss pieces
+    def _decayed_weights(self) -> list[nn.Parameter]:
+        """The weight matrices under weight decay, one per layer, in the order of ``weight_decays``."""
+        return [layer.weight for layer in [*self.ensemble.hidden_layers, self.ensemble.output_layer]]
+
+    def weight_decay_loss(self) -> th.Tensor:
+        """The per-layer L2 term ``sum_l wd_l / 2 ||W_l||^2`` (its value; :meth:`add_weight_decay_grads` adds
+        its gradient)."""
+        return sum(0.5 * wd * w.detach().pow(2).sum() for wd, w in zip(self.weight_decays, self._decayed_weights()))
+
+    @th.no_grad()
+    def add_weight_decay_grads(self) -> None:
+        """``grad W_l += wd_l W_l``: the gradient of the L2 term, added in two fused ops after ``backward``
+        instead of building the term into every minibatch's graph (the same update, in less time)."""
+        weights = self._decayed_weights()
+        th._foreach_add_([w.grad for w in weights], th._foreach_mul(weights, list(self.weight_decays)))
+
+    def _minibatch_loss(self, inputs: th.Tensor, targets: th.Tensor) -> th.Tensor:
+        """Summed member NLLs plus the log-variance bound penalty (the weight decay goes into the gradients)."""
+        mean, logvar = self.ensemble(inputs)
+        loss = gaussian_nll(mean, logvar, targets).sum()
+        return loss + self.logvar_bound_coef * (self.ensemble.max_logvar.sum() - self.ensemble.min_logvar.sum())
+
+    @th.no_grad()
+    def holdout_errors(self, inputs: th.Tensor, targets: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Per-member holdout NLL and MSE.
+
+        :param inputs: Standardised inputs ``[N, input_dim]``.
+        :param targets: Standardised targets ``[N, output_dim]``.
+        :return: NLL and MSE, ``[E]`` each.
+        """
+        x = inputs.unsqueeze(0).expand(self.ensemble.n_members, -1, -1)
+        mean, logvar = self.ensemble(x)
+        target = targets.unsqueeze(0)
+        return gaussian_nll(mean, logvar, target), ((mean - target) ** 2).mean(dim=(1, 2))
+
+    # ------------------------------------------------------------------ snapshots
+    def _snapshot(self) -> dict[str, th.Tensor]:
+        return {k: v.detach().clone() for k, v in self.ensemble.named_parameters()}
+
+    def _is_per_member(self, tensor: th.Tensor) -> bool:
+        return tensor.shape[0] == self.ensemble.n_members
+
+    @th.no_grad()
+    def _restore_per_member(self, snapshot: dict[str, th.Tensor]) -> None:
+        """Copy the snapshot's per-member weights back into the model (the shared log-variance bounds stay)."""
+        for name, param in self.ensemble.named_parameters():
+            if self._is_per_member(param):
+                param.copy_(snapshot[name])
+
+    @th.no_grad()
+    def _restore_all(self, snapshot: dict[str, th.Tensor]) -> None:
+        for name, param in self.ensemble.named_parameters():
+            param.copy_(snapshot[name])
+
+    def _merge_snapshot(self, best: dict[str, th.Tensor], improved: th.Tensor) -> dict[str, th.Tensor]:
+        """``best`` with the current weights of the improved members (and the current shared weights)."""
+        fresh = self._snapshot()
+        return {
+            k: th.where(improved.view(-1, *([1] * (v.dim() - 1))), fresh[k], v) if self._is_per_member(v) else fresh[k]
+            for k, v in best.items()
+        }
+
+    def _restore_state(self, model_state: dict[str, th.Tensor], optimizer_state: dict) -> None:
+        self.ensemble.load_state_dict(model_state)
+        self.optimizer.load_state_dict(optimizer_state)
+
+    # ------------------------------------------------------------------ fit
+    def fit(
+        self,
+        obs: th.Tensor,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        next_obs: th.Tensor,
+        generator: th.Generator | None = None,
+        epoch_callback: EpochCallback | None = None,
+    ) -> EnsembleFitInfo:
+        """
+        Train the ensemble on real transitions until the MBPO early-stopping rule fires.
+
+        Normalisers are refit on the training split. Each member sees its own random order of the data.
+        At the end each member is restored to its best holdout snapshot and the elites are the ``n_elites``
+        members with the lowest holdout MSE. If the losses or the final predictions are not finite the
+        previous model (weights, normalisers, elites and optimiser state) is kept and
+        ``info.improved`` is False with a message saying why; a non-finite holdout loss mid-fit restores the
+        best snapshot and the optimiser state from before the fit, or, when no epoch had improved yet, the whole
+        previous model (``info.improved`` False). An exception escaping the fit (e.g. a
+        ``KeyboardInterrupt``) also restores the previous model and optimiser state before propagating.
+
+        :param obs: ``[N, obs_dim]`` observations.
+        :param actions: ``[N, action_dim]`` actions (in the squashed ``[-1, 1]`` space).
+        :param rewards: ``[N]`` rewards.
+        :param next_obs: ``[N, obs_dim]`` next observations.
+        :param generator: Optional torch generator for the split and the minibatch orders.
+        :param epoch_callback: Called after every epoch as ``(epoch, mean holdout MSE over members)`` (for a
+            progress bar; it costs one host sync per epoch).
+        :return: What the fit did.
+        """
+        # Anything that escapes the fit (Ctrl-C, an error) leaves the previous model and optimiser untouched.
+        model_before = {k: v.detach().clone() for k, v in self.ensemble.state_dict().items()}
+        optimizer_before = copy.deepcopy(self.optimizer.state_dict())
+        info = EnsembleFitInfo()
+        try:
+            self._fit(info, obs, actions, rewards, next_obs, generator, optimizer_before, epoch_callback)
+        except _FitRollback as rollback:
+            self._restore_state(model_before, optimizer_before)
+            return EnsembleFitInfo(improved=False, message=str(rollback))
+        except BaseException:
+            self._restore_state(model_before, optimizer_before)
+            raise
+        return info
+
+    def _fit(
+        self,
+        info: EnsembleFitInfo,
+        obs: th.Tensor,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        next_obs: th.Tensor,
+        generator: th.Generator | None,
+        optimizer_before: dict,
+        epoch_callback: EpochCallback | None,
+    ) -> None:
+        """The fit proper, filling ``info``; raises :class:`_FitRollback` to keep the previous model."""
+        start = time.perf_counter()
+        inputs, targets = self._finite_pairs(obs, actions, rewards, next_obs)
+        n = inputs.shape[0]
+        if n < 2:
+            info.improved = False
+            info.message = f"not enough finite transitions to train the model ({n})"
+            return
+        split = self._split_and_normalize(inputs, targets, generator)
+        epochs, train_loss = self._train_until_stopped(split, generator, optimizer_before, info, epoch_callback)
+        hold_nll, hold_mse = self.holdout_errors(split.hold_in, split.hold_tg)
+        if not bool(th.isfinite(hold_mse).all()):
+            message = "model training produced non-finite predictions: kept the previous model"
+            logger.warning("Ensemble fit: %s. Check rewards/observations for NaN or huge values.", message)
+            raise _FitRollback(message)
+        elites = th.argsort(hold_mse)[: self.ensemble.n_elites]
+        self.ensemble.mark_fitted(elites)
+        self._fill_info(info, epochs, train_loss, hold_nll, hold_mse, split)
+        info.seconds = time.perf_counter() - start
+
+    @staticmethod
+    def _finite_pairs(
+        obs: th.Tensor, actions: th.Tensor, rewards: th.Tensor, next_obs: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Model inputs ``[obs, action]`` and targets ``[reward, next_obs - obs]``, non-finite rows dropped."""
+        inputs = th.cat([obs, actions], dim=-1)
+        targets = th.cat([rewards.reshape(-1, 1), next_obs - obs], dim=-1)
+        finite = th.isfinite(inputs).all(dim=1) & th.isfinite(targets).all(dim=1)
+        n_bad = int((~finite).sum())
+        if n_bad:
+            logger.warning("Ensemble fit: dropped %d transitions with non-finite values (NaN/inf).", n_bad)
+            inputs, targets = inputs[finite], targets[finite]
+        return inputs, targets
+
+    def _split_and_normalize(self, inputs: th.Tensor, targets: th.Tensor, generator: th.Generator | None) -> _Split:
+        """Random holdout split (capped), normalisers refit on the training part, both parts standardised."""
+        n = inputs.shape[0]
+        device = self.ensemble.input_mean.device
+        perm = th.randperm(n, generator=generator, device="cpu").to(device)
+        n_holdout = max(1, min(int(n * self.holdout_ratio), self.max_holdout))
+        holdout_idx, train_idx = perm[:n_holdout], perm[n_holdout:]
+        if train_idx.numel() == 0:
+            train_idx = holdout_idx
+        model = self.ensemble
+        model.set_normalizers(inputs[train_idx], targets[train_idx])
+        norm_in = (inputs - model.input_mean) / model.input_std
+        norm_tg = (targets - model.target_mean) / model.target_std
+        return _Split(norm_in[train_idx], norm_tg[train_idx], norm_in[holdout_idx], norm_tg[holdout_idx])
+
+    def _train_epoch(self, train_in: th.Tensor, train_tg: th.Tensor, generator: th.Generator | None) -> th.Tensor:
+        """One pass over the training data, each member in its own random order; the mean minibatch loss."""
+        n_members, n_train, device = self.ensemble.n_members, train_in.shape[0], train_in.device
+        order = th.argsort(th.rand(n_members, n_train, generator=generator, device="cpu"), dim=1).to(device)
+        n_batches = max(1, -(-n_train // self.batch_size))
+        epoch_loss = th.zeros((), device=device)
+        for b in range(n_batches):
+            idx = order[:, b * self.batch_size : (b + 1) * self.batch_size]
+            loss = self._minibatch_loss(train_in[idx], train_tg[idx])
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.add_weight_decay_grads()
+            self.optimizer.step()
+            epoch_loss = epoch_loss + loss.detach()
+        return epoch_loss / n_batches
+
+    def _train_until_stopped(
+        self,
+        split: _Split,
+        generator: th.Generator | None,
+        optimizer_before: dict,
+        info: EnsembleFitInfo,
+        epoch_callback: EpochCallback | None,
+    ) -> tuple[int, th.Tensor]:
+        """
+        Epochs until MBPO's rule (or ``max_epochs``) stops them, then each member back at its best snapshot.
+
+        :return: The number of epochs and the last epoch's training loss (with the weight decay term).
+        """
+        best_loss, _ = self.holdout_errors(split.hold_in, split.hold_tg)
+        best_loss = th.where(th.isfinite(best_loss), best_loss, th.full_like(best_loss, float("inf")))
+        best = self._snapshot()
+        epochs_since_update, epoch, any_improved = 0, 0, False
+        while True:
+            train_loss = self._train_epoch(split.train_in, split.train_tg, generator) + self.weight_decay_loss()
+            epoch += 1
+            hold_loss, hold_epoch_mse = self.holdout_errors(split.hold_in, split.hold_tg)
+            if epoch_callback is not None:
+                epoch_callback(epoch, float(hold_epoch_mse.mean()))
+            if not bool(th.isfinite(hold_loss).all()):
+                self._recover_from_nonfinite(epoch, any_improved, best, optimizer_before, info)
+                break
+            improved = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8) > self.improvement_threshold
+            if bool(improved.any()):
+                any_improved = True
+                best_loss = th.where(improved, hold_loss, best_loss)
+                best = self._merge_snapshot(best, improved)
+                epochs_since_update = 0
+            else:
+                epochs_since_update += 1
+            if epochs_since_update >= self.max_epochs_since_update:
+                break
+            if self.max_epochs is not None and epoch >= self.max_epochs:
+                break
+        self._restore_per_member(best)
+        return epoch, train_loss
+
+    def _recover_from_nonfinite(
+        self,
+        epoch: int,
+        any_improved: bool,
+        best: dict[str, th.Tensor],
+        optimizer_before: dict,
+        info: EnsembleFitInfo,
+    ) -> None:
+        """A non-finite holdout loss: back to the best snapshot, or (nothing learnt yet) to the previous model."""
+        if not any_improved:
+            # Nothing learnt in this fit: the old weights under the new normalisers would be a model
+            # that nobody trained. Keep the previous model whole (weights, normalisers, elites, Adam).
+            message = (
+                f"non-finite holdout loss in epoch {epoch} of model training, before any epoch improved: "
+                "kept the previous model"
+            )
+            logger.warning("Ensemble fit: %s. Check the data for huge values and the model lr.", message)
+            raise _FitRollback(message)
+        self._restore_all(best)
+        # The Adam moments may hold NaN/inf now: keep the ones from before this fit.
+        self.optimizer.load_state_dict(copy.deepcopy(optimizer_before))
+        info.message = "non-finite holdout loss during model training: restored the best snapshot"
+        logger.warning("Ensemble fit: %s.", info.message)
+
+    def _fill_info(
+        self,
+        info: EnsembleFitInfo,
+        epochs: int,
+        train_loss: th.Tensor,
+        hold_nll: th.Tensor,
+        hold_mse: th.Tensor,
+        split: _Split,
+    ) -> None:
+        """Fill ``info`` after a successful fit (the elites already set)."""
+        elites = self.ensemble.elites
+        mse = hold_mse.cpu().numpy()
+        info.epochs = epochs
+        info.train_loss = float(train_loss)
+        info.holdout_loss = float(hold_nll[elites].mean())
+        info.holdout_mse = float(np.mean(mse[elites.cpu().numpy()]))
+        info.holdout_mse_per_member = [float(m) for m in mse]
+        info.elites = [int(e) for e in elites.cpu()]
+        info.n_train = int(split.train_in.shape[0])
+        info.n_holdout = int(split.hold_in.shape[0])
