@@ -111,7 +111,7 @@ def refuse_unsupported_sac_arguments(
         )
 
 
-#: ProbabilisticEnsemble arguments that POMP sets from its own constructor arguments: ensemble argument ->
+#: Arguments of the ensemble and its trainer that POMP sets from its own constructor arguments: argument ->
 #: (POMP attribute, conversion).
 MODEL_ARGUMENTS: dict[str, tuple[str, Any]] = {
     "n_members": ("n_ensemble", int),

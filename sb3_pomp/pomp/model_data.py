@@ -176,7 +176,8 @@ class ModelData(OffPolicyAlgorithm):
     def train_dynamics(self) -> EnsembleFitInfo:
         """Refit the ensemble on the whole real buffer (Algorithm 2, lines 5-9) and log what happened."""
         data = self._real_view().all()
-        info = self.dynamics.fit(data.observations, data.actions, data.rewards, data.next_observations)
+        trainer = self.policy.dynamics_trainer
+        info = trainer.fit(data.observations, data.actions, data.rewards, data.next_observations)
         self._last_model_fit_timestep = self._agent_timesteps
         self._last_fit_info = info
         if info.improved:

@@ -103,7 +103,8 @@ class POMP(ModelData, POMPGuards, POMPPersistence, VecNormalizeSupport):
     :param model_holdout_ratio: Holdout fraction for early stopping and elites (0.2).
     :param model_max_holdout: Holdout cap (5000).
     :param model_max_epochs: Cap on epochs per refit (``None``: MBPO early stopping only).
-    :param model_kwargs: Extra :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` arguments.
+    :param model_kwargs: Extra arguments of the :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` and its
+        :class:`~sb3_pomp.model_trainer.EnsembleTrainer` (split by name).
     :param rollout_batch_size: Number of branched model rollouts started at each refit (100k).
     :param rollout_length: Constant rollout length or ``(start_timestep, end_timestep, min_len, max_len)``.
     :param model_buffer_retain: How many refits' worth of rollouts the model buffer keeps (4 = one MBPO
