@@ -131,8 +131,7 @@ class PlannedAgent:
     :param planner: Planner name (``"d3p"``, ``"cem"``, ``"mppi"``, ``"gradient"``, ``"random_shooting"``).
     :param planner_kwargs: Passed to the planner (e.g. ``n_iterations``, ``n_step_sizes``,
         ``max_improvement``, ``budget``); ``horizon`` defaults to ``horizon``.
-    :param model_kwargs: Arguments of the :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` and its
-        :class:`~sb3_pomp.model_trainer.EnsembleTrainer` for a fitted model
+    :param model_kwargs: :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` arguments for a fitted model
         (``n_members``, ``n_elites``, ``hidden_sizes``) and :class:`~sb3_pomp.model_trainer.EnsembleTrainer`
         arguments for its fits (``max_epochs``, ``learning_rate``, ...), mixed.
     :param horizon: Plan length H (the critic scores the last step). ``None``: a POMP agent's ``horizon``,
