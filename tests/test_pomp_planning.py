@@ -1,5 +1,7 @@
 """POMP with the planner wired into its decisions (policy._predict)."""
 
+import json
+
 import numpy as np
 import pytest
 import torch as th
@@ -112,3 +114,31 @@ def test_squashed_log_prob_matches_sb3(agent):
     th.testing.assert_close(ours, log_prob, rtol=1e-3, atol=1e-3)
     edge = squashed_gaussian_log_prob(agent.actor, obs, th.ones_like(actions))
     assert th.isfinite(edge).all()
+
+
+def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path):
+    """A zip of commit 8b6dc19 (before the decision rule and the trainer left POMP, tests/data/README.md)."""
+    from pathlib import Path
+
+    from stable_baselines3.common.env_util import make_vec_env
+
+    data = Path(__file__).parent / "data"
+    reference = json.loads((data / "pomp_before_issue14.json").read_text())
+    obs = np.asarray(reference["observations"], dtype=np.float32)
+    model = POMP.load(data / "pomp_before_issue14.zip", device="cpu")
+    assert model.dynamics.n_fits.item() == reference["n_fits"] and model.dynamics.elites.tolist() == reference["elites"]
+    assert model.policy.dynamics_trainer.optimizer.state  # its Adam moments, saved as policy.dynamics.optimizer
+    decision = model.policy.planner
+    assert decision.rule.settings.conservative_coef == 0.2  # a decision-rule setting in its planner_kwargs
+    assert decision.planner.n_iterations == 2 and decision.planner.n_step_sizes == 4
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["planner_actions"], atol=1e-5)
+    model.set_planner(None)
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["policy_actions"], atol=1e-6)
+
+    model.set_planner("d3p", **reference["planner_kwargs"])
+    model.set_env(make_vec_env("Hopper-v5", n_envs=1, seed=1))
+    model.learn(150)  # warm-up again (no replay buffer saved), then a refit and updates with the planner on
+    assert model.dynamics.n_fits.item() > reference["n_fits"] and model._n_updates > 0
+    model.save(tmp_path / "after.zip")
+    again = POMP.load(tmp_path / "after.zip", device="cpu")
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 from typing import Any, ClassVar, TypeVar
 
-import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -42,6 +41,7 @@ from sb3_pomp.pomp.model_data import (
 from sb3_pomp.pomp.persistence import POMPPersistence
 from sb3_pomp.pomp.policies import MlpPolicy, POMPPolicy, no_distribution_validation
 from sb3_pomp.pomp.safety import TensorSnapshot, all_finite
+from sb3_pomp.pomp.temperature import EntropyTemperature
 from sb3_pomp.termination import TerminationFn
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
@@ -55,7 +55,7 @@ def soft_update(target: list[th.Tensor], source: list[th.Tensor], tau: float) ->
     th._foreach_lerp_(target, source, float(tau))
 
 
-class POMP(ModelData, POMPGuards, POMPPersistence, VecNormalizeSupport):
+class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormalizeSupport):
     """
     Policy Optimization with Model Planning (POMP) with the D3P planner.
 
@@ -296,18 +296,7 @@ class POMP(ModelData, POMPGuards, POMPPersistence, VecNormalizeSupport):
         # Batch-norm running statistics, copied to the target at every target update as in SAC (empty for MLPs).
         self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
-        if self.target_entropy == "auto":
-            self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
-        else:
-            self.target_entropy = float(self.target_entropy)
-        if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
-            init_value = float(self.ent_coef.split("_")[1]) if "_" in self.ent_coef else 1.0
-            if init_value <= 0.0:
-                raise ValueError(f"POMP: the initial value of ent_coef must be > 0, got {self.ent_coef!r}.")
-            self.log_ent_coef = th.log(th.ones(1, device=self.device) * init_value).requires_grad_(True)
-            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
-        else:
-            self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        self._setup_temperature()
         capacity = model_buffer_capacity(
             self.rollout_batch_size, self.rollout_length, self.model_buffer_retain, self.model_buffer_size
         )
@@ -356,11 +345,6 @@ class POMP(ModelData, POMPGuards, POMPPersistence, VecNormalizeSupport):
         self.policy.planner = PlannedDecision(make_planner(planner, **own_kwargs), rule, sb3_logger)
 
     # ------------------------------------------------------------------ learning
-    def _ent_coef(self) -> th.Tensor:
-        if self.log_ent_coef is not None:
-            return th.exp(self.log_ent_coef.detach())
-        return self.ent_coef_tensor
-
     def _setup_learn(
         self,
         total_timesteps: int,
@@ -397,23 +381,6 @@ class POMP(ModelData, POMPGuards, POMPPersistence, VecNormalizeSupport):
         if self.actor_max_grad_norm is not None:
             th.nn.utils.clip_grad_norm_(params, self.actor_max_grad_norm)
         self.actor.optimizer.step()
-
-    def _temperature_step(self, log_prob: th.Tensor) -> th.Tensor:
-        """
-        One Adam step on SAC's temperature loss ``J(alpha) = -E[log alpha (log pi + target_entropy)]``.
-
-        Its gradient with respect to ``log alpha`` is ``-(E[log pi] + target_entropy)``: written into ``.grad``
-        directly, which is what autograd would compute, without building and running a graph per update.
-
-        :param log_prob: Log-probabilities of the actor's actions (any shape; detached here).
-        :return: The loss value (before the step), for logging.
-        """
-        assert self.log_ent_coef is not None and self.ent_coef_optimizer is not None
-        grad = -(log_prob.detach().mean() + self.target_entropy)
-        loss = (self.log_ent_coef.detach() * grad).sum()
-        self.log_ent_coef.grad = grad.reshape_as(self.log_ent_coef)
-        self.ent_coef_optimizer.step()
-        return loss
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """One POMP training phase: refit the model when due, then N_p critic and actor updates per env step."""
