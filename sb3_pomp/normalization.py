@@ -28,7 +28,6 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_pomp.buffers import TransitionBatch
@@ -219,14 +218,3 @@ class VecNormalizeSupport(OffPolicyAlgorithm):
                 f"observations {self.observation_space.shape}: VecNormalize must be the last wrapper that changes "
                 "observations (wrap e.g. VecFrameStack inside it), so that POMP can map them back to raw ones."
             )
-
-    def _setup_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        reset_num_timesteps: bool = True,
-        tb_log_name: str = "run",
-        progress_bar: bool = False,
-    ) -> Any:
-        self._check_vec_normalize()
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)

@@ -16,7 +16,7 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_pomp.pomp.safety import atomic_write, capture_rng_state, check_model_zip, restore_rng_state
 
@@ -215,16 +215,8 @@ class POMPPersistence(OffPolicyAlgorithm):
             return state_dicts, ["log_ent_coef"]
         return state_dicts, ["ent_coef_tensor"]
 
-    def _setup_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        reset_num_timesteps: bool = True,
-        tb_log_name: str = "run",
-        progress_bar: bool = False,
-    ) -> Any:
+    def _resume_rng_streams(self) -> None:
+        """At the first ``learn()`` after ``load``: continue the random streams of the saved run."""
         pending_rng = self.__dict__.pop("_pending_rng_state", None)
         if pending_rng is not None:
-            # First learn() after load(): continue the random streams of the saved run (docs/reliability.md).
             restore_rng_state(pending_rng, self.action_space)
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)

@@ -356,7 +356,8 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         if reset_num_timesteps:
             # SB3 restarts num_timesteps at 0 (rl_zoo3's `-i` does this): keep the model schedule's position.
             self._timestep_offset += int(self.num_timesteps)
-        # The base classes restore a loaded run's random streams and check VecNormalize's statistics.
+        self._resume_rng_streams()  # after load(): continue the saved run's random streams (docs/reliability.md)
+        self._check_vec_normalize()
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     @property
