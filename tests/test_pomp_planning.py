@@ -142,3 +142,20 @@ def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path):
     model.save(tmp_path / "after.zip")
     again = POMP.load(tmp_path / "after.zip", device="cpu")
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])
+
+
+def test_uncertainty_penalty_in_pomps_own_decision_rule(agent):
+    """planner_kwargs' uncertainty_coef reaches POMP's decision rule: the same plans score lower by the penalty."""
+    obs = th.as_tensor(_obs(agent))
+    settings = dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+    try:
+        scores = {}
+        for beta in (0.0, 5.0):
+            agent.set_planner("d3p", uncertainty_coef=beta, **settings)
+            assert agent.policy.planner.rule.settings.uncertainty_coef == beta
+            result = agent.policy.planner.plan(agent.policy, obs, deterministic=True)
+            scores[beta] = result.initial_objective  # the policy's mean plan, the same in both
+        assert agent.predict(obs.numpy(), deterministic=True)[0].shape == (8, 3)
+    finally:
+        agent.set_planner("d3p", **settings)
+    assert bool((scores[5.0] < scores[0.0]).all())
