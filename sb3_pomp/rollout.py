@@ -149,7 +149,7 @@ def discounted_sum(terms: Sequence[th.Tensor], alive: Sequence[th.Tensor], gamma
     :param gamma: Discount factor.
     :return: ``[B]``.
     """
-    total = th.zeros_like(terms[0])
-    for h, term in enumerate(terms):
-        total = total + (gamma**h) * th.where(alive[h] > 0, term, th.zeros_like(term))
+    total = terms[0]  # m_0 = 1: nothing has terminated before the first step
+    for h in range(1, len(terms)):
+        total = total + (gamma**h) * th.where(alive[h] > 0, terms[h], 0.0)
     return total
