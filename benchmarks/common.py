@@ -5,8 +5,12 @@ from __future__ import annotations
 import json
 import os
 import platform
+import statistics
 import subprocess
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 #: Where results go: ``benchmarks/results`` of this checkout, or ``$SB3_POMP_RESULTS`` (a benchmark run from a
 #: worktree of a fixed commit writes into the main checkout's results this way).
@@ -51,3 +55,14 @@ def write_machine_info(name: str) -> Path:
     path = RESULTS / f"{name}_machine.json"
     path.write_text(json.dumps(machine_info(), indent=2) + "\n")
     return path
+
+
+def median_ms(fn: Callable[[], Any], n: int) -> float:
+    """Median wall time of ``n`` calls of ``fn`` in ms, after one warm-up call."""
+    fn()
+    samples = []
+    for _ in range(n):
+        start = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - start)
+    return 1000 * statistics.median(samples)

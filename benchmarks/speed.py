@@ -27,7 +27,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-from benchmarks.common import RESULTS, write_machine_info
+from benchmarks.common import RESULTS, median_ms, write_machine_info
 from sb3_pomp import POMP
 
 
@@ -45,16 +45,6 @@ class StepTimer(BaseCallback):
             self.times.append(now - self._last)
         self._last = now
         return True
-
-
-def median_ms(fn, n: int) -> float:
-    fn()
-    samples = []
-    for _ in range(n):
-        start = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - start)
-    return 1000 * statistics.median(samples)
 
 
 def pomp_breakdown(model: POMP, n: int, with_model_work: bool = True) -> dict[str, float]:

@@ -64,6 +64,18 @@ class ModelRollout:
     valid: list[th.Tensor] = field(default_factory=list)
 
 
+def split_step(stepped: tuple[th.Tensor, ...], batch: int) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+    """
+    The parts of a model step's output (see :data:`ModelStepFn`).
+
+    :param stepped: ``(next_obs, reward)`` or ``(next_obs, reward, disagreement)``.
+    :param batch: The number of rows ``B``.
+    :return: ``next_obs [B, n]``, ``reward [B]`` and ``disagreement [B]`` (``None`` when the step has none).
+    """
+    disagreement = stepped[2].reshape(batch) if len(stepped) > 2 else None
+    return stepped[0], stepped[1].reshape(batch), disagreement
+
+
 def rollout(
     obs: th.Tensor,
     n_actions: int,
@@ -114,10 +126,9 @@ def rollout(
         if h >= n_transitions:
             continue
         batch = x.shape[0]
-        stepped = model_step(x, a)
-        next_x, reward = stepped[0], stepped[1].reshape(batch)
-        if len(stepped) > 2:
-            out.disagreements.append(stepped[2].reshape(batch))
+        next_x, reward, disagreement = split_step(model_step(x, a), batch)
+        if disagreement is not None:
+            out.disagreements.append(disagreement)
         if termination_fn is not None:
             done = termination_fn(x.detach(), a.detach(), next_x.detach()).reshape(batch).to(th.bool)
         else:

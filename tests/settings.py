@@ -1,6 +1,7 @@
 """Settings shared by the test modules (importable: the tests folder is on sys.path under pytest)."""
 
 import torch as th
+from torch import nn
 
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 
@@ -39,3 +40,26 @@ def predict_members(
     mean, logvar = model(x.expand(n_members, -1, -1), members)
     out = mean * model.target_std + model.target_mean
     return obs + out[..., 1:], out[..., 0], logvar
+
+
+class CountingModel(nn.Module):
+    """
+    Wraps a model and counts the rows it is evaluated on, forward and backward (the backward count through a
+    hook on the reward, which ``torch.autograd.grad`` and ``torch.func.vjp`` products both fire).
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+        self.forward_rows = 0
+        self.backward_rows = 0
+
+    def _count_backward(self, grad: th.Tensor) -> None:
+        self.backward_rows += grad.shape[0]
+
+    def forward(self, x: th.Tensor, a: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        self.forward_rows += x.shape[0]
+        next_x, reward = self.model(x, a)
+        if reward.requires_grad:
+            reward.register_hook(self._count_backward)
+        return next_x, reward

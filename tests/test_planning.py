@@ -7,6 +7,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
+from settings import CountingModel
 from torch import Tensor, nn
 
 from sb3_pomp.planning import (
@@ -113,6 +114,7 @@ FACTORIES: dict[str, Callable[..., BasePlanner]] = {
         horizon=H, n_iterations=3, n_step_sizes=8, feedback=True, value_gradient="paper", **kw
     ),
     "d3p_line": lambda **kw: D3PPlanner(horizon=H, n_iterations=3, n_step_sizes=8, search="line", **kw),
+    "d3p_func": lambda **kw: D3PPlanner(horizon=H, n_iterations=3, n_step_sizes=8, backward="func", **kw),
     "d3p_random_init": lambda **kw: D3PPlanner(horizon=H, n_iterations=3, n_step_sizes=8, init="random", **kw),
     "gradient": lambda **kw: GradientPlanner(horizon=H, n_iterations=5, **kw),
     "gradient_sgd": lambda **kw: GradientPlanner(
@@ -555,26 +557,6 @@ def test_random_planners_depend_on_the_seed(name: str) -> None:
     first = FACTORIES[name]().plan(obs, problem, generator=generator(1))
     second = FACTORIES[name]().plan(obs, problem, generator=generator(2))
     assert not torch.equal(first.actions, second.actions)
-
-
-class CountingModel(nn.Module):
-    """Wraps a model and counts the rows it is called on, forward and backward."""
-
-    def __init__(self, model: nn.Module) -> None:
-        super().__init__()
-        self.model = model
-        self.forward_rows = 0
-        self.backward_rows = 0
-
-    def _count_backward(self, grad: Tensor) -> None:
-        self.backward_rows += grad.shape[0]
-
-    def forward(self, x: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
-        self.forward_rows += x.shape[0]
-        next_x, reward = self.model(x, a)
-        if reward.requires_grad:
-            reward.register_hook(self._count_backward)
-        return next_x, reward
 
 
 @pytest.mark.parametrize("name", list(FACTORIES))

@@ -9,7 +9,13 @@ from __future__ import annotations
 from typing import Any
 
 from sb3_pomp.planning.base import BasePlanner, rollout_cost
-from sb3_pomp.planning.d3p import D3P_PAPER_SETTINGS, D3PPlanner, d3p_backward_pass, d3p_forward_pass
+from sb3_pomp.planning.d3p import (
+    D3P_PAPER_SETTINGS,
+    D3PPlanner,
+    d3p_backward_pass,
+    d3p_backward_pass_func,
+    d3p_forward_pass,
+)
 from sb3_pomp.planning.gradient import GradientPlanner
 from sb3_pomp.planning.lq import LQProblem, make_lq
 from sb3_pomp.planning.problem import PlanningProblem, PlanResult, Trajectory
@@ -53,6 +59,7 @@ __all__ = [
     "RandomShootingPlanner",
     "Trajectory",
     "d3p_backward_pass",
+    "d3p_backward_pass_func",
     "d3p_forward_pass",
     "make_lq",
     "make_planner",

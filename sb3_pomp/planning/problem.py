@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from sb3_pomp.rollout import ModelRollout, discounted_sum
+from sb3_pomp.rollout import ModelRollout, discounted_sum, split_step
 from sb3_pomp.rollout import rollout as model_rollout
 from sb3_pomp.termination import TerminationFn
 
@@ -161,7 +161,29 @@ class PlanningProblem:
 
     def term(self, step: int, horizon: int, model: ModelRollout) -> Tensor:
         """
-        The objective term of step ``h`` of a rollout, unmasked and undiscounted, ``[B]``.
+        The objective term of step ``h`` of a rollout, unmasked and undiscounted, ``[B]`` (see
+        :meth:`step_term`).
+
+        :param step: The step index ``h``.
+        :param horizon: The plan length ``H``.
+        :param model: The rollout (:func:`sb3_pomp.rollout.rollout`) the term is read from.
+        """
+        transition = step < horizon - 1
+        return self.step_term(
+            step,
+            horizon,
+            model.states[step],
+            model.actions[step],
+            model.rewards[step] if transition else None,
+            model.disagreements[step] if transition and self.uncertainty_coef != 0.0 else None,
+        )
+
+    def step_term(
+        self, step: int, horizon: int, obs: Tensor, act: Tensor, reward: Tensor | None, disagreement: Tensor | None
+    ) -> Tensor:
+        """
+        The objective term of step ``h``, unmasked and undiscounted, ``[B]``: the one definition of the summand
+        of ``J``.
 
         Before the last step: the reward, minus ``uncertainty_coef`` times the dynamics' disagreement when the
         penalty is on; at the last step the terminal value; plus the bonuses (entropy at every step, the
@@ -169,14 +191,19 @@ class PlanningProblem:
 
         :param step: The step index ``h``.
         :param horizon: The plan length ``H``.
-        :param model: The rollout (:func:`sb3_pomp.rollout.rollout`) the term is read from.
+        :param obs: ``x_h``, ``[B, n]``.
+        :param act: ``a_h``, ``[B, m]``.
+        :param reward: The dynamics' reward ``r(x_h, a_h)``, ``[B]`` (unused at the last step).
+        :param disagreement: The dynamics' disagreement ``u(x_h, a_h)``, ``[B]`` (needed before the last step
+            when the penalty is on).
         """
-        obs, act = model.states[step], model.actions[step]
         batch = obs.shape[0]
         if step < horizon - 1:
-            term = model.rewards[step]
+            assert reward is not None
+            term = reward
             if self.uncertainty_coef != 0.0:
-                term = term - self.uncertainty_coef * model.disagreements[step]
+                assert disagreement is not None
+                term = term - self.uncertainty_coef * disagreement
         else:
             term = self.terminal_value(obs, act).reshape(batch)
         if self.entropy_coef != 0.0 or (step == 0 and self.conservative_coef != 0.0):
@@ -187,6 +214,23 @@ class PlanningProblem:
             if step == 0 and self.conservative_coef != 0.0:
                 term = term + self.conservative_coef * log_p
         return term
+
+    def step_outputs(self, step: int, horizon: int, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor | None]:
+        """
+        Step ``h`` of a plan evaluated afresh from ``(x_h, a_h)``: its objective term (:meth:`step_term`) and,
+        before the last step, the next state ``x_{h+1} = f(x_h, a_h)``. A pure function of ``(x_h, a_h)``, so
+        that ``torch.func.vjp`` can differentiate it (D3P's ``backward="func"``).
+
+        :param step: The step index ``h``.
+        :param horizon: The plan length ``H``.
+        :param obs: ``x_h``, ``[B, n]``.
+        :param act: ``a_h``, ``[B, m]``.
+        :return: ``(term [B], next_obs [B, n])``; ``next_obs`` is ``None`` at the last step (the critic's).
+        """
+        if step == horizon - 1:
+            return self.step_term(step, horizon, obs, act, None, None), None
+        next_obs, reward, disagreement = split_step(self.model_step(obs, act), obs.shape[0])
+        return self.step_term(step, horizon, obs, act, reward, disagreement), next_obs
 
     def rollout(self, obs: Tensor, horizon: int, action_fn: ActionFn, graph: str = "auto") -> Trajectory:
         """

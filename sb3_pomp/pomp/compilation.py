@@ -12,57 +12,31 @@ same order as in eager mode, and a seeded compiled run equals a seeded eager run
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable
 from typing import Any
 
-import torch as th
+from sb3_pomp.torch_compile import INDUCTOR_OPTIONS, CompiledFunction
 
-logger = logging.getLogger(__name__)
-
-#: Inductor options of the compiled losses: eager random streams (reproducible, equal to eager mode).
-INDUCTOR_OPTIONS = {"fallback_random": True}
-
-_HINT = (
-    "torch.compile needs a working C++ compiler on CPU (gcc/clang, e.g. `apt install g++`) or Triton on CUDA, "
-    "and a Python version that your torch's Dynamo supports. Pass compile_updates=False to train in eager mode "
-    "(same results, slower updates)."
-)
+__all__ = ["INDUCTOR_OPTIONS", "CompiledLoss", "update_losses"]
 
 
-class CompiledLoss:
+class CompiledLoss(CompiledFunction):
     """
-    A loss function compiled with ``torch.compile`` on first call, with an error a user can act on if the
-    compiler stack fails (the eager function is never substituted silently).
+    A loss function compiled with ``torch.compile`` on first call (:class:`sb3_pomp.torch_compile.CompiledFunction`
+    with POMP's messages): a compiler failure raises an error that names ``compile_updates=False``.
 
     :param fn: The eager loss function (e.g. :func:`sb3_pomp.pomp.losses.maac_actor_loss`).
     :param name: Name used in log and error messages.
     """
 
     def __init__(self, fn: Callable[..., Any], name: str) -> None:
-        self.name = name
-        self._compiled = th.compile(fn, options=dict(INDUCTOR_OPTIONS))
-        self._n_calls = 0
-
-    def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        if self._n_calls == 0:
-            logger.info(
-                "POMP: compiling the %s with torch.compile (a one-off compile at the first update, "
-                "see docs/results.md).",
-                self.name,
-            )
-        self._n_calls += 1
-        try:
-            return self._compiled(*args, **kwargs)
-        except Exception as error:
-            if not type(error).__module__.startswith(("torch._dynamo", "torch._inductor")):
-                raise
-            cause = getattr(error, "inner_exception", None) or error  # BackendCompilerFailed wraps the cause
-            lines = str(cause).strip().splitlines() or [""]
-            raise RuntimeError(
-                f"POMP(compile_updates=True): torch.compile failed on the {self.name} "
-                f"({type(cause).__name__}: {lines[0][:300]}). {_HINT}"
-            ) from error
+        super().__init__(
+            fn,
+            name,
+            owner="POMP(compile_updates=True)",
+            remedy="Pass compile_updates=False to train in eager mode (same results, slower updates).",
+            first_call_note=" (a one-off compile at the first update, see docs/results.md).",
+        )
 
 
 def update_losses(

@@ -1,0 +1,131 @@
+"""
+``torch.compile`` with an error a user can act on: the one wrapper behind POMP's ``compile_updates=True``
+(:mod:`sb3_pomp.pomp.compilation`) and D3P's ``compile=True`` (:class:`sb3_pomp.planning.D3PPlanner`).
+
+Compiled functions are the same functions as the eager ones: inductor runs with ``fallback_random=True``, so
+random draws come from torch's generator in the same order as in eager mode, and a seeded compiled call equals
+a seeded eager call up to float rounding. If the compiler stack fails (no C++ compiler, a Python version Dynamo
+does not support, an inductor bug), the call raises a :class:`RuntimeError` that names the fix; the eager
+function is never substituted silently.
+
+Inference graphs (no autograd outside the compiled function, as in D3P's planning) can also go through
+:class:`SharedSubexpressions`, which computes repeated identical pure ops once: inductor merges them only in
+the graphs AOTAutograd partitions for a backward pass, not in inference graphs.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import torch as th
+from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
+
+logger = logging.getLogger(__name__)
+
+#: Inductor options of every compiled function: eager random streams (reproducible, equal to eager mode).
+INDUCTOR_OPTIONS = {"fallback_random": True}
+
+#: What the compiler stack needs, the start of every compile error's advice.
+TOOLCHAIN_HINT = (
+    "torch.compile needs a working C++ compiler on CPU (gcc/clang, e.g. `apt install g++`) or Triton on CUDA, "
+    "and a Python version that your torch's Dynamo supports."
+)
+
+
+class SharedSubexpressions(CustomGraphPass):
+    """
+    Common-subexpression elimination on inductor's post-grad graph (a ``post_grad_custom_post_pass``): a
+    call of a pure aten op with the same arguments as an earlier one is replaced by that earlier result.
+
+    Random ops, ops that mutate their inputs and ``empty``-like allocations are never merged, and nor are ops
+    whose results are outputs of the graph (so that two outputs never come to share storage). The graph is
+    functional at that stage, so a merged call gives exactly the value it would have computed.
+    """
+
+    def __call__(self, graph: th.fx.Graph) -> None:
+        seen: dict[tuple[Any, ...], th.fx.Node] = {}
+        for node in list(graph.nodes):
+            target = node.target
+            if node.op != "call_function" or not isinstance(target, th._ops.OpOverload):
+                continue
+            if (
+                th.Tag.nondeterministic_seeded in target.tags
+                or target._schema.is_mutable
+                or "empty" in target.name()
+                or any(user.op == "output" for user in node.users)
+            ):
+                continue
+            key = (target, _cse_key(node.args), _cse_key(node.kwargs))
+            if key in seen:
+                node.replace_all_uses_with(seen[key])
+                graph.erase_node(node)
+            else:
+                seen[key] = node
+
+    def uuid(self) -> bytes:
+        return get_hash_for_files((__file__,))
+
+
+def _cse_key(value: Any) -> Any:
+    """A hashable key of an op argument: nodes by identity, containers element-wise, constants by type and repr."""
+    if isinstance(value, th.fx.Node):
+        return ("node", value)
+    if isinstance(value, (list, tuple)):
+        return tuple(_cse_key(v) for v in value)
+    if isinstance(value, dict):
+        return tuple(sorted((str(k), _cse_key(v)) for k, v in value.items()))
+    return (type(value).__name__, repr(value))
+
+
+class CompiledFunction:
+    """
+    A function compiled with ``torch.compile`` on first call, with an error a user can act on if the compiler
+    stack fails (the eager function is never substituted silently).
+
+    :param fn: The eager function.
+    :param name: Name used in log and error messages (e.g. ``"MAAC actor loss"``).
+    :param owner: Who asked for the compilation, the start of the error message (e.g.
+        ``"POMP(compile_updates=True)"``).
+    :param remedy: How to run without compiling, the end of the error message (e.g. ``"Pass
+        compile_updates=False to train in eager mode."``).
+    :param first_call_note: Logged (info) at the first call, after ``"<owner>: compiling the <name>"``.
+    :param shared_subexpressions: Merge repeated pure ops of the compiled graphs (:class:`SharedSubexpressions`;
+        for functions that run without autograd).
+    """
+
+    def __init__(
+        self,
+        fn: Callable[..., Any],
+        name: str,
+        owner: str,
+        remedy: str,
+        first_call_note: str = "",
+        shared_subexpressions: bool = False,
+    ) -> None:
+        self.name = name
+        self.owner = owner
+        self.remedy = remedy
+        self.first_call_note = first_call_note
+        options: dict[str, Any] = dict(INDUCTOR_OPTIONS)
+        if shared_subexpressions:
+            options["post_grad_custom_post_pass"] = SharedSubexpressions()
+        self._compiled = th.compile(fn, options=options)
+        self._n_calls = 0
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if self._n_calls == 0:
+            logger.info("%s: compiling the %s with torch.compile%s", self.owner, self.name, self.first_call_note)
+        self._n_calls += 1
+        try:
+            return self._compiled(*args, **kwargs)
+        except Exception as error:
+            if not type(error).__module__.startswith(("torch._dynamo", "torch._inductor")):
+                raise
+            cause = getattr(error, "inner_exception", None) or error  # BackendCompilerFailed wraps the cause
+            lines = str(cause).strip().splitlines() or [""]
+            raise RuntimeError(
+                f"{self.owner}: torch.compile failed on the {self.name} "
+                f"({type(cause).__name__}: {lines[0][:300]}). {TOOLCHAIN_HINT} {self.remedy}"
+            ) from error
