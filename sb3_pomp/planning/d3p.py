@@ -565,7 +565,9 @@ class D3PPlanner(BasePlanner):
         batch, s = obs.shape[0], self.n_step_sizes
         grid = self.step_size_grid(obs)
         base = grid.repeat(batch)  # row b * S + j has Delta_0 = grid[j]
-        obs_rep = obs.repeat_interleave(s, dim=0)
+        # x_0 of every copy; the very tensor every rollout's first state is (the compiled iteration sees the same
+        # input aliasing in every iteration, so one graph serves the first iteration and the later ones).
+        obs_rep = reference.states[0]
         nonfinite = torch.zeros(batch, dtype=torch.bool, device=obs.device)
         best_objective = torch.full((batch * s,), -math.inf, device=obs.device, dtype=obs.dtype)
         best_actions = reference.stacked_actions()
