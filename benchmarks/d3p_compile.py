@@ -12,10 +12,11 @@ default settings (3 iterations x 4 step sizes) and the paper's (``D3P_PAPER_SETT
 each with ``backward="autograd"`` (the default), ``backward="func"`` and ``compile=True``, next to SB3 SAC's
 ``predict`` and one SAC training step (``sac.train(1, 256)`` after ``sac.learn(300)``) as yardsticks.
 
-Every row is the median over ``--rounds`` interleaved rounds of the median of ``--repeats`` calls. The issue's
-targets are given in SAC training steps measured in the same run (default <= 0.93, paper <= 5.5: 10 ms and
-60 ms on a day when a SAC Hopper training step takes about 11 ms). Compile times are those of the first call,
-from an empty inductor cache unless ``--warm-cache``. Writes ``benchmarks/results/d3p_compile_latency.csv`` and
+Every row is the median over ``--rounds`` interleaved rounds of the median of ``--repeats`` calls; its ratios
+(to SAC's training step and ``predict``, and the speed-up over eager autograd) are medians of the per-round
+ratios, each taken within one round. The issue's targets are given in SAC training steps measured in the same
+run (default <= 0.93, paper <= 5.5: 10 ms and 60 ms on a day when a SAC Hopper training step takes about
+11 ms). Compile times are those of the first call, from an empty inductor cache unless ``--warm-cache``. Writes ``benchmarks/results/d3p_compile_latency.csv`` and
 ``d3p_compile_latency_machine.json`` and prints a table.
 """
 
@@ -148,16 +149,19 @@ def main() -> None:
     table: list[dict[str, Any]] = []
     for (name, mode), samples in rows.items():
         ms = statistics.median(samples)
+        # Ratios paired by round (each round's row over the same round's yardstick), then the median.
+        steps = statistics.median(t / u for t, u in zip(samples, sac_train))
+        speedup = statistics.median(e / t for e, t in zip(rows[(name, "eager autograd")], samples))
         table.append(
             dict(
                 settings=name,
                 mode=mode,
                 ms=round(ms, 2),
-                sac_train_steps=round(ms / train_ms, 3),
+                sac_train_steps=round(steps, 3),
                 target_sac_train_steps=TARGETS[name],
-                meets_target=ms / train_ms <= TARGETS[name],
-                x_sac_predict=round(ms / predict_ms, 1),
-                speedup_vs_eager_autograd=round(statistics.median(rows[(name, "eager autograd")]) / ms, 2),
+                meets_target=steps <= TARGETS[name],
+                x_sac_predict=round(statistics.median(t / u for t, u in zip(samples, sac_predict)), 1),
+                speedup_vs_eager_autograd=round(speedup, 2),
                 first_call_s=round(compile_s[(name, mode)], 1),
                 load_avg=round(load, 2),
             )
