@@ -16,8 +16,9 @@ Every row is the median over ``--rounds`` interleaved rounds of the median of ``
 (to SAC's training step and ``predict``, and the speed-up over eager autograd) are medians of the per-round
 ratios, each taken within one round. The issue's targets are given in SAC training steps measured in the same
 run (default <= 0.93, paper <= 5.5: 10 ms and 60 ms on a day when a SAC Hopper training step takes about
-11 ms). Compile times are those of the first call, from an empty inductor cache unless ``--warm-cache``. Writes ``benchmarks/results/d3p_compile_latency.csv`` and
-``d3p_compile_latency_machine.json`` and prints a table.
+11 ms). Compile times are those of the first call, from an empty inductor cache unless ``--warm-cache``.
+Writes ``benchmarks/results/d3p_compile_latency.csv`` and ``d3p_compile_latency_machine.json`` and prints a
+table.
 """
 
 from __future__ import annotations

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 import torch
 from settings import CountingModel
@@ -201,33 +203,45 @@ def test_func_cost_counts_the_re_evaluation(search: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- compiled
-def test_a_d3p_iteration_is_one_graph(agent: POMP) -> None:
-    """Dynamo captures the start unit and an iteration of POMP's own problem whole: no graph break."""
-    from sb3_pomp.planning.d3p import _parallel_iteration, _start  # the compiled units
+def assert_one_graph(fn: Callable[..., object], *args: object) -> None:
+    explained = torch._dynamo.explain(fn)(*args)
+    assert explained.graph_break_count == 0 and explained.graph_count == 1, explained.break_reasons
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_every_compiled_unit_is_one_graph(agent: POMP, deterministic: bool) -> None:
+    """Dynamo captures each unit whole on POMP's own problem (evaluation and data collection): no graph break."""
+    from sb3_pomp.planning.d3p import _line_iteration, _parallel_iteration, _start  # the compiled units
 
     planner = D3PPlanner(horizon=3, backward="func", n_step_sizes=2)
     agent.set_planner("d3p")
     obs = hopper_obs(2)
     with torch.no_grad(), agent.dynamics.frozen_elites():
-        problem = agent.policy.planner.problem(agent.policy, deterministic=True)
-        explained = torch._dynamo.explain(_start)(planner, obs, problem, None, 2)
-        assert explained.graph_break_count == 0 and explained.graph_count == 1, explained.break_reasons
-        _, _, reference, backward = _start(planner, obs, problem, None, 2)
+        problem = agent.policy.planner.problem(agent.policy, deterministic=deterministic)
+        assert_one_graph(_start, planner, obs, problem, None, 2)
+        initial, _, reference, backward = _start(planner, obs, problem, None, 2)
         steps = planner._schedule(planner.step_size_grid(obs).repeat(2), 0).table()
         best = torch.full((4,), -float("inf")), reference.stacked_actions()
-        args = (
-            planner,
-            problem,
-            obs.repeat_interleave(2, 0),
-            reference,
-            backward,
-            steps,
-            False,
-            *best,
-            torch.zeros(2, dtype=torch.bool),
-        )
-        explained = torch._dynamo.explain(_parallel_iteration)(*args)
-        assert explained.graph_break_count == 0 and explained.graph_count == 1, explained.break_reasons
+        nonfinite = torch.zeros(2, dtype=torch.bool)
+        for last in (False, True):
+            assert_one_graph(
+                _parallel_iteration,
+                planner,
+                problem,
+                reference.states[0],
+                reference,
+                backward,
+                steps,
+                last,
+                *best,
+                nonfinite,
+            )
+        current = (initial.stacked_actions(), initial.objective, torch.zeros(2), nonfinite)
+        grid = planner.step_size_grid(obs)
+        for trajectory in (initial, None):  # the first line-search iteration, and a later one that re-rolls
+            assert_one_graph(
+                _line_iteration, planner, problem, obs, reference.states[0], trajectory, steps, grid, *current
+            )
 
 
 @pytest.mark.parametrize("search", ["parallel", "line"])
