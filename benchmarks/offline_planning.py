@@ -11,6 +11,7 @@ the policy alone and with the planner, so the improvement is paired by seed.
     python -m benchmarks.offline_planning run --grid a    # Fig. 4a: every policy x model, D3P default, 20 episodes
     python -m benchmarks.offline_planning run --grid b    # Fig. 4b/c + baselines: best policy, paper settings
     python -m benchmarks.offline_planning run --grid c    # D3P default + uncertainty penalty / no conservative term
+    python -m benchmarks.offline_planning run --grid d    # the paper's settings (compiled) on the weaker policies
     python -m benchmarks.offline_planning report
     python -m benchmarks.offline_planning pack       # keep the picked policies and the models in results/resume/
     python -m benchmarks.offline_planning latency    # the wrapper's decision cost vs POMP.predict
@@ -188,6 +189,14 @@ def grid_c(best: int, models: tuple[int, ...] = (30_000, 100_000)) -> list[Row]:
         rows.append(Row(f"cc0_{tag}", best, m, conservative_coef=0.0, n_episodes=10))
         rows.append(Row(f"ctpolicy_{tag}", best, m, terminal_action="policy", n_episodes=10))
     return [r for r in rows if model_path(r.model).exists()]
+
+
+def grid_d(policies: list[int], model: int = 30_000) -> list[Row]:
+    """D3P at the paper's settings (compiled) on the weaker policies: does the safer setting keep their gains?"""
+    return [
+        Row(f"d_paper_p{p // 1000}k_m{model // 1000}k", p, model, "d3p", {**PAPER, "compile": True}, n_episodes=10)
+        for p in policies[:-1]
+    ]
 
 
 def _done(csv_path: Path) -> set[tuple[str, int]]:
@@ -550,7 +559,7 @@ def main() -> None:
     parser.add_argument("--policy-step", type=int, help="diagnose: the SAC snapshot")
     parser.add_argument("--model", type=int, default=30_000, help="diagnose: the model's transitions")
     parser.add_argument("--terminal-action", default="plan", choices=["plan", "policy"])
-    parser.add_argument("--grid", choices=["a", "b", "c"], default="a")
+    parser.add_argument("--grid", choices=["a", "b", "c", "d"], default="a")
     parser.add_argument("--rows", help="only these rows (comma-separated names)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -584,7 +593,8 @@ def main() -> None:
         diagnose(args.policy_step or max(snapshots), args.model, terminal_action=args.terminal_action)
         return
     policies = pick_policies(snapshots)
-    rows = {"a": grid_a, "b": lambda p: grid_b(p[-1]), "c": lambda p: grid_c(p[-1])}[args.grid](policies)
+    grids = {"a": grid_a, "b": lambda p: grid_b(p[-1]), "c": lambda p: grid_c(p[-1]), "d": grid_d}
+    rows = grids[args.grid](policies)
     if args.rows:
         wanted = set(args.rows.split(","))
         rows = [r for r in rows if r.name in wanted]
