@@ -450,8 +450,11 @@ def worktree_for(commit: str) -> Path:
 
 
 def _run_is_done(paths: RunPaths) -> bool:
+    """Done when its checkpoint says so, or, on a machine without the checkpoints, when its tracked CSV does."""
     meta = read_meta(paths)
-    return meta is not None and int(meta["timestep"]) >= paths.run.steps
+    if meta is not None:
+        return int(meta["timestep"]) >= paths.run.steps
+    return any(int(row["timestep"]) >= paths.run.steps for row in _csv_rows(paths.csv))
 
 
 def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: list[str] | None = None) -> None:

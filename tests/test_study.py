@@ -617,3 +617,16 @@ def test_sac_arm_does_not_import_rl_zoo3():
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
+
+
+def test_a_run_done_by_its_tracked_csv_is_done_without_checkpoints(runs, tmp_path):
+    """On a new machine (no checkpoints) a finished run's CSV in git says it is done: no lane runs it again."""
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    spec = study.RunSpec("sac", 0, 600)
+    paths = study.RunPaths(results, checkpoints, ENV, spec)
+    assert study._run_is_done(paths)
+    for file in checkpoints.iterdir():
+        file.unlink()
+    assert study.read_meta(paths) is None and study._run_is_done(paths)  # from the CSV alone
+    longer = study.RunPaths(results, checkpoints, ENV, study.RunSpec("sac", 0, 10_000))
+    assert not study._run_is_done(longer)
