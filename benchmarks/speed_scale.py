@@ -29,35 +29,23 @@ import argparse
 import csv
 import pickle
 import statistics
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from benchmarks.common import RESULTS, write_machine_info
-from benchmarks.speed import end_to_end
+from benchmarks.speed import compiled_copy, end_to_end
+from benchmarks.study import pomp_hyperparams
 from sb3_pomp import POMP
 
 ENV_ID = "Hopper-v5"
 DEFAULT_BUFFER = RESULTS / "checkpoints" / f"{ENV_ID}_sac_0_resume_100000.pkl"
 COLUMNS = ["buffer", "contender", "step_ms", "sac_step_ms", "ratio_all_in", "refit_s", "refit_epochs", "rollouts_ms"]
-#: hyperparams/pomp.yml's Hopper-v5 entry (the settings of the learning study's pomp arm).
-PAPER_HOPPER = dict(
-    horizon=3,
-    n_policy_updates=10,
-    model_train_freq=250,
-    n_ensemble=7,
-    n_elites=5,
-    rollout_length=(20_000, 150_000, 1, 15),
-    planner="d3p",
-    planner_kwargs=dict(n_iterations=10, n_step_sizes=64, step_clip=0.025, max_improvement=20.0),
-)
 QUICK = dict(model_hidden_sizes=(64, 64), n_ensemble=3, n_elites=2, rollout_batch_size=2000, model_max_epochs=3)
 
 
@@ -93,17 +81,6 @@ def timed_refit(pomp: POMP) -> tuple[float, int, float]:
     return info.seconds, info.epochs, 1000 * (time.perf_counter() - start)
 
 
-def compiled_copy(pomp: POMP) -> POMP:
-    """The same agent and buffer, reloaded with ``compile_updates=True`` (compiled once, before timing)."""
-    with tempfile.TemporaryDirectory() as folder:
-        pomp.save(f"{folder}/agent.zip")
-        pomp.save_replay_buffer(f"{folder}/buffer.pkl")
-        compiled = POMP.load(f"{folder}/agent.zip", env=gym.make(ENV_ID), compile_updates=True)
-        compiled.load_replay_buffer(f"{folder}/buffer.pkl")
-    compiled.learn(3, reset_num_timesteps=False)
-    return compiled
-
-
 def measure(pomp: POMP, sac: SAC, window: int, repeats: int) -> tuple[float, float]:
     """Median env step of POMP and of SAC in interleaved windows, with no refit due inside POMP's windows."""
     pomp_steps, sac_steps = [], []
@@ -118,7 +95,9 @@ def run(sizes: list[int], buffer_path: Path, window: int, repeats: int, quick: b
     source = load_transitions(buffer_path)
     if source.size() < max(sizes):
         raise ValueError(f"{buffer_path} holds {source.size()} transitions, fewer than the largest size {max(sizes)}.")
-    settings = {**PAPER_HOPPER, **(QUICK if quick else {})}
+    # hyperparams/pomp.yml's entry, as the learning study's pomp arm trains it.
+    yml = {k: v for k, v in pomp_hyperparams(ENV_ID).items() if k not in ("n_timesteps", "policy")}
+    settings = {**yml, **(QUICK if quick else {})}
     if quick:
         settings["planner_kwargs"] = dict(n_iterations=2, n_step_sizes=4)
     pomp = POMP("MlpPolicy", ENV_ID, learning_starts=0, seed=0, **settings)
@@ -133,7 +112,7 @@ def run(sizes: list[int], buffer_path: Path, window: int, repeats: int, quick: b
         refit_s, epochs, rollouts_ms = timed_refit(pomp)
         contenders = {"eager": pomp}
         if compiled:
-            contenders["compiled"] = compiled_copy(pomp)
+            contenders["compiled"] = compiled_copy(pomp, ENV_ID)
         for name, agent in contenders.items():
             step_ms, sac_ms = measure(agent, sac, window, repeats)
             all_in = step_ms + (refit_s * 1000 + rollouts_ms) / pomp.model_train_freq
