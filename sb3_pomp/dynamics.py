@@ -70,6 +70,7 @@ class EnsembleFitInfo:
     """What one call of :meth:`sb3_pomp.model_trainer.EnsembleTrainer.fit` did (logged under ``model/``)."""
 
     epochs: int = 0
+    gradient_steps: int = 0
     train_loss: float = float("nan")
     holdout_loss: float = float("nan")
     holdout_mse: float = float("nan")

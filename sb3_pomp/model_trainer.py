@@ -6,7 +6,9 @@ Paper / authors' code facts matched here (see ``docs/design.md``): Gaussian NLL 
 log-variance bounds, per-layer weight decay (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4), Adam with lr 1e-3, batch
 256, inputs and targets standardised with statistics refit at each retrain, 20% holdout capped at 5000, MBPO
 early stopping (stop after 5 epochs without a >1% relative holdout improvement of any member, restore each
-member's best snapshot) and elites chosen by holdout MSE.
+member's best snapshot) and elites chosen by holdout MSE. Optionally (``steps_per_fit``, our departure, see
+``docs/design.md``) a refit of a fitted model takes a fixed number of gradient steps on minibatches drawn from the
+whole buffer, so that its cost does not grow with the buffer.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import copy
 import inspect
 import logging
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -91,6 +93,13 @@ class _Split(NamedTuple):
     hold_tg: th.Tensor
 
 
+class _Round(NamedTuple):
+    """One training round between holdout checks: its mean minibatch loss and its number of gradient steps."""
+
+    loss: th.Tensor
+    n_steps: int
+
+
 class _FitRollback(Exception):
     """Raised inside a fit that must keep the previous model whole; carries the message for the fit info."""
 
@@ -108,6 +117,13 @@ class EnsembleTrainer:
     :param max_epochs_since_update: Early stopping patience in epochs (MBPO: 5).
     :param improvement_threshold: Relative holdout improvement that counts as progress (MBPO: 1%).
     :param max_epochs: Hard cap on epochs per fit (``None``: no cap).
+    :param steps_per_fit: A fixed budget of gradient steps for every fit of an already fitted model, instead of
+        MBPO's epochs over the whole data: each step trains every member on its own minibatch drawn uniformly
+        from the whole training split, so a refit costs the same at 5k and at 100k transitions. The holdout is
+        checked every ``holdout_every`` steps (the best snapshot per member is kept, and ``max_epochs_since_update``
+        checks without improvement stop the fit early). The first fit of a fresh model always uses MBPO's rule.
+        ``None`` (default): MBPO's rule for every fit.
+    :param holdout_every: Gradient steps between holdout checks with ``steps_per_fit``.
     :param weight_decays: One L2 coefficient per layer (hidden layers then output layer); ``None`` uses the
         authors' values (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4) for 4 hidden layers, else a linear spread of that range.
     :param logvar_bound_coef: Coefficient of the penalty on the learned log-variance bounds.
@@ -125,9 +141,17 @@ class EnsembleTrainer:
         max_epochs: int | None = None,
         weight_decays: Sequence[float] | None = None,
         logvar_bound_coef: float = 0.01,
+        steps_per_fit: int | None = None,
+        holdout_every: int = 100,
     ) -> None:
         if not 0.0 < holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {holdout_ratio}.")
+        if max_epochs is not None and int(max_epochs) < 1:
+            raise ValueError(f"max_epochs must be >= 1 or None (no cap), got {max_epochs}.")
+        if steps_per_fit is not None and int(steps_per_fit) < 1:
+            raise ValueError(f"steps_per_fit must be >= 1 or None (MBPO's epoch rule), got {steps_per_fit}.")
+        if int(holdout_every) < 1:
+            raise ValueError(f"holdout_every must be >= 1, got {holdout_every}.")
         n_layers = len(ensemble.hidden_layers) + 1
         if weight_decays is None:
             weight_decays = default_weight_decays(n_layers)
@@ -146,6 +170,8 @@ class EnsembleTrainer:
         self.max_epochs = max_epochs
         self.weight_decays = tuple(float(w) for w in weight_decays)
         self.logvar_bound_coef = logvar_bound_coef
+        self.steps_per_fit = None if steps_per_fit is None else int(steps_per_fit)
+        self.holdout_every = int(holdout_every)
         self.optimizer = th.optim.Adam(ensemble.parameters(), lr=learning_rate, fused=True)
 
     def config(self) -> dict[str, Any]:
@@ -287,8 +313,13 @@ class EnsembleTrainer:
             info.improved = False
             info.message = f"not enough finite transitions to train the model ({n})"
             return
+        flat = self.steps_per_fit is not None and self.ensemble.is_fitted  # a fresh model: MBPO's rule
         split = self._split_and_normalize(inputs, targets, generator)
-        epochs, train_loss = self._train_until_stopped(split, generator, optimizer_before, info, epoch_callback)
+        n_rounds, n_steps, train_loss = self._train_until_stopped(
+            split, generator, optimizer_before, info, epoch_callback, flat=flat
+        )
+        # Passes over the training data (with steps_per_fit: the equivalent number, rounded up).
+        epochs = -(-n_steps * self.batch_size // split.train_in.shape[0]) if flat else n_rounds
         hold_nll, hold_mse = self.holdout_errors(split.hold_in, split.hold_tg)
         if not bool(th.isfinite(hold_mse).all()):
             message = "model training produced non-finite predictions: kept the previous model"
@@ -297,6 +328,7 @@ class EnsembleTrainer:
         elites = th.argsort(hold_mse)[: self.ensemble.n_elites]
         self.ensemble.mark_fitted(elites)
         self._fill_info(info, epochs, train_loss, hold_nll, hold_mse, split)
+        info.gradient_steps = n_steps
         info.seconds = time.perf_counter() - start
 
     @staticmethod
@@ -328,21 +360,52 @@ class EnsembleTrainer:
         norm_tg = (targets - model.target_mean) / model.target_std
         return _Split(norm_in[train_idx], norm_tg[train_idx], norm_in[holdout_idx], norm_tg[holdout_idx])
 
-    def _train_epoch(self, train_in: th.Tensor, train_tg: th.Tensor, generator: th.Generator | None) -> th.Tensor:
-        """One pass over the training data, each member in its own random order; the mean minibatch loss."""
+    def _gradient_step(self, inputs: th.Tensor, targets: th.Tensor) -> th.Tensor:
+        """One Adam step of every member on its minibatch (``[E, B, ...]``); the loss, detached."""
+        loss = self._minibatch_loss(inputs, targets)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.add_weight_decay_grads()
+        self.optimizer.step()
+        return loss.detach()
+
+    def _train_epoch(self, train_in: th.Tensor, train_tg: th.Tensor, generator: th.Generator | None) -> _Round:
+        """One pass over the training data, each member in its own random order."""
         n_members, n_train, device = self.ensemble.n_members, train_in.shape[0], train_in.device
         order = th.argsort(th.rand(n_members, n_train, generator=generator, device="cpu"), dim=1).to(device)
         n_batches = max(1, -(-n_train // self.batch_size))
         epoch_loss = th.zeros((), device=device)
         for b in range(n_batches):
             idx = order[:, b * self.batch_size : (b + 1) * self.batch_size]
-            loss = self._minibatch_loss(train_in[idx], train_tg[idx])
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.add_weight_decay_grads()
-            self.optimizer.step()
-            epoch_loss = epoch_loss + loss.detach()
-        return epoch_loss / n_batches
+            epoch_loss = epoch_loss + self._gradient_step(train_in[idx], train_tg[idx])
+        return _Round(epoch_loss / n_batches, n_batches)
+
+    def _train_steps(
+        self, train_in: th.Tensor, train_tg: th.Tensor, n_steps: int, generator: th.Generator | None
+    ) -> _Round:
+        """``n_steps`` gradient steps, each member on its own minibatch drawn uniformly from the whole split."""
+        n_members, n_train, device = self.ensemble.n_members, train_in.shape[0], train_in.device
+        draws = th.randint(n_train, (n_steps, n_members, self.batch_size), generator=generator, device="cpu")
+        draws = draws.to(device)
+        loss = th.zeros((), device=device)
+        for step in range(n_steps):
+            loss = loss + self._gradient_step(train_in[draws[step]], train_tg[draws[step]])
+        return _Round(loss / n_steps, n_steps)
+
+    def _rounds(self, split: _Split, generator: th.Generator | None, flat: bool) -> Iterator[_Round]:
+        """The training rounds between holdout checks: epochs (MBPO's rule, up to ``max_epochs``), or chunks of
+        ``holdout_every`` gradient steps up to ``steps_per_fit`` (``flat``)."""
+        if not flat:
+            epoch = 0
+            while self.max_epochs is None or epoch < self.max_epochs:
+                epoch += 1
+                yield self._train_epoch(split.train_in, split.train_tg, generator)
+            return
+        remaining = int(self.steps_per_fit or 0)
+        while remaining > 0:
+            n_steps = min(self.holdout_every, remaining)
+            remaining -= n_steps
+            yield self._train_steps(split.train_in, split.train_tg, n_steps, generator)
 
     def _train_until_stopped(
         self,
@@ -351,24 +414,30 @@ class EnsembleTrainer:
         optimizer_before: dict,
         info: EnsembleFitInfo,
         epoch_callback: EpochCallback | None,
-    ) -> tuple[int, th.Tensor]:
+        flat: bool = False,
+    ) -> tuple[int, int, th.Tensor]:
         """
-        Epochs until MBPO's rule (or ``max_epochs``) stops them, then each member back at its best snapshot.
+        Train until MBPO's rule stops it (``max_epoch_since_update`` holdout checks without a relative
+        improvement of any member), or ``max_epochs`` / ``steps_per_fit`` run out, then restore each member's
+        best snapshot. The holdout is checked after every epoch, or every ``holdout_every`` steps (``flat``).
 
-        :return: The number of epochs and the last epoch's training loss (with the weight decay term).
+        :return: The number of rounds (epochs, or holdout checks when ``flat``), of gradient steps and the last
+            round's training loss (with the weight decay term).
         """
         best_loss, _ = self.holdout_errors(split.hold_in, split.hold_tg)
         best_loss = th.where(th.isfinite(best_loss), best_loss, th.full_like(best_loss, float("inf")))
         best = self._snapshot()
-        epochs_since_update, epoch, any_improved = 0, 0, False
-        while True:
-            train_loss = self._train_epoch(split.train_in, split.train_tg, generator) + self.weight_decay_loss()
-            epoch += 1
-            hold_loss, hold_epoch_mse = self.holdout_errors(split.hold_in, split.hold_tg)
+        epochs_since_update, n_rounds, n_steps, any_improved = 0, 0, 0, False
+        train_loss = th.full((), float("nan"), device=split.train_in.device)
+        for round_ in self._rounds(split, generator, flat):
+            train_loss = round_.loss + self.weight_decay_loss()
+            n_rounds += 1
+            n_steps += round_.n_steps
+            hold_loss, hold_round_mse = self.holdout_errors(split.hold_in, split.hold_tg)
             if epoch_callback is not None:
-                epoch_callback(epoch, float(hold_epoch_mse.mean()))
+                epoch_callback(n_rounds, float(hold_round_mse.mean()))
             if not bool(th.isfinite(hold_loss).all()):
-                self._recover_from_nonfinite(epoch, any_improved, best, optimizer_before, info)
+                self._recover_from_nonfinite(n_rounds, any_improved, best, optimizer_before, info)
                 break
             improved = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8) > self.improvement_threshold
             if bool(improved.any()):
@@ -380,10 +449,8 @@ class EnsembleTrainer:
                 epochs_since_update += 1
             if epochs_since_update >= self.max_epochs_since_update:
                 break
-            if self.max_epochs is not None and epoch >= self.max_epochs:
-                break
         self._restore_per_member(best)
-        return epoch, train_loss
+        return n_rounds, n_steps, train_loss
 
     def _recover_from_nonfinite(
         self,

@@ -141,7 +141,9 @@ def test_model_arguments_split_by_name_and_unknown_ones_are_named():
     assert trainer == dict(max_epochs=2, learning_rate=0.1)
     with pytest.raises(ValueError, match=r"Unknown model argument\(s\) \['lr', 'n_member'\]\. Valid keys: n_members,"):
         split_model_kwargs(dict(lr=0.1, n_member=3, n_elites=2))
-    with pytest.raises(ValueError, match=r"max_epochs_since_update, .*logvar_bound_coef \(its training\)"):
+    with pytest.raises(
+        ValueError, match=r"max_epochs_since_update, .*logvar_bound_coef, steps_per_fit, holdout_every \(its training\)"
+    ):
         split_model_kwargs(dict(obs_dim=3))  # given apart, not a keyword argument
 
 
@@ -194,3 +196,56 @@ def test_weight_decay_gradient_equals_the_l2_term_gradient():
     weights = [layer.weight.detach() for layer in [*model.hidden_layers, model.output_layer]]
     expected = sum(0.5 * wd * w.pow(2).sum() for wd, w in zip(trainer.weight_decays, weights))
     th.testing.assert_close(trainer.weight_decay_loss(), expected)
+
+
+def test_flat_refit_takes_the_same_steps_at_every_buffer_size_and_learns():
+    """``steps_per_fit``: the first fit uses MBPO's epochs; refits of the fitted model take exactly the budget of
+    gradient steps whatever the data size, keep each member's best holdout snapshot and improve the model."""
+    th.manual_seed(0)
+    model = ProbabilisticEnsemble(3, 1, n_members=3, n_elites=2, hidden_sizes=(32, 32))
+    trainer = EnsembleTrainer(model, steps_per_fit=120, holdout_every=40, max_epochs=2, max_epochs_since_update=99)
+    obs, act, rew, next_obs, _ = _toy_data(5000, noise=0.05)
+    first = trainer.fit(obs[:600], act[:600], rew[:600], next_obs[:600])
+    n_train = first.n_train
+    assert first.epochs == 2 and first.gradient_steps == 2 * -(-n_train // 256)  # MBPO's rule, capped at 2
+    small = trainer.fit(obs[:600], act[:600], rew[:600], next_obs[:600])
+    large = trainer.fit(obs, act, rew, next_obs)
+    assert small.improved and large.improved
+    assert small.gradient_steps == large.gradient_steps == 120
+    assert large.epochs == -(-120 * 256 // large.n_train) and small.epochs == -(-120 * 256 // small.n_train)
+    # The refits trained on: the same data, scored on the same clean held-out points, is predicted better.
+    obs_t, act_t, _, _, delta_t = _toy_data(1000, noise=0.0, seed=1)
+
+    @th.no_grad()
+    def error() -> float:
+        predicted, _ = model.step_elite_mean(obs_t, act_t)
+        return float(((predicted - obs_t - delta_t) ** 2).mean())
+
+    before = error()
+    for _ in range(3):
+        trainer.fit(obs, act, rew, next_obs)
+    assert error() < 0.7 * before, (error(), before)
+
+
+def test_flat_refit_stops_early_without_holdout_progress_and_keeps_the_best_snapshot():
+    th.manual_seed(0)
+    model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(16,))
+    obs, act, rew, next_obs, _ = _toy_data(800, noise=0.05)
+    EnsembleTrainer(model).fit(obs, act, rew, next_obs)  # converged under MBPO's rule
+    # A tiny learning rate cannot improve the converged model by 1% per check: patience 2 stops after 2 checks.
+    trainer = EnsembleTrainer(
+        model, learning_rate=1e-7, steps_per_fit=1000, holdout_every=10, max_epochs_since_update=2
+    )
+    info = trainer.fit(obs, act, rew, next_obs)
+    assert info.improved and info.gradient_steps == 20
+
+
+def test_flat_refit_arguments_are_checked():
+    model = ProbabilisticEnsemble(3, 1, hidden_sizes=(8,))
+    with pytest.raises(ValueError, match=r"steps_per_fit must be >= 1 or None \(MBPO's epoch rule\), got 0"):
+        EnsembleTrainer(model, steps_per_fit=0)
+    with pytest.raises(ValueError, match="holdout_every must be >= 1"):
+        EnsembleTrainer(model, steps_per_fit=10, holdout_every=0)
+    with pytest.raises(ValueError, match="max_epochs must be >= 1 or None"):
+        EnsembleTrainer(model, max_epochs=0)
+    assert EnsembleTrainer(model, steps_per_fit=10).config()["steps_per_fit"] == 10

@@ -195,6 +195,20 @@ def test_seed_reproducible(tiny_pomp_kwargs):
     th.testing.assert_close(run(), run(), rtol=0, atol=0)
 
 
+def test_model_fit_steps_gives_flat_refits_after_the_first_fit(tiny_pomp_kwargs, tmp_path):
+    """``model_fit_steps``: the first fit of a run uses MBPO's epochs, every later refit the fixed step budget."""
+    kwargs = {**tiny_pomp_kwargs, "model_max_epochs": None}
+    model = POMP("MlpPolicy", "InvertedPendulum-v5", seed=3, model_fit_steps=30, **kwargs)
+    assert model.policy.dynamics_trainer.steps_per_fit == 30
+    model.learn(101)  # the first fit, at step 101
+    first = model._last_fit_info
+    model.learn(100, reset_num_timesteps=False)  # refits at 151 and 201
+    assert model._n_model_fits == 3 and first.gradient_steps != 30
+    assert model._last_fit_info.gradient_steps == 30 and model._last_fit_info.improved
+    model.save(tmp_path / "flat")
+    assert POMP.load(tmp_path / "flat").policy.dynamics_trainer.steps_per_fit == 30
+
+
 def test_n_envs_2(tiny_pomp_kwargs):
     env = make_vec_env("InvertedPendulum-v5", n_envs=2, seed=0)
     model = POMP("MlpPolicy", env, seed=0, **tiny_pomp_kwargs)
@@ -252,6 +266,7 @@ def test_unsupported_spaces():
         (dict(ent_coef="auto_0"), "ent_coef"),
         (dict(compile_updates="yes"), "compile_updates must be True or False"),
         (dict(model_kwargs=dict(max_epochs=2)), r"model_kwargs sets \['max_epochs'\].*model_max_epochs="),
+        (dict(model_fit_steps=0), r"steps_per_fit must be >= 1 or None"),
         (dict(model_kwargs=dict(max_epoch=2)), r"Unknown model argument\(s\) \['max_epoch'\]\. Valid keys: n_members"),
     ],
 )

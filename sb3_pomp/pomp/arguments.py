@@ -122,6 +122,7 @@ MODEL_ARGUMENTS: dict[str, tuple[str, Any]] = {
     "holdout_ratio": ("model_holdout_ratio", float),
     "max_holdout": ("model_max_holdout", int),
     "max_epochs": ("model_max_epochs", None),
+    "steps_per_fit": ("model_fit_steps", None),
 }
 
 

@@ -103,6 +103,10 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
     :param model_holdout_ratio: Holdout fraction for early stopping and elites (0.2).
     :param model_max_holdout: Holdout cap (5000).
     :param model_max_epochs: Cap on epochs per refit (``None``: MBPO early stopping only).
+    :param model_fit_steps: A fixed budget of gradient steps per refit (minibatches drawn from the whole real
+        buffer, holdout checks every 100 steps with MBPO's snapshots and patience), so that a refit costs the
+        same at any buffer size; the first fit still uses MBPO's epochs. ``None`` (default): MBPO's epoch rule
+        at every refit (:class:`~sb3_pomp.model_trainer.EnsembleTrainer`'s ``steps_per_fit``).
     :param model_kwargs: Extra arguments of the :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` and its
         :class:`~sb3_pomp.model_trainer.EnsembleTrainer` (split by name).
     :param rollout_batch_size: Number of branched model rollouts started at each refit (100k).
@@ -176,6 +180,7 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         model_holdout_ratio: float = 0.2,
         model_max_holdout: int = 5000,
         model_max_epochs: int | None = None,
+        model_fit_steps: int | None = None,
         model_kwargs: dict[str, Any] | None = None,
         rollout_batch_size: int = 100_000,
         rollout_length: RolloutLength = 1,
@@ -254,6 +259,7 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         self.model_holdout_ratio = model_holdout_ratio
         self.model_max_holdout = model_max_holdout
         self.model_max_epochs = model_max_epochs
+        self.model_fit_steps = model_fit_steps
         self.model_kwargs = dict(model_kwargs or {})
         self.rollout_batch_size = rollout_batch_size
         self.rollout_length = rollout_length
