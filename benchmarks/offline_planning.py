@@ -12,6 +12,7 @@ the policy alone and with the planner, so the improvement is paired by seed.
     python -m benchmarks.offline_planning run --grid b    # Fig. 4b/c + baselines: best policy, paper settings
     python -m benchmarks.offline_planning run --grid c    # D3P default + uncertainty penalty / no conservative term
     python -m benchmarks.offline_planning run --grid d    # the paper's settings (compiled) on the weaker policies
+    python -m benchmarks.offline_planning run --grid e    # a candidate default (6 x 16, the paper's clip) everywhere
     python -m benchmarks.offline_planning report
     python -m benchmarks.offline_planning pack       # keep the picked policies and the models in results/resume/
     python -m benchmarks.offline_planning latency    # the wrapper's decision cost vs POMP.predict
@@ -197,6 +198,18 @@ def grid_d(policies: list[int], model: int = 30_000) -> list[Row]:
         Row(f"d_paper_p{p // 1000}k_m{model // 1000}k", p, model, "d3p", {**PAPER, "compile": True}, n_episodes=10)
         for p in policies[:-1]
     ]
+
+
+#: A candidate default between sb3_pomp's (3 iterations x 4 step sizes, clip 0.25/3) and the paper's (10 x 64,
+#: clip 0.025): the paper's per-iteration trust region, N_d = 6 (where grid b's gain stopped growing), 16 step sizes.
+MIDDLE = {"n_iterations": 6, "n_step_sizes": 16, "step_clip": 0.025, "compile": True}
+
+
+def grid_e(policies: list[int]) -> list[Row]:
+    """The candidate default :data:`MIDDLE` on every policy with the 30k model, and on the best with the 100k."""
+    rows = [Row(f"e_middle_p{p // 1000}k_m30k", p, 30_000, "d3p", MIDDLE, n_episodes=10) for p in policies]
+    rows.append(Row(f"e_middle_p{policies[-1] // 1000}k_m100k", policies[-1], 100_000, "d3p", MIDDLE, n_episodes=10))
+    return rows
 
 
 def _done(csv_path: Path) -> set[tuple[str, int]]:
@@ -559,7 +572,7 @@ def main() -> None:
     parser.add_argument("--policy-step", type=int, help="diagnose: the SAC snapshot")
     parser.add_argument("--model", type=int, default=30_000, help="diagnose: the model's transitions")
     parser.add_argument("--terminal-action", default="plan", choices=["plan", "policy"])
-    parser.add_argument("--grid", choices=["a", "b", "c", "d"], default="a")
+    parser.add_argument("--grid", choices=["a", "b", "c", "d", "e"], default="a")
     parser.add_argument("--rows", help="only these rows (comma-separated names)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -593,7 +606,7 @@ def main() -> None:
         diagnose(args.policy_step or max(snapshots), args.model, terminal_action=args.terminal_action)
         return
     policies = pick_policies(snapshots)
-    grids = {"a": grid_a, "b": lambda p: grid_b(p[-1]), "c": lambda p: grid_c(p[-1]), "d": grid_d}
+    grids = {"a": grid_a, "b": lambda p: grid_b(p[-1]), "c": lambda p: grid_c(p[-1]), "d": grid_d, "e": grid_e}
     rows = grids[args.grid](policies)
     if args.rows:
         wanted = set(args.rows.split(","))
