@@ -18,7 +18,9 @@ the previous size's model, as refits are in a training run; the first size from 
   interleaved with SAC's (``sac_step_ms``) and with no refit inside the window;
 * ``ratio_all_in = (step_ms + (refit_s * 1000 + rollouts_ms) / model_train_freq) / sac_step_ms``.
 
-Contenders: ``eager`` and ``compiled`` (``compile_updates=True``, the same agent reloaded). Writes
+Contenders: ``eager`` and ``compiled`` (``compile_updates=True``, the same agent reloaded), with MBPO's refit
+rule, and ``compiled_flat<S>``: the compiled step with the flat refit (``model_fit_steps=S``, ``--flat-steps``),
+timed on the same buffer right after MBPO's refit. Writes
 ``benchmarks/results/speed_scale_Hopper-v5.csv`` (one row per size and contender, medians over repeats), a PNG of
 the cost against the buffer size and a machine file.
 """
@@ -91,7 +93,9 @@ def measure(pomp: POMP, sac: SAC, window: int, repeats: int) -> tuple[float, flo
     return statistics.median(pomp_steps), statistics.median(sac_steps)
 
 
-def run(sizes: list[int], buffer_path: Path, window: int, repeats: int, quick: bool, compiled: bool) -> list[dict]:
+def run(
+    sizes: list[int], buffer_path: Path, window: int, repeats: int, quick: bool, compiled: bool, flat_steps: int = 0
+) -> list[dict]:
     source = load_transitions(buffer_path)
     if source.size() < max(sizes):
         raise ValueError(f"{buffer_path} holds {source.size()} transitions, fewer than the largest size {max(sizes)}.")
@@ -110,19 +114,29 @@ def run(sizes: list[int], buffer_path: Path, window: int, repeats: int, quick: b
         pomp._setup_learn(1, reset_num_timesteps=False)  # an env and a logger for the refit's records
         pomp.train_dynamics()  # warm from the previous size (the first from scratch): a run's refit
         refit_s, epochs, rollouts_ms = timed_refit(pomp)
+        refits = {"mbpo": (refit_s, epochs)}
+        if flat_steps:
+            trainer = pomp.policy.dynamics_trainer
+            trainer.steps_per_fit = flat_steps  # model_fit_steps: the same refit on the same buffer, flat
+            flat_s, flat_epochs, _ = timed_refit(pomp)
+            trainer.steps_per_fit = None
+            refits["flat"] = (flat_s, flat_epochs)
         contenders = {"eager": pomp}
         if compiled:
             contenders["compiled"] = compiled_copy(pomp, ENV_ID)
         for name, agent in contenders.items():
             step_ms, sac_ms = measure(agent, sac, window, repeats)
-            all_in = step_ms + (refit_s * 1000 + rollouts_ms) / pomp.model_train_freq
-            row = dict(
-                buffer=size, contender=name, step_ms=round(step_ms, 2), sac_step_ms=round(sac_ms, 2),
-                ratio_all_in=round(all_in / sac_ms, 2), refit_s=round(refit_s, 2), refit_epochs=epochs,
-                rollouts_ms=round(rollouts_ms, 1),
-            )  # fmt: skip
-            rows.append(row)
-            print(row, flush=True)
+            for rule, (seconds, n_epochs) in refits.items():
+                if rule == "flat" and name != "compiled":
+                    continue
+                all_in = step_ms + (seconds * 1000 + rollouts_ms) / pomp.model_train_freq
+                row = dict(
+                    buffer=size, contender=name if rule == "mbpo" else f"{name}_flat{flat_steps}",
+                    step_ms=round(step_ms, 2), sac_step_ms=round(sac_ms, 2), ratio_all_in=round(all_in / sac_ms, 2),
+                    refit_s=round(seconds, 2), refit_epochs=n_epochs, rollouts_ms=round(rollouts_ms, 1),
+                )  # fmt: skip
+                rows.append(row)
+                print(row, flush=True)
     return rows
 
 
@@ -153,13 +167,16 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="a small model and planner: a smoke run")
     parser.add_argument("--no-compiled", action="store_true")
+    parser.add_argument(
+        "--flat-steps", type=int, default=250, help="also the compiled step with flat refits (model_fit_steps); 0: off"
+    )
     parser.add_argument("--tag", default="")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     np.set_printoptions(precision=3)
     write_machine_info(f"speed_scale{args.tag}")
     sizes = [int(s) for s in args.sizes.split(",")]
-    rows = run(sizes, args.buffer, args.window, args.repeats, args.quick, not args.no_compiled)
+    rows = run(sizes, args.buffer, args.window, args.repeats, args.quick, not args.no_compiled, args.flat_steps)
     out = RESULTS / f"speed_scale_{ENV_ID}{args.tag}.csv"
     with out.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
