@@ -40,8 +40,12 @@ def machine_info() -> dict[str, str]:
             commit += "+uncommitted"
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
+    gpu = "none"
+    if torch.cuda.is_available():
+        gpu = f"{torch.cuda.get_device_name(0)} (CUDA {torch.version.cuda}, {torch.cuda.device_count()} device(s))"
     return {
         "cpu": cpu,
+        "gpu": gpu,
         "cores": str(os.cpu_count()),
         "torch_threads": str(torch.get_num_threads()),
         "python": platform.python_version(),
@@ -57,12 +61,22 @@ def write_machine_info(name: str) -> Path:
     return path
 
 
+def synchronize() -> None:
+    """Wait for the CUDA device's queued work, if CUDA is in use in this process (a no-op on CPU)."""
+    import torch
+
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 def median_ms(fn: Callable[[], Any], n: int) -> float:
-    """Median wall time of ``n`` calls of ``fn`` in ms, after one warm-up call."""
+    """Median wall time of ``n`` calls of ``fn`` in ms, after one warm-up call (each call's CUDA work included)."""
     fn()
+    synchronize()
     samples = []
     for _ in range(n):
         start = time.perf_counter()
         fn()
+        synchronize()
         samples.append(time.perf_counter() - start)
     return 1000 * statistics.median(samples)

@@ -2,6 +2,7 @@
 
     python benchmarks/speed.py                      # Hopper-v5, 5 repeats
     python -m benchmarks.speed --repeats 3 --threads 2
+    python -m benchmarks.speed --device cuda --real-transitions 5000 --repeats 3   # on a GPU (gpu_check.sh)
 
 Measures, in the same process and interleaved (so machine noise hits both alike):
 * SAC: wall time of one env step of ``learn`` (collection + one gradient step), median over windows;
@@ -10,6 +11,9 @@ Measures, in the same process and interleaved (so machine noise hits both alike)
 * the ensemble refit time on 20k real transitions (from scratch and warm-started);
 * POMP with ``compile_updates=True`` (torch.compile'd losses), started from the same saved agent and replay
   buffer as the eager POMP and timed in the same interleaved windows (``--no-compiled`` skips it).
+Both agents run on ``--device`` (``auto``: CUDA if available); on CUDA every timed call ends with a device
+synchronisation (``benchmarks.common.median_ms``). ``--rollout-batch-size`` shrinks the model rollouts of each
+refit (100k, the paper's) and ``--model-max-epochs`` caps the refits' epochs, for quick runs.
 Writes ``benchmarks/results/speed_<env>.csv`` and ``.png`` and prints a table with the POMP/SAC ratio.
 """
 
@@ -20,6 +24,7 @@ import csv
 import statistics
 import tempfile
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -27,7 +32,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-from benchmarks.common import RESULTS, median_ms, write_machine_info
+from benchmarks.common import RESULTS, median_ms, synchronize, write_machine_info
 from sb3_pomp import POMP
 
 
@@ -40,6 +45,7 @@ class StepTimer(BaseCallback):
         self._last = None
 
     def _on_step(self) -> bool:
+        synchronize()  # the step's queued CUDA work belongs to this step
         now = time.perf_counter()
         if self._last is not None:
             self.times.append(now - self._last)
@@ -94,11 +100,11 @@ def pomp_breakdown(model: POMP, n: int, with_model_work: bool = True) -> dict[st
 
 
 def compiled_copy(pomp: POMP, env_id: str) -> POMP:
-    """The same agent and replay buffer (saved and reloaded) training with ``compile_updates=True``."""
+    """The same agent and replay buffer (saved and reloaded, on its device) training with ``compile_updates=True``."""
     with tempfile.TemporaryDirectory() as folder:
         pomp.save(f"{folder}/agent.zip")
         pomp.save_replay_buffer(f"{folder}/buffer.pkl")
-        compiled = POMP.load(f"{folder}/agent.zip", env=gym.make(env_id), compile_updates=True)
+        compiled = POMP.load(f"{folder}/agent.zip", env=gym.make(env_id), device=pomp.device, compile_updates=True)
         compiled.load_replay_buffer(f"{folder}/buffer.pkl")
     start = time.perf_counter()
     compiled.learn(5, reset_num_timesteps=False)
@@ -112,6 +118,14 @@ def end_to_end(model, steps: int) -> float:
     return 1000 * statistics.median(timer.times)
 
 
+def write_rows(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v5")
@@ -121,6 +135,9 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=100, help="env steps of learn() timed per repeat")
     parser.add_argument("--tag", default="", help="suffix of the result file names (e.g. _1thread)")
     parser.add_argument("--no-compiled", action="store_true", help="skip POMP with compile_updates=True")
+    parser.add_argument("--device", default="auto", help="device of both agents (auto: CUDA if available)")
+    parser.add_argument("--rollout-batch-size", type=int, default=100_000, help="POMP's model rollouts per refit")
+    parser.add_argument("--model-max-epochs", type=int, default=None, help="cap on epochs per refit (quick runs)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     write_machine_info(f"speed{args.tag}")
@@ -128,8 +145,12 @@ def main() -> None:
     n_real = args.real_transitions
     # Paper settings for Hopper: N_p=10, H=3, ensemble 7 / 5 elites, 4x200 model, batch 256, model every 250
     # steps, 100k rollouts of length 1 (the schedule starts at 1), planner off.
-    pomp = POMP("MlpPolicy", args.env, horizon=3, n_policy_updates=10, learning_starts=n_real, planner=None, seed=0)
-    sac = SAC("MlpPolicy", args.env, learning_starts=n_real, seed=0)
+    pomp = POMP(
+        "MlpPolicy", args.env, horizon=3, n_policy_updates=10, learning_starts=n_real, planner=None, seed=0,
+        rollout_batch_size=args.rollout_batch_size, model_max_epochs=args.model_max_epochs, device=args.device,
+    )  # fmt: skip
+    sac = SAC("MlpPolicy", args.env, learning_starts=n_real, seed=0, device=args.device)
+    print(f"device: POMP {pomp.device}, SAC {sac.device}", flush=True)
     start = time.perf_counter()
     pomp.learn(n_real + 1)  # random warm-up, then the first fit from scratch on n_real transitions
     first_fit = time.perf_counter() - start
@@ -167,6 +188,7 @@ def main() -> None:
             compiled_row["compiled_ratio_all_in"] = (compiled_row["compiled_pomp_step_ms"] + amortised) / sac_step
         row.update(compiled_row)
         rows.append(row)
+        write_rows(RESULTS / f"speed_{args.env}{args.tag}.csv", rows)  # after every repeat: a cut-off run keeps them
         print(
             f"repeat {r}: SAC {sac_step:.1f} ms/step, POMP {pomp_step:.1f} ms/step, ratio {row['ratio']:.1f}x, "
             f"refit {parts['_refit_s']:.1f} s ({parts['_refit_epochs']} epochs)"
@@ -179,11 +201,6 @@ def main() -> None:
         )
 
     keys = list(rows[0])
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    with (RESULTS / f"speed_{args.env}{args.tag}.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(rows)
     med = {k: statistics.median(r[k] for r in rows) for k in keys if k != "repeat"}
     breakdown = [
         "critic updates",
@@ -192,7 +209,7 @@ def main() -> None:
         "model rollouts (amortised)",
         "action selection",
     ]
-    print(f"\n{args.env}, {args.repeats} repeats, medians ({args.threads} torch threads):")
+    print(f"\n{args.env} on {pomp.device}, {args.repeats} repeats, medians ({args.threads} torch threads):")
     print(f"{'SB3 SAC env step':34s} {med['sac_step_ms']:8.1f} ms")
     print(f"{'POMP env step (end to end)':34s} {med['pomp_step_ms']:8.1f} ms")
     print(f"{'ratio POMP / SAC':34s} {statistics.median(r['ratio'] for r in rows):8.1f} x")

@@ -11,6 +11,11 @@ function is never substituted silently.
 Inference graphs (no autograd outside the compiled function, as in D3P's planning) can also go through
 :class:`SharedSubexpressions`, which computes repeated identical pure ops once: inductor merges them only in
 the graphs AOTAutograd partitions for a backward pass, not in inference graphs.
+
+A compile ``mode`` (``torch.compile``'s: ``"reduce-overhead"`` replays the compiled graphs as CUDA graphs on a
+CUDA device) is applied through inductor's options of that mode (``torch._inductor.list_mode_options``), merged
+with the options above (``torch.compile`` takes a mode or options, not both). CUDA graphs apply only on CUDA;
+on CPU inductor skips them and the mode compiles as the default one.
 """
 
 from __future__ import annotations
@@ -79,6 +84,31 @@ def _cse_key(value: Any) -> Any:
     return (type(value).__name__, repr(value))
 
 
+def compile_modes() -> tuple[str, ...]:
+    """The ``torch.compile`` modes this torch knows (``"default"``, ``"reduce-overhead"``, ``"max-autotune"``, ...)."""
+    from torch._inductor import list_mode_options
+
+    return tuple(list_mode_options())
+
+
+def mode_options(mode: str | None) -> dict[str, Any]:
+    """
+    Inductor's options of a ``torch.compile`` mode.
+
+    :param mode: A mode of :func:`compile_modes`, or ``None`` (the default mode: no options).
+    :return: The options the mode sets (e.g. ``{"triton.cudagraphs": True}`` for ``"reduce-overhead"``).
+    :raises ValueError: For a mode this torch does not know.
+    """
+    if mode is None:
+        return {}
+    modes = compile_modes()
+    if mode not in modes:
+        raise ValueError(f"unknown torch.compile mode {mode!r}; choose one of {modes} (or None)")
+    from torch._inductor import list_mode_options
+
+    return dict(list_mode_options(mode))
+
+
 class CompiledFunction:
     """
     A function compiled with ``torch.compile`` on first call, with an error a user can act on if the compiler
@@ -93,6 +123,10 @@ class CompiledFunction:
     :param first_call_note: Logged (info) at the first call, after ``"<owner>: compiling the <name>"``.
     :param shared_subexpressions: Merge repeated pure ops of the compiled graphs (:class:`SharedSubexpressions`;
         for functions that run without autograd).
+    :param mode: ``torch.compile``'s mode (:func:`mode_options`; ``None``: the default). With
+        ``"reduce-overhead"`` or ``"max-autotune"`` the graphs run as CUDA graphs on CUDA (:attr:`cudagraphs`):
+        the caller marks each new step (``torch.compiler.cudagraph_mark_step_begin``) and copies the outputs it
+        keeps past the next step.
     """
 
     def __init__(
@@ -103,12 +137,16 @@ class CompiledFunction:
         remedy: str,
         first_call_note: str = "",
         shared_subexpressions: bool = False,
+        mode: str | None = None,
     ) -> None:
         self.name = name
         self.owner = owner
         self.remedy = remedy
         self.first_call_note = first_call_note
-        options: dict[str, Any] = dict(INDUCTOR_OPTIONS)
+        options: dict[str, Any] = {**INDUCTOR_OPTIONS, **mode_options(mode)}
+        self.mode = mode
+        #: Whether the mode replays the compiled graphs as CUDA graphs (on a CUDA device).
+        self.cudagraphs = bool(options.get("triton.cudagraphs", False))
         if shared_subexpressions:
             options["post_grad_custom_post_pass"] = SharedSubexpressions()
         self._compiled = th.compile(fn, options=options)

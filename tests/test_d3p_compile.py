@@ -19,7 +19,7 @@ from sb3_pomp.planning import (
 )
 from sb3_pomp.planning.d3p import BackwardPass
 from sb3_pomp.planning.lq import make_lq
-from sb3_pomp.torch_compile import SharedSubexpressions
+from sb3_pomp.torch_compile import CompiledFunction, SharedSubexpressions, compile_modes, mode_options
 
 torch.set_num_threads(1)
 
@@ -282,3 +282,31 @@ def test_shared_subexpressions_merges_pure_repeats_only() -> None:
     targets = [str(node.target) for node in graph.nodes if node.op == "call_function"]
     assert targets.count("aten.sin.default") == 1 and targets.count("aten.mul.Tensor") == 1
     assert targets.count("aten.rand_like.default") == 2 and targets.count("aten.cos.default") == 1
+
+
+def test_compile_mode_is_validated_and_reaches_the_units() -> None:
+    """``compile_mode`` (torch.compile's mode, e.g. CUDA graphs) needs ``compile=True`` and a mode torch knows."""
+    assert {"default", "reduce-overhead", "max-autotune"} <= set(compile_modes())
+    assert mode_options(None) == {} and mode_options("reduce-overhead") == {"triton.cudagraphs": True}
+    with pytest.raises(ValueError, match="needs compile=True"):
+        D3PPlanner(compile_mode="reduce-overhead")
+    with pytest.raises(ValueError, match="unknown torch.compile mode 'fast'"):
+        D3PPlanner(compile=True, compile_mode="fast")
+    planner = D3PPlanner(compile=True, compile_mode="reduce-overhead")
+    assert planner._cudagraphs and planner.compile_mode == "reduce-overhead"
+    assert all(unit.cudagraphs and unit.mode == "reduce-overhead" for unit in planner._units.values())
+    assert not D3PPlanner(compile=True)._cudagraphs
+    assert not D3PPlanner(compile=True, compile_mode="max-autotune-no-cudagraphs")._cudagraphs
+
+
+def _scaled_sines(x: Tensor) -> Tensor:
+    return (x.sin() * 1.5 + x.cos().square()).sum(-1)
+
+
+def test_compiled_function_with_a_cuda_graphs_mode_runs_on_cpu() -> None:
+    """The mode's options merge with the eager-random-stream options; on CPU inductor skips the CUDA graphs."""
+    fn = CompiledFunction(_scaled_sines, "test function", "test", "no remedy", mode="reduce-overhead")
+    assert fn.cudagraphs and fn.mode == "reduce-overhead"
+    x = torch.randn(4, 5, generator=torch.Generator().manual_seed(0))
+    for _ in range(2):
+        torch.testing.assert_close(fn(x), _scaled_sines(x), rtol=1e-6, atol=1e-6)

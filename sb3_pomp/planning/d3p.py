@@ -29,6 +29,7 @@ Dynamo can capture, so that ``compile=True`` turns a whole D3P iteration into on
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,7 +47,7 @@ from sb3_pomp.planning.base import (
     select_plan,
 )
 from sb3_pomp.planning.problem import PlanningProblem, Trajectory
-from sb3_pomp.torch_compile import CompiledFunction
+from sb3_pomp.torch_compile import CompiledFunction, mode_options
 
 VALUE_GRADIENTS = ("backprop", "paper")
 #: Where the backward pass's per-step vector-Jacobian products come from (see the module docstring).
@@ -354,6 +355,11 @@ class D3PPlanner(BasePlanner):
         first calls compile (the parallel search: the start, a middle and a last iteration; a new batch size or
         problem structure compiles again); a random initial plan and the final selection stay eager. A failing
         compiler stack raises a ``RuntimeError`` that names ``compile=False``.
+    :param compile_mode: ``torch.compile``'s mode of the compiled units (needs ``compile=True``; ``None``: the
+        default mode). ``"reduce-overhead"`` replays them as CUDA graphs on a CUDA device (the launch overhead
+        of the iteration's many small kernels goes; the first calls of each shape warm up and record). Each
+        ``plan`` call is then one CUDA-graph step (``torch.compiler.cudagraph_mark_step_begin``) and returns
+        copies, so results stay valid after later calls. On CPU the mode compiles as the default one.
     """
 
     def __init__(
@@ -378,6 +384,7 @@ class D3PPlanner(BasePlanner):
         never_worse: bool = True,
         backward: str | None = None,
         compile: bool = False,
+        compile_mode: str | None = None,
     ) -> None:
         super().__init__(horizon=horizon, budget=budget, never_worse=never_worse)
         backward = ("func" if compile else "autograd") if backward is None else backward
@@ -385,6 +392,9 @@ class D3PPlanner(BasePlanner):
             raise ValueError(f"backward must be one of {BACKWARD_MODES}, got {backward!r}")
         if compile and backward != "func":
             raise ValueError("compile=True needs backward='func' (Dynamo cannot capture torch.autograd.grad)")
+        if compile_mode is not None and not compile:
+            raise ValueError(f"compile_mode={compile_mode!r} needs compile=True")
+        mode_options(compile_mode)  # an unknown mode fails here, not at the first plan
         if value_gradient not in VALUE_GRADIENTS:
             raise ValueError(f"value_gradient must be one of {VALUE_GRADIENTS}, got {value_gradient!r}")
         if init not in ("policy", "random"):
@@ -415,6 +425,7 @@ class D3PPlanner(BasePlanner):
         self.reg = float(reg)
         self.backward = backward
         self.compile = bool(compile)
+        self.compile_mode = compile_mode
         self.n_iterations = int(n_iterations) if budget is None else self._iterations_for_budget(budget)
         # The units that compile=True compiles, each called as unit(planner, ...): the start (initial rollout of the
         # proposal and first backward pass; with a random initial plan, drawn from the generator, it stays eager)
@@ -433,9 +444,11 @@ class D3PPlanner(BasePlanner):
             }
             remedy = "Pass compile=False to plan in eager mode (the same plans, slower decisions)."
             self._units = {
-                key: CompiledFunction(fn, names[key], _OWNER, remedy, shared_subexpressions=True)
+                key: CompiledFunction(fn, names[key], _OWNER, remedy, shared_subexpressions=True, mode=compile_mode)
                 for key, fn in self._units.items()
             }
+        #: Whether the compiled units replay as CUDA graphs (on a CUDA device).
+        self._cudagraphs = any(isinstance(unit, CompiledFunction) and unit.cudagraphs for unit in self._units.values())
 
     @property
     def needs_grad(self) -> bool:  # type: ignore[override]
@@ -526,6 +539,26 @@ class D3PPlanner(BasePlanner):
     def _plan(
         self, obs: Tensor, problem: PlanningProblem, deterministic: bool, generator: torch.Generator | None
     ) -> PlanOutcome:
+        if not (self._cudagraphs and obs.is_cuda):
+            return self._search(obs, problem, deterministic, generator)
+        # One CUDA-graph step per call: the units' outputs live in the graphs' memory until the next step
+        # replays them, so the outcome is copied out (a few small tensors).
+        torch.compiler.cudagraph_mark_step_begin()
+        outcome = self._search(obs, problem, deterministic, generator)
+        return dataclasses.replace(
+            outcome,
+            actions=outcome.actions.clone(),
+            objective=outcome.objective.clone(),
+            initial_objective=outcome.initial_objective.clone(),
+            fallback_actions=outcome.fallback_actions.clone(),
+            nonfinite=outcome.nonfinite.clone(),
+            diagnostics={key: value.clone() for key, value in outcome.diagnostics.items()},
+        )
+
+    def _search(
+        self, obs: Tensor, problem: PlanningProblem, deterministic: bool, generator: torch.Generator | None
+    ) -> PlanOutcome:
+        """The search of :meth:`_plan` (the parallel or the line search after the start)."""
         obs = obs.detach()
         # The parallel search's copies are identical before the first iteration: they share one backward pass.
         n_copies = self.n_step_sizes if self.search == "parallel" and self.n_iterations > 0 else 0
