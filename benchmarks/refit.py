@@ -2,8 +2,10 @@
 The ensemble refit rule (issue 13): MBPO's epochs over the whole buffer (the default) against a fixed budget of
 gradient steps per refit (``POMP(model_fit_steps=...)``), on the same real Hopper-v5 transitions.
 
-    python -m benchmarks.refit                                   # 20k/50k/100k, 6 refits each, flat 250 and 500
-    python -m benchmarks.refit --sizes 3000 --refits 2 --steps 50 --quick   # a smoke run
+    python -m benchmarks.refit                     # 20k/50k/100k, 6 refits each: MBPO's rule, flat 250 and 500
+    python -m benchmarks.refit --chain 250         # a whole run's refits under the flat rule (another process)
+    python -m benchmarks.refit --report            # summary and PNG of the rows so far
+    python -m benchmarks.refit --sizes 6000,7000 --refits 2 --steps 50 --quick --tag _smoke   # a smoke run
 
 Protocol, for each buffer size ``C`` (increasing; the transitions are the SAC study run's, from a saved SB3 replay
 buffer, ``--buffer``, never regenerated):
@@ -17,7 +19,11 @@ buffer, ``--buffer``, never regenerated):
    elites by) is compared on the same data. ``future_mse``: the elites' mean prediction on the next 5000
    transitions of the run (never trained on by any arm), per dimension scaled by those targets' std.
 
-Writes ``benchmarks/results/refit_Hopper-v5.csv`` (one row per size, arm and refit) and ``_summary.csv`` (per size
+4. ``run_flat_<S>`` (``--chain S``, its own process): the model of a whole run under the flat rule, MBPO's rule
+   on the first 5000 transitions and a flat refit every 250 from there, scored at the same refits and seeds.
+
+Each finished refit is appended to ``benchmarks/results/refit_Hopper-v5.csv`` at once and the start models are
+kept in the checkpoints folder, so a stopped run resumes (complete arms are skipped). ``_summary.csv`` (per size
 and arm: medians over the refits and the ratios to ``mbpo``), a PNG and a machine file. Timings are wall seconds
 on the threads given; compare them only within one run.
 """
@@ -86,66 +92,113 @@ def future_mse(ensemble: ProbabilisticEnsemble, data: TransitionBatch, start: in
     return float((((predicted - target) / target.std(dim=0).clamp_min(1e-6)) ** 2).mean())
 
 
-def run(args: argparse.Namespace) -> list[dict[str, Any]]:
-    data = load_data(args.buffer)
-    sizes = sorted(int(s) for s in args.sizes.split(","))
-    if len(data.observations) < sizes[-1] + N_FUTURE:
-        raise ValueError(
-            f"{args.buffer} holds {len(data.observations)} transitions, fewer than {sizes[-1] + N_FUTURE}."
-        )
-    yml = pomp_hyperparams(ENV_ID)
-    settings = {k: yml[k] for k in ("n_ensemble", "n_elites") if k in yml}
-    settings.update(QUICK if args.quick else {})
+def checkpoint(name: str) -> Path:
+    """A saved model and Adam state of this benchmark (the name ends with the results file's stem)."""
+    return RESULTS / "checkpoints" / f"refit_{name}.pt"
+
+
+def save_trainer(trainer: EnsembleTrainer, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    th.save({"model": trainer.ensemble.state_dict(), "optimizer": trainer.optimizer.state_dict()}, path)
+
+
+def load_trainer(trainer: EnsembleTrainer, path: Path) -> bool:
+    """Restore a saved model and Adam state into ``trainer`` (False if there is none)."""
+    if not path.exists():
+        return False
+    state = th.load(path, weights_only=False)
+    trainer.ensemble.load_state_dict(state["model"])
+    trainer.optimizer.load_state_dict(state["optimizer"])
+    return True
+
+
+def append_row(path: Path, row: dict[str, Any]) -> None:
+    """One finished refit, appended at once (a stopped run keeps it; a restart skips what is there)."""
+    new_file = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        if new_file:
+            writer.writeheader()
+        writer.writerow(row)
+    print(row, flush=True)
+
+
+def done_rows(path: Path) -> set[tuple[int, str, int]]:
+    if not path.exists():
+        return set()
+    return {(int(r["size"]), r["arm"], int(r["refit"])) for r in csv.DictReader(path.open())}
+
+
+def refit_row(size: int, arm: str, k: int, n: int, seconds: float, info: Any, ensemble: Any, data: Any) -> dict:
+    return dict(
+        size=size, arm=arm, refit=k, n_transitions=n, seconds=round(seconds, 2), gradient_steps=info.gradient_steps,
+        epochs=info.epochs, holdout_mse=round(info.holdout_mse, 5), future_mse=round(future_mse(ensemble, data, n), 5),
+    )  # fmt: skip
+
+
+def run_windows(
+    data: TransitionBatch, settings: dict[str, Any], sizes: list[int], refits: int, steps: list[int], out: Path
+) -> None:
+    """Every window arm at every size (see the module docstring); arms already complete in ``out`` are skipped,
+    and the start models are kept in the checkpoints folder, so a stopped run goes on where it was."""
     agent = POMP("MlpPolicy", ENV_ID, seed=0, **settings)  # the ensemble and trainer a study run builds
     start = agent.policy.dynamics_trainer
-    arms: dict[str, int | None] = {"mbpo": None, **{f"flat_{s}": int(s) for s in args.steps.split(",")}}
-    rows: list[dict[str, Any]] = []
+    arms: dict[str, int | None] = {"mbpo": None, **{f"flat_{s}": s for s in steps}}
+    done = done_rows(out)
     for size in sizes:
-        n0 = size - args.refits * REFIT_EVERY
-        info = start.fit(*first(data, n0), generator=th.Generator().manual_seed(n0))
-        print(f"start model at {n0}: {info.epochs} epochs, {info.seconds:.1f} s, holdout mse {info.holdout_mse:.4f}")
-        for arm, steps in arms.items():
-            trainer = arm_trainer(start, steps)
-            for k in range(1, args.refits + 1):
+        n0 = size - refits * REFIT_EVERY
+        if load_trainer(start, checkpoint(f"start_{n0}{out.stem}")):
+            print(f"start model at {n0}: loaded")
+        else:
+            info = start.fit(*first(data, n0), generator=th.Generator().manual_seed(n0))
+            save_trainer(start, checkpoint(f"start_{n0}{out.stem}"))
+            print(
+                f"start model at {n0}: {info.epochs} epochs, {info.seconds:.1f} s, holdout mse {info.holdout_mse:.4f}"
+            )
+        for arm, arm_steps in arms.items():
+            if all((size, arm, k) in done for k in range(1, refits + 1)):
+                continue
+            trainer = arm_trainer(start, arm_steps)
+            for k in range(1, refits + 1):
                 n = n0 + k * REFIT_EVERY
                 t0 = time.perf_counter()
                 info = trainer.fit(*first(data, n), generator=th.Generator().manual_seed(n))
-                row = dict(
-                    size=size, arm=arm, refit=k, n_transitions=n, seconds=round(time.perf_counter() - t0, 2),
-                    gradient_steps=info.gradient_steps, epochs=info.epochs, holdout_mse=round(info.holdout_mse, 5),
-                    future_mse=round(future_mse(trainer.ensemble, data, n), 5),
-                )  # fmt: skip
-                rows.append(row)
-                print(row, flush=True)
-    if args.chain:
-        rows += run_chain(data, settings, sizes, args.refits, int(args.chain))
-    return rows
+                row = refit_row(size, arm, k, n, time.perf_counter() - t0, info, trainer.ensemble, data)
+                if (size, arm, k) not in done:
+                    append_row(out, row)
 
 
 def run_chain(
-    data: TransitionBatch, settings: dict[str, Any], sizes: list[int], refits: int, steps: int
-) -> list[dict[str, Any]]:
+    data: TransitionBatch, settings: dict[str, Any], sizes: list[int], refits: int, steps: int, out: Path
+) -> None:
     """
     The arm ``run_flat_<steps>``: a run's model under the flat rule from its first fit on (MBPO's rule on the
     first 5000 transitions, then a flat refit every 250), recorded at the same refits (same transitions, same
-    seeds, so the same holdout splits) as the window arms.
+    seeds, so the same holdout splits) as the window arms. Checkpointed at every recorded refit.
     """
     fresh = POMP("MlpPolicy", ENV_ID, seed=0, **settings).policy  # a new model, as at the start of a run
     trainer = EnsembleTrainer(fresh.dynamics, **{**fresh.dynamics_trainer.config(), "steps_per_fit": steps})
+    arm = f"run_flat_{steps}"
     recorded = {s - refits * REFIT_EVERY + k * REFIT_EVERY: (s, k) for s in sizes for k in range(1, refits + 1)}
-    rows = []
-    for n in range(5000, sizes[-1] + 1, REFIT_EVERY):
+    done = done_rows(out)
+    resume_at = max([n for n, (s, k) in recorded.items() if (s, arm, k) in done], default=0)
+    first_n = 5000
+    if resume_at and load_trainer(trainer, checkpoint(f"{arm}_{resume_at}{out.stem}")):
+        first_n = resume_at + REFIT_EVERY
+        print(f"{arm}: resumed after {resume_at}")
+    for n in range(first_n, sizes[-1] + 1, REFIT_EVERY):
         t0 = time.perf_counter()
         info = trainer.fit(*first(data, n), generator=th.Generator().manual_seed(n))
         if n in recorded:
             size, k = recorded[n]
-            row = dict(
-                size=size, arm=f"run_flat_{steps}", refit=k, n_transitions=n,
-                seconds=round(time.perf_counter() - t0, 2), gradient_steps=info.gradient_steps, epochs=info.epochs,
-                holdout_mse=round(info.holdout_mse, 5), future_mse=round(future_mse(trainer.ensemble, data, n), 5),
-            )  # fmt: skip
-            rows.append(row)
-            print(row, flush=True)
+            append_row(out, refit_row(size, arm, k, n, time.perf_counter() - t0, info, trainer.ensemble, data))
+            save_trainer(trainer, checkpoint(f"{arm}_{n}{out.stem}"))
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    rows = []
+    for r in csv.DictReader(path.open()):
+        rows.append({k: (v if k == "arm" else float(v)) for k, v in r.items()})
     return rows
 
 
@@ -158,7 +211,9 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             mine = [r for r in rows if r["size"] == size and r["arm"] == arm]
             medians[arm] = {k: statistics.median(r[k] for r in mine) for k in ("seconds", "holdout_mse", "future_mse")}
             medians[arm]["gradient_steps"] = statistics.median(r["gradient_steps"] for r in mine)
-        base = medians["mbpo"]
+        base = medians.get("mbpo")
+        if base is None:
+            continue
         for arm, m in medians.items():
             out.append(
                 dict(
@@ -209,8 +264,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="20000,50000,100000")
     parser.add_argument("--refits", type=int, default=6, help="refits per arm and size, 250 transitions apart")
-    parser.add_argument("--steps", default="250,500", help="steps_per_fit of the flat arms")
-    parser.add_argument("--chain", default="", help="also a whole run's refits under this steps_per_fit")
+    parser.add_argument("--steps", default="250,500", help="steps_per_fit of the flat window arms ('' for none)")
+    parser.add_argument("--chain", type=int, default=0, help="run only the arm run_flat_<chain>: a whole run's refits")
+    parser.add_argument("--report", action="store_true", help="only the summary, PNG of the rows there are")
     parser.add_argument("--buffer", type=Path, default=DEFAULT_BUFFER)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="a small ensemble: a smoke run")
@@ -218,16 +274,28 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     np.set_printoptions(precision=4)
-    write_machine_info(f"refit{args.tag}")
-    rows = run(args)
     out = RESULTS / f"refit_{ENV_ID}{args.tag}.csv"
-    write(rows, out)
+    if not args.report:
+        write_machine_info(f"refit{args.tag}{'_chain' if args.chain else ''}")
+        data = load_data(args.buffer)
+        sizes = sorted(int(s) for s in args.sizes.split(","))
+        if len(data.observations) < sizes[-1] + N_FUTURE:
+            raise ValueError(f"{args.buffer} holds {len(data.observations)} transitions, need {sizes[-1] + N_FUTURE}.")
+        yml = pomp_hyperparams(ENV_ID)
+        settings = {k: yml[k] for k in ("n_ensemble", "n_elites") if k in yml}
+        settings.update(QUICK if args.quick else {})
+        if args.chain:
+            run_chain(data, settings, sizes, args.refits, args.chain, out)
+        else:
+            steps = [int(s) for s in args.steps.split(",") if s]
+            run_windows(data, settings, sizes, args.refits, steps, out)
+    rows = read_rows(out)
     summary = summarise(rows)
     write(summary, out.with_name(f"{out.stem}_summary.csv"))
     plot(summary, out.with_suffix(".png"))
     for row in summary:
         print(row)
-    print(f"wrote {out}")
+    print(f"wrote {out.with_name(f'{out.stem}_summary.csv')}")
 
 
 if __name__ == "__main__":

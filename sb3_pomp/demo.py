@@ -37,6 +37,9 @@ def main() -> None:
     parser.add_argument("--env", default="InvertedPendulum-v5")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--learning-starts", type=int, default=500)
+    parser.add_argument("--updates", type=int, default=10, help="n_policy_updates: critic and actor updates per step")
+    parser.add_argument("--horizon", type=int, default=4, help="H of the MAAC loss and of the planner")
+    parser.add_argument("--fit-steps", type=int, default=None, help="model_fit_steps (flat refits); default MBPO's")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--eval-max-steps", type=int, default=300, help="episode cap during the evaluation")
@@ -48,6 +51,9 @@ def main() -> None:
         "MlpPolicy",
         args.env,
         learning_starts=args.learning_starts,
+        n_policy_updates=args.updates,
+        horizon=args.horizon,
+        model_fit_steps=args.fit_steps,
         rollout_batch_size=20_000,
         seed=args.seed,
         device=args.device,
