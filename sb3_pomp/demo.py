@@ -1,7 +1,12 @@
 """The main job: a short POMP training with a progress bar, then a planner-vs-policy evaluation.
 
 python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2000 steps (minutes on a CPU, see README.md)
-python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --save pomp_hopper.zip
+python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --net 256 256 --model-net 200 200 200 200 --save pomp_hopper.zip
+
+The demo trains POMP as the paper does (N_p = 10 updates per step, H = 4, a 7/5 ensemble refit every 250
+steps, D3P in the loop) with networks sized for a 4-dimensional task: 64 x 64 actor and critic, 4 x 64 ensemble
+members (``--net`` / ``--model-net``; the paper's 256 x 256 and 4 x 200 are ``hyperparams/pomp.yml``'s), which
+makes it about 3x faster than with the full-size networks (``docs/results.md``).
 """
 
 from __future__ import annotations
@@ -40,6 +45,12 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=10, help="n_policy_updates: critic and actor updates per step")
     parser.add_argument("--horizon", type=int, default=4, help="H of the MAAC loss and of the planner")
     parser.add_argument("--fit-steps", type=int, default=None, help="model_fit_steps (flat refits); default MBPO's")
+    parser.add_argument(
+        "--net", type=int, nargs="+", default=[64, 64], help="actor and critic hidden sizes (SAC's: 256 256)"
+    )
+    parser.add_argument(
+        "--model-net", type=int, nargs="+", default=[64] * 4, help="ensemble member hidden sizes (the paper's: 200 x 4)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--eval-max-steps", type=int, default=300, help="episode cap during the evaluation")
@@ -54,6 +65,8 @@ def main() -> None:
         n_policy_updates=args.updates,
         horizon=args.horizon,
         model_fit_steps=args.fit_steps,
+        policy_kwargs={"net_arch": args.net},
+        model_hidden_sizes=tuple(args.model_net),
         rollout_batch_size=20_000,
         seed=args.seed,
         device=args.device,

@@ -161,7 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--load-model", type=pathlib.Path, help="a PlannedAgent zip saved before (skips the fit)")
     parser.add_argument("--save-model", type=pathlib.Path, help="save the fitted PlannedAgent here")
     parser.add_argument("--planner", default="d3p")
-    parser.add_argument("--planner-kwargs", help='e.g. "dict(n_iterations=10, n_step_sizes=64, step_clip=0.025)"')
+    parser.add_argument(
+        "--planner-kwargs",
+        help='D3P: the paper\'s 10 x 64 x 0.025 by default; e.g. "dict(compile=True)" (faster decisions) or '
+        '"dict(n_iterations=3, n_step_sizes=4, step_clip=0.0833)" (the fast settings)',
+    )
     parser.add_argument(
         "--model-kwargs", help='ensemble and training arguments, e.g. "dict(n_members=7, max_epochs=50)"'
     )

@@ -30,7 +30,7 @@ from sb3_pomp.buffers import RealBufferView, TransitionBatch
 from sb3_pomp.decision_rule import AgentParts, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer, split_model_kwargs
-from sb3_pomp.planning import BasePlanner, PlanningProblem, PlanResult, make_planner
+from sb3_pomp.planning import D3P_PAPER_SETTINGS, BasePlanner, PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.losses import min_q
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
 
@@ -40,6 +40,16 @@ logger = logging.getLogger(__name__)
 MIN_TRANSITIONS = 1000
 #: Format version of :meth:`PlannedAgent.save` files.
 SAVE_FORMAT = 1
+
+#: D3P's settings in a :class:`PlannedAgent` unless ``planner_kwargs`` sets them: the paper's 10 iterations x 64
+#: step sizes x 0.025 clip. On fixed SAC policies with models fitted on their earlier data (docs/results.md,
+#: issue 12) they raised the real return of every policy, where the constructor's fast default (3 x 4 x 0.25/3,
+#: chosen on POMP's own agents, whose model is fitted on the policy's latest data) lowered the best one's by 800.
+PLANNED_D3P_DEFAULTS: dict[str, Any] = dict(D3P_PAPER_SETTINGS)
+
+#: What D3P ran with in files saved before :data:`PLANNED_D3P_DEFAULTS` (the constructor's defaults then), for
+#: the keys their ``planner_kwargs`` did not set: an old file plans as it did.
+_D3P_DEFAULTS_BEFORE = {"n_iterations": 3, "n_step_sizes": 4, "step_clip": 0.25 / 3}
 #: The ensemble's constructor arguments saved with its state dict (its trainer's go under ``"trainer"``).
 _ENSEMBLE_FIELDS = ("obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes")
 
@@ -61,6 +71,19 @@ def _agent_kind(agent: BaseAlgorithm) -> str:
             raise ValueError("PlannedAgent: gSDE actors (use_sde=True) are not supported; train with use_sde=False.")
         return "gaussian"
     return "deterministic"
+
+
+def _default_planner_kwargs(agent: BaseAlgorithm, planner: str) -> dict[str, Any]:
+    """
+    The planner's settings where ``planner_kwargs`` does not set them: a POMP agent's own (with the same
+    planner, so that the wrapper plans as its ``predict`` does, on a model refit on its own latest data), else
+    for D3P the paper's (:data:`PLANNED_D3P_DEFAULTS`), else the planner's constructor defaults.
+    """
+    own_planner, own_kwargs = getattr(agent, "planner", None), getattr(agent, "planner_kwargs", None)
+    if own_planner == planner and isinstance(own_kwargs, dict):  # POMP
+        _, kwargs = DecisionSettings.split(own_kwargs)
+        return {k: v for k, v in kwargs.items() if k != "horizon"}
+    return dict(PLANNED_D3P_DEFAULTS) if planner == "d3p" else {}
 
 
 def _check_spaces(agent: BaseAlgorithm) -> None:
@@ -130,7 +153,12 @@ class PlannedAgent:
         agent's own ensemble, or fits a new one on ``transitions`` (default: the agent's replay buffer).
     :param planner: Planner name (``"d3p"``, ``"cem"``, ``"mppi"``, ``"gradient"``, ``"random_shooting"``).
     :param planner_kwargs: Passed to the planner (e.g. ``n_iterations``, ``n_step_sizes``,
-        ``max_improvement``, ``budget``); ``horizon`` defaults to ``horizon``.
+        ``max_improvement``, ``budget``, ``compile``); ``horizon`` defaults to ``horizon``. For D3P the keys it
+        does not set take the paper's settings (:data:`PLANNED_D3P_DEFAULTS`: 10 iterations x 64 step sizes x
+        0.025 clip), not the constructor's faster default: on a fixed agent whose model may be off the policy's
+        data they are much safer (``docs/results.md``). A POMP agent's own planner settings come first (the
+        wrapper plans as its ``predict``). Pass ``dict(n_iterations=3, n_step_sizes=4,
+        step_clip=0.25 / 3)`` for the fast settings, ``compile=True`` for 1.7-2.4x faster decisions.
     :param model_kwargs: :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` arguments for a fitted model
         (``n_members``, ``n_elites``, ``hidden_sizes``) and :class:`~sb3_pomp.model_trainer.EnsembleTrainer`
         arguments for its fits (``max_epochs``, ``learning_rate``, ...), mixed.
@@ -188,7 +216,7 @@ class PlannedAgent:
         self.action_dim = int(agent.action_space.shape[0])
         self.horizon = int(horizon if horizon is not None else getattr(agent, "horizon", 3))
         self.planner_name = planner
-        self.planner_kwargs = dict(planner_kwargs or {})
+        self.planner_kwargs = {**_default_planner_kwargs(agent, planner), **(planner_kwargs or {})}
         self.model_kwargs = dict(model_kwargs or {})
         self._ensemble_kwargs, self._trainer_kwargs = split_model_kwargs(
             {k: v for k, v in self.model_kwargs.items() if k not in ("obs_dim", "action_dim")}
@@ -460,6 +488,7 @@ class PlannedAgent:
             "agent_path": self.agent_path,
             "planner": self.planner_name,
             "planner_kwargs": self.planner_kwargs,
+            "planner_defaults": "paper",  # planner_kwargs are complete (files without this key: see load)
             "model_kwargs": self.model_kwargs,
             "horizon": self.horizon,
             "conservative_coef": self.conservative_coef,
@@ -551,6 +580,9 @@ class PlannedAgent:
             if key in settings
         }
         options["env"] = settings["env_id"]
+        if options.get("planner", "d3p") == "d3p" and "planner_defaults" not in settings:
+            # Saved before PLANNED_D3P_DEFAULTS: D3P as it ran then.
+            options["planner_kwargs"] = {**_D3P_DEFAULTS_BEFORE, **options.get("planner_kwargs", {})}
         options.update(kwargs)
         planned = cls(agent, ensemble.to(agent.device), **options)
         planned.agent_path = agent_path

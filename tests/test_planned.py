@@ -17,6 +17,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from sb3_pomp import POMP, PlannedAgent
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.plan import compare_returns, main, zoo_run_folder
+from sb3_pomp.planned import PLANNED_D3P_DEFAULTS
+from sb3_pomp.planning import D3P_PAPER_SETTINGS
 from sb3_pomp.termination import never_terminates
 
 ENV = "Hopper-v5"
@@ -114,6 +116,19 @@ def test_deterministic_actor_plans_without_conservative_term(caplog):
     assert problem.log_prob is None and problem.conservative_coef == 0.0
 
 
+def test_d3p_defaults_to_the_paper_settings_and_keeps_the_given_ones(sac_agent, tmp_path):
+    """On a fixed agent D3P runs the paper's 10 x 64 x 0.025 unless planner_kwargs says otherwise (issue 12's
+    study: the constructor's fast default lowered the best policy's real return); saved files keep them."""
+    planned = PlannedAgent(sac_agent, planner_kwargs=dict(step_clip=0.05), **FIT)
+    assert (planned.planner.n_iterations, planned.planner.n_step_sizes, planned.planner.step_clip) == (10, 64, 0.05)
+    assert PLANNED_D3P_DEFAULTS == D3P_PAPER_SETTINGS
+    planned.save(tmp_path / "paper")
+    again = PlannedAgent.load(tmp_path / "paper.zip")
+    assert (again.planner.n_iterations, again.planner.n_step_sizes, again.planner.step_clip) == (10, 64, 0.05)
+    cem = PlannedAgent(sac_agent, planner="cem", **FIT)
+    assert cem.planner_kwargs == {}
+
+
 def test_save_load_gives_the_same_actions(sac_agent, tmp_path):
     planned = PlannedAgent(sac_agent, planner_kwargs=dict(n_iterations=2), **FIT)
     obs = _states(sac_agent, 8).numpy()
@@ -183,6 +198,7 @@ def test_pomp_agent_plans_with_its_own_model_at_the_same_cost_as_its_predict(tin
     agent.learn(160)
     planned = PlannedAgent(agent, progress_bar=False)
     assert planned.dynamics is agent.policy.dynamics and planned.horizon == agent.horizon
+    assert planned.planner_kwargs == {}  # the agent's own planner settings (its constructor's defaults here)
     assert planned._trainer_for(planned.dynamics) is agent.policy.dynamics_trainer  # refits train the agent's model
     obs = _states(agent, 4).numpy()
     th.manual_seed(0)
@@ -190,6 +206,12 @@ def test_pomp_agent_plans_with_its_own_model_at_the_same_cost_as_its_predict(tin
     th.manual_seed(0)
     theirs, _ = agent.predict(obs, deterministic=True)
     np.testing.assert_allclose(mine, theirs, atol=1e-6)
+    # The agent's own planner settings (not the decision rule's) become the wrapper's; given ones win.
+    agent.set_planner("d3p", n_iterations=2, n_step_sizes=8, conservative_coef=0.2)
+    planned = PlannedAgent(agent, planner_kwargs=dict(n_step_sizes=4), progress_bar=False)
+    assert planned.planner_kwargs == dict(n_iterations=2, n_step_sizes=4)
+    agent.set_planner(None)
+    assert PlannedAgent(agent, progress_bar=False).planner_kwargs == PLANNED_D3P_DEFAULTS
 
 
 def test_errors_users_can_act_on(sac_agent, tmp_path):
