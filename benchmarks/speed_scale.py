@@ -94,7 +94,14 @@ def measure(pomp: POMP, sac: SAC, window: int, repeats: int) -> tuple[float, flo
 
 
 def run(
-    sizes: list[int], buffer_path: Path, window: int, repeats: int, quick: bool, compiled: bool, flat_steps: int = 0
+    sizes: list[int],
+    buffer_path: Path,
+    window: int,
+    repeats: int,
+    quick: bool,
+    compiled: bool,
+    flat_steps: int = 0,
+    out: Path | None = None,
 ) -> list[dict]:
     source = load_transitions(buffer_path)
     if source.size() < max(sizes):
@@ -137,7 +144,16 @@ def run(
                 )  # fmt: skip
                 rows.append(row)
                 print(row, flush=True)
+                if out is not None:
+                    write_csv(rows, out)  # after every row: a stopped run keeps what it measured
     return rows
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -176,12 +192,8 @@ def main() -> None:
     np.set_printoptions(precision=3)
     write_machine_info(f"speed_scale{args.tag}")
     sizes = [int(s) for s in args.sizes.split(",")]
-    rows = run(sizes, args.buffer, args.window, args.repeats, args.quick, not args.no_compiled, args.flat_steps)
     out = RESULTS / f"speed_scale_{ENV_ID}{args.tag}.csv"
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
+    rows = run(sizes, args.buffer, args.window, args.repeats, args.quick, not args.no_compiled, args.flat_steps, out)
     plot(rows, out.with_suffix(".png"))
     print(f"wrote {out}")
 
