@@ -120,8 +120,10 @@ class EnsembleTrainer:
     :param steps_per_fit: A fixed budget of gradient steps for every fit of an already fitted model, instead of
         MBPO's epochs over the whole data: each step trains every member on its own minibatch drawn uniformly
         from the whole training split, so a refit costs the same at 5k and at 100k transitions. The holdout is
-        checked every ``holdout_every`` steps (the best snapshot per member is kept, and ``max_epochs_since_update``
-        checks without improvement stop the fit early). The first fit of a fresh model always uses MBPO's rule.
+        checked every ``holdout_every`` steps: each member keeps its best snapshot (any improvement, not only
+        MBPO's ``improvement_threshold``: a small budget's gains add up over refits instead of being rolled back),
+        and ``max_epochs_since_update`` checks without a threshold improvement stop the fit early. The first fit
+        of a fresh model always uses MBPO's rule.
         ``None`` (default): MBPO's rule for every fit.
     :param holdout_every: Gradient steps between holdout checks with ``steps_per_fit``.
     :param weight_decays: One L2 coefficient per layer (hidden layers then output layer); ``None`` uses the
@@ -439,11 +441,16 @@ class EnsembleTrainer:
             if not bool(th.isfinite(hold_loss).all()):
                 self._recover_from_nonfinite(n_rounds, any_improved, best, optimizer_before, info)
                 break
-            improved = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8) > self.improvement_threshold
-            if bool(improved.any()):
+            gain = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8)
+            progress = gain > self.improvement_threshold  # MBPO's test, for the patience
+            # MBPO keeps a snapshot only on progress; a flat refit keeps every improvement, or a small budget's gains
+            # (each below the threshold) would be rolled back at every refit and the model would never learn on.
+            keep = gain > 0 if flat else progress
+            if bool(keep.any()):
                 any_improved = True
-                best_loss = th.where(improved, hold_loss, best_loss)
-                best = self._merge_snapshot(best, improved)
+                best_loss = th.where(keep, hold_loss, best_loss)
+                best = self._merge_snapshot(best, keep)
+            if bool(progress.any()):
                 epochs_since_update = 0
             else:
                 epochs_since_update += 1
