@@ -47,6 +47,9 @@ MODEL_SIZES = (10_000, 30_000, 100_000)
 COLUMNS = ["row", "policy_step", "policy_train_return", "model", "planner", "seed", "policy", "planned", "planner_s"]
 #: The paper's D3P (Table 1, Hopper): 10 iterations x 64 step sizes, clip 0.025, Delta_max 20.
 PAPER = dict(n_iterations=10, n_step_sizes=64, step_clip=0.025, max_improvement=20.0)
+#: D3P's constructor default, what every D3P row without its own settings ran with (``PlannedAgent`` itself now
+#: defaults to the paper's settings): rows that do not set a key get it from here, so that they stay as recorded.
+FAST = dict(n_iterations=3, n_step_sizes=4, step_clip=0.25 / 3)
 
 
 @dataclass(frozen=True)
@@ -219,7 +222,7 @@ def _done(csv_path: Path) -> set[tuple[str, int]]:
 
 
 def _planner_kwargs(row: Row) -> dict[str, Any]:
-    kwargs = dict(row.planner_kwargs)
+    kwargs = {**(FAST if row.planner == "d3p" else {}), **row.planner_kwargs}
     if kwargs.get("budget") == "d3p_paper":
         from sb3_pomp.planning import D3PPlanner
 
@@ -391,8 +394,12 @@ def latency(n_calls: int = 200) -> list[dict[str, Any]]:
         "POMP.predict": pomp,
         "PlannedAgent(POMP)": PlannedAgent(pomp, planner_kwargs=dict(max_improvement=20.0), env=ENV_ID),
         "PlannedAgent(SAC, POMP's model)": PlannedAgent(
-            sac, pomp.policy.dynamics, horizon=pomp.horizon, planner_kwargs=dict(max_improvement=20.0), env=ENV_ID
-        ),
+            sac,
+            pomp.policy.dynamics,
+            horizon=pomp.horizon,
+            planner_kwargs={**FAST, "max_improvement": 20.0},
+            env=ENV_ID,
+        ),  # fmt: skip (the same D3P settings as POMP's predict)
     }
     rng = np.random.default_rng(0)
     observations = pomp.replay_buffer.observations[rng.integers(0, meta["timestep"], n_calls), 0]
