@@ -41,6 +41,8 @@ def machine_info() -> dict[str, str]:
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
     return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "load_average_1_5_15_min": " ".join(f"{load:.2f}" for load in os.getloadavg()),
         "cpu": cpu,
         "cores": str(os.cpu_count()),
         "torch_threads": str(torch.get_num_threads()),

@@ -2,21 +2,29 @@
 
     python benchmarks/speed.py                      # Hopper-v5, 5 repeats
     python -m benchmarks.speed --repeats 3 --threads 2
+    python -m benchmarks.speed --updates-only --repeats 15 --real-transitions 5000 --model-max-epochs 5
 
 Measures, in the same process and interleaved (so machine noise hits both alike):
 * SAC: wall time of one env step of ``learn`` (collection + one gradient step), median over windows;
 * POMP: the same end-to-end, plus a breakdown: critic updates, actor (MAAC) updates, model training
   (amortised over ``model_train_freq``), model rollouts (amortised) and action selection;
 * the ensemble refit time on 20k real transitions (from scratch and warm-started);
-* POMP with ``compile_updates=True`` (torch.compile'd losses), started from the same saved agent and replay
-  buffer as the eager POMP and timed in the same interleaved windows (``--no-compiled`` skips it).
+* POMP with ``compile_updates=True`` (torch.compile'd losses) and with ``compile_updates="update"`` (one compiled
+  graph per whole update), started from the same saved agent and replay buffer as the eager POMP and timed in
+  the same interleaved windows (``--no-compiled`` skips both).
 Writes ``benchmarks/results/speed_<env>.csv`` and ``.png`` and prints a table with the POMP/SAC ratio.
+
+``--updates-only`` measures the policy updates alone (what ``compile_updates`` changes): the three POMPs run
+``train()``'s ``N_p`` critic and actor updates on the same batches, in windows whose order rotates, and the
+result is the time per update (median over a window's calls) and each compiled mode's ratio to eager in the same
+window. Writes ``benchmarks/results/speed_updates_<env>.csv``.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import os
 import statistics
 import tempfile
 import time
@@ -93,17 +101,70 @@ def pomp_breakdown(model: POMP, n: int, with_model_work: bool = True) -> dict[st
     return out
 
 
-def compiled_copy(pomp: POMP, env_id: str) -> POMP:
-    """The same agent and replay buffer (saved and reloaded) training with ``compile_updates=True``."""
+#: The compiled copies of the eager POMP, by name: their ``compile_updates``.
+COMPILED_MODES: dict[str, bool | str] = {"compiled": True, "whole_update": "update"}
+
+
+def compiled_copy(pomp: POMP, env_id: str, compile_updates: bool | str = True) -> POMP:
+    """The same agent and replay buffer (saved and reloaded) training with ``compile_updates``."""
     with tempfile.TemporaryDirectory() as folder:
         pomp.save(f"{folder}/agent.zip")
         pomp.save_replay_buffer(f"{folder}/buffer.pkl")
-        compiled = POMP.load(f"{folder}/agent.zip", env=gym.make(env_id), compile_updates=True)
+        compiled = POMP.load(f"{folder}/agent.zip", env=gym.make(env_id), compile_updates=compile_updates)
         compiled.load_replay_buffer(f"{folder}/buffer.pkl")
     start = time.perf_counter()
     compiled.learn(5, reset_num_timesteps=False)
-    print(f"compile_updates=True: first updates (compilation) took {time.perf_counter() - start:.1f} s", flush=True)
+    compiled.first_updates_s = time.perf_counter() - start  # type: ignore[attr-defined]
+    print(f"compile_updates={compile_updates!r}: first updates (compilation) took {compiled.first_updates_s:.1f} s")
     return compiled
+
+
+def update_times(contenders: dict[str, POMP], calls: int, window: int) -> dict[str, float]:
+    """
+    One window: ms per policy update of each agent, ``calls`` train()-sized calls of ``N_p`` updates each on the
+    same batches (median over the calls), the agents in the order given.
+
+    :param contenders: The agents (the first one samples the batches).
+    :param calls: Timed calls per agent (after one untimed call).
+    :param window: The window's index (in the returned row).
+    """
+    first = next(iter(contenders.values()))
+    n_updates = int(first.n_policy_updates or 1)
+    batches = first._sample_critic_batches(n_updates)
+    starts = first._real_view().sample(first.batch_size * n_updates).observations.split(first.batch_size)
+    row: dict[str, float] = {"window": window, "load_1min": os.getloadavg()[0]}
+    for name, model in contenders.items():
+        model.policy.set_training_mode(True)  # as in train()
+        with model.dynamics.frozen_elites():
+            row[f"{name}_update_ms"] = median_ms(lambda m=model: m._policy_updates(batches, starts), calls) / n_updates
+    return row
+
+
+def updates_only(pomp: POMP, args: argparse.Namespace) -> None:
+    """``--updates-only``: eager vs compiled losses vs compiled whole update, per update, interleaved windows."""
+    contenders = {"eager": pomp, **{name: compiled_copy(pomp, args.env, mode) for name, mode in COMPILED_MODES.items()}}
+    names = list(contenders)
+    rows = []
+    for window in range(args.repeats):
+        order = names[window % len(names) :] + names[: window % len(names)]  # rotate: drift hits all alike
+        row = update_times({name: contenders[name] for name in order}, args.calls, window)
+        for name in names[1:]:
+            row[f"{name}_over_eager"] = row[f"{name}_update_ms"] / row["eager_update_ms"]
+        row["whole_update_over_compiled"] = row["whole_update_update_ms"] / row["compiled_update_ms"]
+        rows.append(row)
+        print(", ".join(f"{k} {v:.3f}" for k, v in row.items()), flush=True)
+    for name in names[1:]:
+        rows[0][f"{name}_first_updates_s"] = contenders[name].first_updates_s  # type: ignore[attr-defined]
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    with (RESULTS / f"speed_updates_{args.env}{args.tag}.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+    print(f"\n{args.env}, {args.repeats} windows x {args.calls} calls of {pomp.n_policy_updates} updates, medians:")
+    for key in keys[2:]:
+        values = [row[key] for row in rows if key in row]
+        print(f"  {key:34s} {statistics.median(values):8.3f} (range {min(values):.3f}-{max(values):.3f})")
 
 
 def end_to_end(model, steps: int) -> float:
@@ -120,40 +181,53 @@ def main() -> None:
     parser.add_argument("--real-transitions", type=int, default=20_000)
     parser.add_argument("--window", type=int, default=100, help="env steps of learn() timed per repeat")
     parser.add_argument("--tag", default="", help="suffix of the result file names (e.g. _1thread)")
-    parser.add_argument("--no-compiled", action="store_true", help="skip POMP with compile_updates=True")
+    parser.add_argument("--no-compiled", action="store_true", help="skip the POMPs with compile_updates")
+    parser.add_argument("--updates-only", action="store_true", help="time the policy updates of the 3 POMPs only")
+    parser.add_argument("--calls", type=int, default=5, help="--updates-only: timed train()-sized calls per window")
+    parser.add_argument("--model-max-epochs", type=int, default=None, help="cap the ensemble fits (default: none)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    write_machine_info(f"speed{args.tag}")
+    write_machine_info(f"speed{'_updates' if args.updates_only else ''}{args.tag}")
 
     n_real = args.real_transitions
     # Paper settings for Hopper: N_p=10, H=3, ensemble 7 / 5 elites, 4x200 model, batch 256, model every 250
     # steps, 100k rollouts of length 1 (the schedule starts at 1), planner off.
-    pomp = POMP("MlpPolicy", args.env, horizon=3, n_policy_updates=10, learning_starts=n_real, planner=None, seed=0)
-    sac = SAC("MlpPolicy", args.env, learning_starts=n_real, seed=0)
+    pomp = POMP(
+        "MlpPolicy", args.env, horizon=3, n_policy_updates=10, learning_starts=n_real, planner=None, seed=0,
+        model_max_epochs=args.model_max_epochs,
+    )  # fmt: skip
     start = time.perf_counter()
     pomp.learn(n_real + 1)  # random warm-up, then the first fit from scratch on n_real transitions
     first_fit = time.perf_counter() - start
-    sac.learn(n_real + 1)
     print(
         f"first ensemble fit on {n_real} transitions (incl. {n_real} random env steps): {first_fit:.1f} s, "
         f"{pomp._last_fit_info.epochs} epochs, fit alone {pomp._last_fit_info.seconds:.1f} s"
     )
+    if args.updates_only:
+        updates_only(pomp, args)
+        return
+    sac = SAC("MlpPolicy", args.env, learning_starts=n_real, seed=0)
+    sac.learn(n_real + 1)
 
     compiled = None if args.no_compiled else compiled_copy(pomp, args.env)
+    whole = None if args.no_compiled else compiled_copy(pomp, args.env, "update")
 
     rows = []
     for r in range(args.repeats):
         sac_step = end_to_end(sac, args.window)
         pomp_step = end_to_end(pomp, args.window)
         compiled_row = {}
-        if compiled is not None:
+        if compiled is not None and whole is not None:
             compiled_step = end_to_end(compiled, args.window)
             compiled_parts = pomp_breakdown(compiled, 20, with_model_work=False)
+            whole_step = end_to_end(whole, args.window)
             compiled_row = {
                 "compiled_pomp_step_ms": compiled_step,
                 "compiled_ratio": compiled_step / sac_step,
                 "compiled critic updates": compiled_parts["critic updates"],
                 "compiled actor updates": compiled_parts["actor updates"],
+                "whole_update_pomp_step_ms": whole_step,
+                "whole_update_ratio": whole_step / sac_step,
             }
         sac_train = median_ms(lambda: sac.train(1, sac.batch_size), 20)
         parts = pomp_breakdown(pomp, 20)
@@ -165,6 +239,7 @@ def main() -> None:
         row["ratio_all_in"] = row["pomp_all_in_ms"] / sac_step
         if compiled_row:
             compiled_row["compiled_ratio_all_in"] = (compiled_row["compiled_pomp_step_ms"] + amortised) / sac_step
+            compiled_row["whole_update_ratio_all_in"] = (whole_step + amortised) / sac_step
         row.update(compiled_row)
         rows.append(row)
         print(
@@ -207,6 +282,10 @@ def main() -> None:
         print(f"{'ratio all-in compiled POMP / SAC':34s} {all_in_ratio:8.1f} x")
         print(f"  {'compiled critic updates':32s} {med['compiled critic updates']:8.1f} ms")
         print(f"  {'compiled actor updates':32s} {med['compiled actor updates']:8.1f} ms")
+        print(f"{'POMP compile_updates=update step':34s} {med['whole_update_pomp_step_ms']:8.1f} ms")
+        print(
+            f"{'ratio whole-update POMP / SAC':34s} {statistics.median(r['whole_update_ratio'] for r in rows):8.1f} x"
+        )
     print(f"{'ensemble refit on real buffer':34s} {med['_refit_s']:8.1f} s")
 
     import matplotlib

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from typing import Any
 
 import torch as th
+import torch._dynamo
 from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
 
 logger = logging.getLogger(__name__)
@@ -93,6 +94,8 @@ class CompiledFunction:
     :param first_call_note: Logged (info) at the first call, after ``"<owner>: compiling the <name>"``.
     :param shared_subexpressions: Merge repeated pure ops of the compiled graphs (:class:`SharedSubexpressions`;
         for functions that run without autograd).
+    :param dynamo_config: ``torch._dynamo.config`` settings in force during every call (so during every
+        compilation and recompilation, and nowhere else in the process), e.g. ``{"trace_autograd_ops": True}``.
     """
 
     def __init__(
@@ -103,6 +106,7 @@ class CompiledFunction:
         remedy: str,
         first_call_note: str = "",
         shared_subexpressions: bool = False,
+        dynamo_config: dict[str, Any] | None = None,
     ) -> None:
         self.name = name
         self.owner = owner
@@ -112,6 +116,7 @@ class CompiledFunction:
         if shared_subexpressions:
             options["post_grad_custom_post_pass"] = SharedSubexpressions()
         self._compiled = th.compile(fn, options=options)
+        self._dynamo_config = dict(dynamo_config or {})
         self._n_calls = 0
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
@@ -119,7 +124,10 @@ class CompiledFunction:
             logger.info("%s: compiling the %s with torch.compile%s", self.owner, self.name, self.first_call_note)
         self._n_calls += 1
         try:
-            return self._compiled(*args, **kwargs)
+            if not self._dynamo_config:
+                return self._compiled(*args, **kwargs)
+            with torch._dynamo.config.patch(self._dynamo_config):
+                return self._compiled(*args, **kwargs)
         except Exception as error:
             if not type(error).__module__.startswith(("torch._dynamo", "torch._inductor")):
                 raise

@@ -1,9 +1,14 @@
 """Settings shared by the test modules (importable: the tests folder is on sys.path under pytest)."""
 
+from collections.abc import Callable
+
 import torch as th
 from torch import nn
 
+from sb3_pomp import POMP
 from sb3_pomp.dynamics import ProbabilisticEnsemble
+from sb3_pomp.pomp.safety import TensorSnapshot
+from sb3_pomp.pomp.update import UpdateLosses
 
 #: Small but real POMP settings so that agent-level tests run in seconds (refits at steps 101, 151, 201, ...).
 TINY_POMP_KWARGS = dict(
@@ -63,3 +68,52 @@ class CountingModel(nn.Module):
         if reward.requires_grad:
             reward.register_hook(self._count_backward)
         return next_x, reward
+
+
+def agent_state(model: POMP) -> dict[str, th.Tensor]:
+    """Everything a resume must restore that lives in tensors: weights, normalisers, elites, optimisers."""
+    state = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    optimizers = {
+        "actor": model.actor.optimizer,
+        "critic": model.critic.optimizer,
+        "dynamics": model.policy.dynamics_trainer.optimizer,
+        "ent_coef": model.ent_coef_optimizer,
+    }
+    for name, opt in optimizers.items():
+        if opt is None:  # a fixed temperature
+            continue
+        for pid, st in opt.state_dict()["state"].items():
+            for k, v in st.items():
+                state[f"opt.{name}.{pid}.{k}"] = th.as_tensor(v).clone()
+    if model.log_ent_coef is not None:
+        state["log_ent_coef"] = model.log_ent_coef.detach().clone()
+    return state
+
+
+def updates_from_one_state(
+    model: POMP, updates: list[Callable[[], UpdateLosses]], seed: int = 11
+) -> list[tuple[UpdateLosses, dict[str, th.Tensor]]]:
+    """
+    Run each update function from the agent's current state with the same torch seed, and put the state back
+    after each.
+
+    :param model: The agent.
+    :param updates: Functions of no argument that update the agent in place.
+    :param seed: The torch seed every update starts from.
+    :return: Per update, what it returned and :func:`agent_state` after it.
+    """
+    results = []
+    for update in updates:
+        snapshot = TensorSnapshot(*model._policy_tensors())
+        th.manual_seed(seed)
+        losses = update()
+        results.append((losses, agent_state(model)))
+        snapshot.restore()
+    return results
+
+
+def assert_close_states(actual: dict[str, th.Tensor], expected: dict[str, th.Tensor], **tolerance: float) -> None:
+    """Two :func:`agent_state` dicts hold the same keys and values within ``tolerance`` (``assert_close``'s)."""
+    assert actual.keys() == expected.keys()
+    for key, value in expected.items():
+        th.testing.assert_close(actual[key], value, msg=lambda m, key=key: f"{key}: {m}", **tolerance)

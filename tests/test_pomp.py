@@ -250,7 +250,7 @@ def test_unsupported_spaces():
         (dict(rollout_length=(10, 5, 1, 3)), "rollout_length"),
         (dict(horizon=0), "horizon"),
         (dict(ent_coef="auto_0"), "ent_coef"),
-        (dict(compile_updates="yes"), "compile_updates must be True or False"),
+        (dict(compile_updates="yes"), "compile_updates must be False, True, 'losses' or 'update'"),
         (dict(model_kwargs=dict(max_epochs=2)), r"model_kwargs sets \['max_epochs'\].*model_max_epochs="),
         (dict(model_kwargs=dict(max_epoch=2)), r"Unknown model argument\(s\) \['max_epoch'\]\. Valid keys: n_members"),
     ],

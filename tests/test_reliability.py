@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from settings import TINY_POMP_KWARGS
+from settings import TINY_POMP_KWARGS, agent_state
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -34,23 +34,6 @@ SCHEDULE = (100, 300, 1, 3)  # rollout length 1 -> 3 between steps 100 and 300
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def agent_state(model: POMP) -> dict[str, th.Tensor]:
-    """Everything a resume must restore that lives in tensors: weights, normalisers, elites, optimisers."""
-    state = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
-    optimizers = {
-        "actor": model.actor.optimizer,
-        "critic": model.critic.optimizer,
-        "dynamics": model.policy.dynamics_trainer.optimizer,
-        "ent_coef": model.ent_coef_optimizer,
-    }
-    for name, opt in optimizers.items():
-        for pid, st in opt.state_dict()["state"].items():
-            for k, v in st.items():
-                state[f"opt.{name}.{pid}.{k}"] = th.as_tensor(v).clone()
-    state["log_ent_coef"] = model.log_ent_coef.detach().clone()
-    return state
-
-
 def counters(model: POMP) -> dict[str, object]:
     return dict(
         num_timesteps=model.num_timesteps,

@@ -11,6 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_pomp.pomp.compilation import compile_scope
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES
 from sb3_pomp.termination import TerminationFn
 from sb3_pomp.termination_lookup import termination_fn_for_env
@@ -152,8 +153,8 @@ def check_hyperparameters(algo: POMP) -> None:
     )
     need(algo.batch_size >= 1, f"batch_size must be >= 1, got {algo.batch_size}.")
     need(
-        isinstance(algo.compile_updates, (bool, np.bool_)),
-        f"compile_updates must be True or False, got {algo.compile_updates!r}.",
+        compile_scope(algo.compile_updates) is not None,
+        f"compile_updates must be False, True, 'losses' or 'update', got {algo.compile_updates!r}.",
     )
     need(
         algo.nonfinite_obs in NONFINITE_OBS_MODES,

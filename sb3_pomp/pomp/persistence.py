@@ -46,6 +46,7 @@ class POMPPersistence(OffPolicyAlgorithm):
             "_pending_rng_state",
             "_critic_loss",
             "_actor_loss",
+            "_compiled_update",
             "batch_norm_stats",
             "batch_norm_stats_target",
         ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
@@ -20,6 +21,7 @@ from sb3_pomp.decision_rule import DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.normalization import Normalization, VecNormalizeSupport
 from sb3_pomp.planning import make_planner
+from sb3_pomp.pomp.adam import AdamSettings, AdamTensors
 from sb3_pomp.pomp.arguments import (
     check_hyperparameters,
     check_observation_space,
@@ -28,7 +30,7 @@ from sb3_pomp.pomp.arguments import (
     resolve_update_rate,
     termination_fn_for_agent,
 )
-from sb3_pomp.pomp.compilation import update_losses
+from sb3_pomp.pomp.compilation import CompiledUpdate, compile_scope, update_losses
 from sb3_pomp.pomp.decision import PlannedDecision
 from sb3_pomp.pomp.guards import POMPGuards
 from sb3_pomp.pomp.losses import maac_actor_loss, sac_critic_loss
@@ -42,17 +44,21 @@ from sb3_pomp.pomp.persistence import POMPPersistence
 from sb3_pomp.pomp.policies import MlpPolicy, POMPPolicy, no_distribution_validation
 from sb3_pomp.pomp.safety import TensorSnapshot, all_finite
 from sb3_pomp.pomp.temperature import EntropyTemperature
+from sb3_pomp.pomp.update import (
+    UpdateLosses,
+    UpdateNetworks,
+    UpdateSettings,
+    UpdateTensors,
+    pomp_update,
+    soft_update,
+)
 from sb3_pomp.termination import TerminationFn
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
 logger = logging.getLogger(__name__)
 
-
-@th.no_grad()
-def soft_update(target: list[th.Tensor], source: list[th.Tensor], tau: float) -> None:
-    """Polyak update ``target <- (1 - tau) target + tau source`` of all tensors in one fused op (SB3's
-    ``polyak_update`` runs two ops per tensor)."""
-    th._foreach_lerp_(target, source, float(tau))
+#: ``(step, critic batch, actor start states) -> logged values``: one update of a ``train()`` call.
+UpdateFn = Callable[[int, TransitionBatch, th.Tensor], UpdateLosses]
 
 
 class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormalizeSupport):
@@ -89,11 +95,13 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
     :param actor_batch_size: Real start states per MAAC actor update (``None``: ``batch_size``).
     :param actor_grad_clip_value: Clip actor gradients by value (5.0 in the authors' code, ``None`` to disable).
     :param actor_max_grad_norm: Also clip actor gradients by global norm (``None`` to disable).
-    :param compile_updates: Compile the critic loss and the MAAC actor loss (forward and backward) with
-        ``torch.compile``: a one-off compilation at the first update, then faster training (measured in
-        ``docs/results.md``), same results as eager mode up to float rounding (eager
-        random streams). Needs a C++ compiler on CPU (Triton on CUDA); a failure raises an error, never a silent
-        fallback. Off by default.
+    :param compile_updates: Compile the updates with ``torch.compile``: ``True`` (or ``"losses"``) compiles the
+        critic loss and the MAAC actor loss (forward and backward); ``"update"`` compiles each whole update (both
+        losses, their gradients, gradient clipping, the Adam steps of critic, actor and temperature, the target
+        update) into one graph, the fastest (needs Adam or AdamW optimisers, the default). Either way a one-off
+        compilation at the first update, then faster training (measured in ``docs/results.md``), same results as
+        eager mode up to float rounding (eager random streams). Needs a C++ compiler on CPU (Triton on CUDA); a
+        failure raises an error, never a silent fallback. ``False`` (the default): eager.
     :param model_train_freq: Refit the dynamics ensemble every this many environment steps (250).
     :param n_ensemble: Ensemble members (7).
     :param n_elites: Elite members (5).
@@ -166,7 +174,7 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         actor_batch_size: int | None = None,
         actor_grad_clip_value: float | None = 5.0,
         actor_max_grad_norm: float | None = None,
-        compile_updates: bool = False,
+        compile_updates: bool | str = False,
         model_train_freq: int = 250,
         n_ensemble: int = 7,
         n_elites: int = 5,
@@ -303,7 +311,11 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device)
         if self.termination_fn is None and self.env is not None:
             self.termination_fn = termination_fn_for_agent(self.env)
-        self._critic_loss, self._actor_loss = update_losses(sac_critic_loss, maac_actor_loss, self.compile_updates)
+        scope = compile_scope(self.compile_updates)
+        self._critic_loss, self._actor_loss = update_losses(sac_critic_loss, maac_actor_loss, scope == "losses")
+        self._compiled_update = CompiledUpdate(pomp_update) if scope == "update" else None
+        if self._compiled_update is not None:
+            self._update_settings()  # refuses optimisers the compiled update cannot step, before any training
         self.set_planner(self.planner, **self.planner_kwargs)
         self.policy.nonfinite_obs = self.nonfinite_obs
         self.policy.normalization_source = self._normalization
@@ -434,41 +446,12 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         """
         tensors, optimizers = self._policy_tensors()
         snapshot = TensorSnapshot(tensors, optimizers)
-        critic_params, target_params = list(self.critic.parameters()), list(self.critic_target.parameters())
+        update = self._update_function(normalization)
         n_updates = len(critic_batches)
-        critic_losses, actor_losses, ent_coefs, ent_coef_losses = [], [], [], []
-        for step in range(n_updates):
-            ent_coef = self._ent_coef()
-            ent_coefs.append(ent_coef)
-            critic_loss = self._critic_loss(
-                critic_batches[step], self.actor, self.critic, self.critic_target, ent_coef, self.gamma
-            )
-            self.critic.optimizer.zero_grad(set_to_none=True)
-            critic_loss.backward()
-            self.critic.optimizer.step()
-            critic_losses.append(critic_loss.detach())
-
-            actor_loss, log_prob = self._actor_loss(
-                actor_starts[step],
-                self.actor,
-                self.critic,
-                self.dynamics,
-                self.termination_fn,
-                self.horizon,
-                self.gamma,
-                ent_coef,
-                normalization=normalization,
-            )
-            self._actor_step(actor_loss)
-            actor_losses.append(actor_loss.detach())
-
-            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                ent_coef_losses.append(self._temperature_step(log_prob))
-
-            if step % self.target_update_interval == 0:
-                soft_update(target_params, critic_params, self.tau)
-                if self.batch_norm_stats:
-                    polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+        results = [update(step, critic_batches[step], actor_starts[step]) for step in range(n_updates)]
+        critic_losses = [result.critic_loss for result in results]
+        actor_losses = [result.actor_loss for result in results]
+        ent_coef_losses = [result.ent_coef_loss for result in results if result.ent_coef_loss is not None]
 
         losses = [*critic_losses, *actor_losses, *ent_coef_losses]
         if not all_finite([*losses, *snapshot.current_tensors()]):
@@ -476,9 +459,85 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
             return
         self._n_updates += n_updates
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/ent_coef", th.stack(ent_coefs).mean().item())
+        self.logger.record("train/ent_coef", th.stack([result.ent_coef for result in results]).mean().item())
         self.logger.record("train/actor_loss", th.stack(actor_losses).mean().item())
         self.logger.record("train/critic_loss", th.stack(critic_losses).mean().item())
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", th.stack(ent_coef_losses).mean().item())
         self.logger.record("model/buffer_size", self.model_buffer.size())
+
+    def _update_function(self, normalization: Normalization | None) -> UpdateFn:
+        """One update of this ``train()`` call: the eager loop body, or the compiled whole update."""
+        if self._compiled_update is None:
+            return lambda step, batch, starts: self._eager_update(step, batch, starts, normalization)
+        compiled, interval = self._compiled_update, int(self.target_update_interval)
+        networks = UpdateNetworks(
+            self.actor, self.critic, self.critic_target, self.dynamics, self.termination_fn, normalization
+        )
+        tensors, settings = self._update_tensors(), self._update_settings()
+        return lambda step, batch, starts: compiled(batch, starts, networks, tensors, settings, step % interval == 0)
+
+    def _eager_update(
+        self, step: int, critic_batch: TransitionBatch, actor_starts: th.Tensor, normalization: Normalization | None
+    ) -> UpdateLosses:
+        """One update with autograd's ``backward`` and the optimisers' ``step`` (the loss functions may be
+        compiled: ``compile_updates=True``)."""
+        ent_coef = self._ent_coef()
+        critic_loss = self._critic_loss(critic_batch, self.actor, self.critic, self.critic_target, ent_coef, self.gamma)
+        self.critic.optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic.optimizer.step()
+
+        actor_loss, log_prob = self._actor_loss(
+            actor_starts,
+            self.actor,
+            self.critic,
+            self.dynamics,
+            self.termination_fn,
+            self.horizon,
+            self.gamma,
+            ent_coef,
+            normalization=normalization,
+        )
+        self._actor_step(actor_loss)
+
+        ent_coef_loss = None
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            ent_coef_loss = self._temperature_step(log_prob)
+
+        if step % self.target_update_interval == 0:
+            soft_update(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
+            if self.batch_norm_stats:
+                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+        return UpdateLosses(critic_loss.detach(), actor_loss.detach(), ent_coef, ent_coef_loss)
+
+    def _update_tensors(self) -> UpdateTensors:
+        """What the compiled whole update changes in place (optimiser states created where missing)."""
+        learned = self.ent_coef_optimizer is not None and self.log_ent_coef is not None
+        return UpdateTensors(
+            critic=AdamTensors.of(self.critic.optimizer),
+            actor=AdamTensors.of(self.actor.optimizer),
+            log_ent_coef=self.log_ent_coef if learned else None,
+            temperature=AdamTensors.of(self.ent_coef_optimizer) if learned else None,  # type: ignore[arg-type]
+            ent_coef=None if learned else self.ent_coef_tensor,
+            target_params=list(self.critic_target.parameters()),
+            critic_params=list(self.critic.parameters()),
+            batch_norm_target=self.batch_norm_stats_target,
+            batch_norm_stats=self.batch_norm_stats,
+        )
+
+    def _update_settings(self) -> UpdateSettings:
+        """The constants of the compiled whole update (a ``ValueError`` for an optimiser it cannot step)."""
+        learned = self.ent_coef_optimizer is not None and self.log_ent_coef is not None
+        clip_value, max_norm = self.actor_grad_clip_value, self.actor_max_grad_norm
+        return UpdateSettings(
+            gamma=float(self.gamma),
+            horizon=int(self.horizon),
+            tau=float(self.tau),
+            target_entropy=float(self.target_entropy),
+            actor_grad_clip_value=None if clip_value is None else float(clip_value),
+            actor_max_grad_norm=None if max_norm is None else float(max_norm),
+            critic_adam=AdamSettings.of(self.critic.optimizer, "critic"),
+            actor_adam=AdamSettings.of(self.actor.optimizer, "actor"),
+            temperature_adam=AdamSettings.of(self.ent_coef_optimizer, "temperature") if learned else None,  # type: ignore[arg-type]
+        )

@@ -7,6 +7,24 @@ import torch as th
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 
+def temperature_gradient(
+    log_prob: th.Tensor, log_ent_coef: th.Tensor, target_entropy: float
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    SAC's temperature loss ``J(alpha) = -E[log alpha (log pi + target_entropy)]`` and its gradient with respect to
+    ``log alpha``, ``-(E[log pi] + target_entropy)``, in closed form: what autograd would compute, without
+    building and running a graph per update.
+
+    :param log_prob: Log-probabilities of the actor's actions (any shape; detached here).
+    :param log_ent_coef: ``log alpha``, shape ``[1]``.
+    :param target_entropy: The target entropy.
+    :return: The gradient (shaped like ``log_ent_coef``) and the loss value.
+    """
+    grad = -(log_prob.detach().mean() + target_entropy)
+    loss = (log_ent_coef.detach() * grad).sum()
+    return grad.reshape_as(log_ent_coef), loss
+
+
 class EntropyTemperature(OffPolicyAlgorithm):
     """
     The temperature half of :class:`sb3_pomp.POMP` (a base class of it, never used alone), as in SB3's SAC:
@@ -42,17 +60,13 @@ class EntropyTemperature(OffPolicyAlgorithm):
 
     def _temperature_step(self, log_prob: th.Tensor) -> th.Tensor:
         """
-        One Adam step on SAC's temperature loss ``J(alpha) = -E[log alpha (log pi + target_entropy)]``.
-
-        Its gradient with respect to ``log alpha`` is ``-(E[log pi] + target_entropy)``: written into ``.grad``
-        directly, which is what autograd would compute, without building and running a graph per update.
+        One Adam step on SAC's temperature loss, its gradient (:func:`temperature_gradient`) written into
+        ``.grad`` directly.
 
         :param log_prob: Log-probabilities of the actor's actions (any shape; detached here).
         :return: The loss value (before the step), for logging.
         """
         assert self.log_ent_coef is not None and self.ent_coef_optimizer is not None
-        grad = -(log_prob.detach().mean() + self.target_entropy)
-        loss = (self.log_ent_coef.detach() * grad).sum()
-        self.log_ent_coef.grad = grad.reshape_as(self.log_ent_coef)
+        self.log_ent_coef.grad, loss = temperature_gradient(log_prob, self.log_ent_coef, float(self.target_entropy))
         self.ent_coef_optimizer.step()
         return loss
