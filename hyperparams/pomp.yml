@@ -16,9 +16,10 @@
 # Everything not listed uses POMP's defaults (README "Hyper-parameters"): learning_starts 5000, real_ratio 0.05,
 # rollout_batch_size 100k per refit, model 4 x 200 SiLU, the D3P decision rule with conservative_coef 0.1 at
 # evaluation and N_d drawn in 0..n_iterations during data collection.
-# Speed: `-params compile_updates:True` compiles the two update losses with torch.compile once (10-40 s, needs a
-# C++ compiler) and then trains 15-19% faster per env step on CPU (docs/results.md); off here so that a machine
-# without a compiler still runs every entry.
+# Speed: `-params compile_updates:"'update'"` compiles each whole update into one graph with torch.compile once
+# (10-90 s, needs a C++ compiler), `-params compile_updates:True` the two update losses only (15-19% faster per env
+# step on CPU); same results up to float rounding (docs/results.md); off here so that a machine without a
+# compiler still runs every entry.
 # Memory: the model buffer holds rollout_batch_size * max_len * 4 transitions (Hopper 6M, Ant/Humanoid 10M:
 # ~0.65 GB / 2.6 GB / 4.4 GB of float32); pass `-params model_buffer_size:...` to cap it.
 
