@@ -44,6 +44,8 @@ def machine_info() -> dict[str, str]:
     if torch.cuda.is_available():
         gpu = f"{torch.cuda.get_device_name(0)} (CUDA {torch.version.cuda}, {torch.cuda.device_count()} device(s))"
     return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "load_average_1_5_15_min": " ".join(f"{load:.2f}" for load in os.getloadavg()),
         "cpu": cpu,
         "gpu": gpu,
         "cores": str(os.cpu_count()),

@@ -25,6 +25,7 @@ from collections.abc import Callable
 from typing import Any
 
 import torch as th
+import torch._dynamo
 from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
 
 logger = logging.getLogger(__name__)
@@ -127,6 +128,8 @@ class CompiledFunction:
         ``"reduce-overhead"`` or ``"max-autotune"`` the graphs run as CUDA graphs on CUDA (:attr:`cudagraphs`):
         the caller marks each new step (``torch.compiler.cudagraph_mark_step_begin``) and copies the outputs it
         keeps past the next step.
+    :param dynamo_config: ``torch._dynamo.config`` settings in force during every call (so during every
+        compilation and recompilation, and nowhere else in the process), e.g. ``{"trace_autograd_ops": True}``.
     """
 
     def __init__(
@@ -138,6 +141,7 @@ class CompiledFunction:
         first_call_note: str = "",
         shared_subexpressions: bool = False,
         mode: str | None = None,
+        dynamo_config: dict[str, Any] | None = None,
     ) -> None:
         self.name = name
         self.owner = owner
@@ -150,6 +154,7 @@ class CompiledFunction:
         if shared_subexpressions:
             options["post_grad_custom_post_pass"] = SharedSubexpressions()
         self._compiled = th.compile(fn, options=options)
+        self._dynamo_config = dict(dynamo_config or {})
         self._n_calls = 0
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
@@ -157,7 +162,10 @@ class CompiledFunction:
             logger.info("%s: compiling the %s with torch.compile%s", self.owner, self.name, self.first_call_note)
         self._n_calls += 1
         try:
-            return self._compiled(*args, **kwargs)
+            if not self._dynamo_config:
+                return self._compiled(*args, **kwargs)
+            with torch._dynamo.config.patch(self._dynamo_config):
+                return self._compiled(*args, **kwargs)
         except Exception as error:
             if not type(error).__module__.startswith(("torch._dynamo", "torch._inductor")):
                 raise
