@@ -6,7 +6,7 @@ python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --net 256 256 --model-net 
 The demo trains POMP as the paper does (N_p = 10 updates per step, H = 4, a 7/5 ensemble refit every 250
 steps, D3P in the loop) with networks sized for a 4-dimensional task: 64 x 64 actor and critic, 4 x 64 ensemble
 members (``--net`` / ``--model-net``; the paper's 256 x 256 and 4 x 200 are ``hyperparams/pomp.yml``'s), which
-makes it about 2.7x faster than with the full-size networks (README.md, measured side by side).
+makes it several times faster than with the full-size networks (README.md has the timing).
 """
 
 from __future__ import annotations
