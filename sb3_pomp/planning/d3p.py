@@ -391,7 +391,9 @@ class D3PPlanner(BasePlanner):
         if backward not in BACKWARD_MODES:
             raise ValueError(f"backward must be one of {BACKWARD_MODES}, got {backward!r}")
         if compile and backward != "func":
-            raise ValueError("compile=True needs backward='func' (Dynamo cannot capture torch.autograd.grad)")
+            raise ValueError(
+                "compile=True needs backward='func' (Dynamo does not capture torch.autograd.grad by default)"
+            )
         if compile_mode is not None and not compile:
             raise ValueError(f"compile_mode={compile_mode!r} needs compile=True")
         mode_options(compile_mode)  # an unknown mode fails here, not at the first plan
