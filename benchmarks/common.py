@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import platform
@@ -54,6 +55,15 @@ def machine_info() -> dict[str, str]:
         "torch": torch.__version__,
         "commit": commit,
     }
+
+
+def write_rows(path: Path, rows: list[dict[str, Any]], fieldnames: list[str] | None = None) -> None:
+    """Write ``rows`` as a CSV with a header (the first row's keys unless ``fieldnames`` is given)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fieldnames or list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def write_machine_info(name: str) -> Path:

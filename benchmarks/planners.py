@@ -14,7 +14,6 @@ settings, and D3P's quality-vs-latency trade-off over the number of step sizes a
 from __future__ import annotations
 
 import argparse
-import csv
 import statistics
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
-from benchmarks.common import RESULTS, write_machine_info
+from benchmarks.common import RESULTS, write_machine_info, write_rows
 from sb3_pomp import POMP
 from sb3_pomp.planning import D3P_PAPER_SETTINGS
 
@@ -114,13 +113,6 @@ def real_return(
     return float(returns.mean()), float(returns.std())
 
 
-def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def quality(args: argparse.Namespace) -> None:
     model = POMP.load(args.checkpoint, device="cpu")
     env_id = args.env or env_id_of(args.checkpoint)
@@ -176,7 +168,7 @@ def quality(args: argparse.Namespace) -> None:
         )
 
     RESULTS.mkdir(parents=True, exist_ok=True)
-    write_csv(RESULTS / f"planners_quality_{env_id}.csv", rows)
+    write_rows(RESULTS / f"planners_quality_{env_id}.csv", rows)
     plot_quality(rows, RESULTS / f"planners_quality_{env_id}.png", env_id)
 
 
@@ -310,7 +302,7 @@ def latency(args: argparse.Namespace) -> None:
         measure("planners", label, name, kwargs, with_batch=True)
     out = RESULTS / f"planners_latency_{env_id}{args.tag}"
     if args.no_sweep:
-        write_csv(out.with_suffix(".csv"), rows)
+        write_rows(out.with_suffix(".csv"), rows)
         return
     for search in ("parallel", "line"):
         for n_s in (1, 2, 4, 8, 16, 32, 64):
@@ -325,7 +317,7 @@ def latency(args: argparse.Namespace) -> None:
         for n_s in (2, 4, 8):
             kwargs = {**paper, "n_step_sizes": n_s, "n_iterations": n_it, "step_clip": 0.025 * 10 / n_it}
             measure("d3p scaled clip", f"D3P S={n_s} N_d={n_it} clip={0.25 / n_it:.3f}", "d3p", kwargs, True)
-    write_csv(out.with_suffix(".csv"), rows)
+    write_rows(out.with_suffix(".csv"), rows)
 
     import matplotlib
 

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from benchmarks.common import RESULTS, write_machine_info
+from benchmarks.common import RESULTS, write_machine_info, write_rows
 from benchmarks.study import pomp_hyperparams
 from sb3_pomp import POMP
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
@@ -253,13 +253,6 @@ def plot(summary: list[dict[str, Any]], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
-def write(rows: list[dict[str, Any]], path: Path) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="20000,50000,100000")
@@ -291,7 +284,7 @@ def main() -> None:
             run_windows(data, settings, sizes, args.refits, steps, out)
     rows = read_rows(out)
     summary = summarise(rows)
-    write(summary, out.with_name(f"{out.stem}_summary.csv"))
+    write_rows(out.with_name(f"{out.stem}_summary.csv"), summary)
     plot(summary, out.with_suffix(".png"))
     for row in summary:
         print(row)

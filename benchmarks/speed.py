@@ -32,7 +32,6 @@ import os
 import statistics
 import tempfile
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -40,7 +39,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-from benchmarks.common import RESULTS, median_ms, synchronize, write_machine_info
+from benchmarks.common import RESULTS, median_ms, synchronize, write_machine_info, write_rows
 from sb3_pomp import POMP
 
 
@@ -179,14 +178,6 @@ def end_to_end(model, steps: int) -> float:
     timer = StepTimer()
     model.learn(steps, callback=timer, reset_num_timesteps=False)
     return 1000 * statistics.median(timer.times)
-
-
-def write_rows(path: Path, rows: list[dict]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def main() -> None:

@@ -28,7 +28,6 @@ the cost against the buffer size and a machine file.
 from __future__ import annotations
 
 import argparse
-import csv
 import pickle
 import statistics
 import time
@@ -40,7 +39,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from benchmarks.common import RESULTS, write_machine_info
+from benchmarks.common import RESULTS, write_machine_info, write_rows
 from benchmarks.speed import compiled_copy, end_to_end
 from benchmarks.study import pomp_hyperparams
 from sb3_pomp import POMP
@@ -145,15 +144,8 @@ def run(
                 rows.append(row)
                 print(row, flush=True)
                 if out is not None:
-                    write_csv(rows, out)  # after every row: a stopped run keeps what it measured
+                    write_rows(out, rows, COLUMNS)  # after every row: a stopped run keeps what it measured
     return rows
-
-
-def write_csv(rows: list[dict], path: Path) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def plot(rows: list[dict], path: Path) -> None:
