@@ -47,9 +47,6 @@ MODEL_SIZES = (10_000, 30_000, 100_000)
 COLUMNS = ["row", "policy_step", "policy_train_return", "model", "planner", "seed", "policy", "planned", "planner_s"]
 #: The paper's D3P (Table 1, Hopper): 10 iterations x 64 step sizes, clip 0.025, Delta_max 20.
 PAPER = dict(n_iterations=10, n_step_sizes=64, step_clip=0.025, max_improvement=20.0)
-#: D3P's constructor default, what every D3P row without its own settings ran with (``PlannedAgent`` itself now
-#: defaults to the paper's settings): rows that do not set a key get it from here, so that they stay as recorded.
-FAST = dict(n_iterations=3, n_step_sizes=4, step_clip=0.25 / 3)
 
 
 @dataclass(frozen=True)
@@ -222,7 +219,12 @@ def _done(csv_path: Path) -> set[tuple[str, int]]:
 
 
 def _planner_kwargs(row: Row) -> dict[str, Any]:
-    kwargs = {**(FAST if row.planner == "d3p" else {}), **row.planner_kwargs}
+    from sb3_pomp.planned import PLANNED_D3P_DEFAULTS_BEFORE
+
+    # D3P rows without their own settings ran with D3P's constructor default (PlannedAgent's default is now the
+    # paper's): the keys a row does not set come from there, so that the rows stay as recorded.
+    fast = PLANNED_D3P_DEFAULTS_BEFORE if row.planner == "d3p" else {}
+    kwargs = {**fast, **row.planner_kwargs}
     if kwargs.get("budget") == "d3p_paper":
         from sb3_pomp.planning import D3PPlanner
 
@@ -383,7 +385,7 @@ def latency(n_calls: int = 200) -> list[dict[str, Any]]:
     from stable_baselines3 import SAC
 
     from sb3_pomp import POMP
-    from sb3_pomp.planned import PlannedAgent
+    from sb3_pomp.planned import PLANNED_D3P_DEFAULTS_BEFORE, PlannedAgent
 
     meta = json.loads((checkpoints_dir() / f"{ENV_ID}_pomp_0_resume.json").read_text())
     pomp = POMP.load(checkpoints_dir() / f"{ENV_ID}_pomp_0_resume_{meta['timestep']}.zip", device="cpu")
@@ -397,7 +399,7 @@ def latency(n_calls: int = 200) -> list[dict[str, Any]]:
             sac,
             pomp.policy.dynamics,
             horizon=pomp.horizon,
-            planner_kwargs={**FAST, "max_improvement": 20.0},
+            planner_kwargs={**PLANNED_D3P_DEFAULTS_BEFORE, "max_improvement": 20.0},
             env=ENV_ID,
         ),  # fmt: skip (the same D3P settings as POMP's predict)
     }

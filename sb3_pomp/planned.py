@@ -48,8 +48,8 @@ SAVE_FORMAT = 1
 PLANNED_D3P_DEFAULTS: dict[str, Any] = dict(D3P_PAPER_SETTINGS)
 
 #: What D3P ran with in files saved before :data:`PLANNED_D3P_DEFAULTS` (the constructor's defaults then), for
-#: the keys their ``planner_kwargs`` did not set: an old file plans as it did.
-_D3P_DEFAULTS_BEFORE = {"n_iterations": 3, "n_step_sizes": 4, "step_clip": 0.25 / 3}
+#: the keys their ``planner_kwargs`` did not set: an old file plans as it did (and benchmark rows recorded then).
+PLANNED_D3P_DEFAULTS_BEFORE = {"n_iterations": 3, "n_step_sizes": 4, "step_clip": 0.25 / 3}
 #: The ensemble's constructor arguments saved with its state dict (its trainer's go under ``"trainer"``).
 _ENSEMBLE_FIELDS = ("obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes")
 
@@ -582,7 +582,7 @@ class PlannedAgent:
         options["env"] = settings["env_id"]
         if options.get("planner", "d3p") == "d3p" and "planner_defaults" not in settings:
             # Saved before PLANNED_D3P_DEFAULTS: D3P as it ran then.
-            options["planner_kwargs"] = {**_D3P_DEFAULTS_BEFORE, **options.get("planner_kwargs", {})}
+            options["planner_kwargs"] = {**PLANNED_D3P_DEFAULTS_BEFORE, **options.get("planner_kwargs", {})}
         options.update(kwargs)
         planned = cls(agent, ensemble.to(agent.device), **options)
         planned.agent_path = agent_path
