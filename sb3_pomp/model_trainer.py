@@ -419,7 +419,7 @@ class EnsembleTrainer:
         flat: bool = False,
     ) -> tuple[int, int, th.Tensor]:
         """
-        Train until MBPO's rule stops it (``max_epoch_since_update`` holdout checks without a relative
+        Train until MBPO's rule stops it (``max_epochs_since_update`` holdout checks without a relative
         improvement of any member), or ``max_epochs`` / ``steps_per_fit`` run out, then restore each member's
         best snapshot. The holdout is checked after every epoch, or every ``holdout_every`` steps (``flat``).
 
