@@ -97,9 +97,12 @@ def checkpoint(name: str) -> Path:
     return RESULTS / "checkpoints" / f"refit_{name}.pt"
 
 
-def save_trainer(trainer: EnsembleTrainer, path: Path) -> None:
+def save_trainer(trainer: EnsembleTrainer, path: Path, **extra: Any) -> None:
+    """The model and Adam state (and ``extra`` entries), written atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    th.save({"model": trainer.ensemble.state_dict(), "optimizer": trainer.optimizer.state_dict()}, path)
+    tmp = path.with_name(path.name + ".tmp")
+    th.save({"model": trainer.ensemble.state_dict(), "optimizer": trainer.optimizer.state_dict(), **extra}, tmp)
+    tmp.replace(path)
 
 
 def load_trainer(trainer: EnsembleTrainer, path: Path) -> bool:
@@ -169,30 +172,43 @@ def run_windows(
 
 
 def run_chain(
-    data: TransitionBatch, settings: dict[str, Any], sizes: list[int], refits: int, steps: int, out: Path
+    data: TransitionBatch,
+    settings: dict[str, Any],
+    sizes: list[int],
+    refits: int,
+    steps: int,
+    out: Path,
+    checkpoint_every: int = 20,
 ) -> None:
     """
     The arm ``run_flat_<steps>``: a run's model under the flat rule from its first fit on (MBPO's rule on the
     first 5000 transitions, then a flat refit every 250), recorded at the same refits (same transitions, same
-    seeds, so the same holdout splits) as the window arms. Checkpointed at every recorded refit.
+    seeds, so the same holdout splits) as the window arms. Checkpointed at every recorded refit and every
+    ``checkpoint_every`` refits between them (a stopped chain loses at most that many refits); rows already in
+    ``out`` are not written again.
     """
     fresh = POMP("MlpPolicy", ENV_ID, seed=0, **settings).policy  # a new model, as at the start of a run
     trainer = EnsembleTrainer(fresh.dynamics, **{**fresh.dynamics_trainer.config(), "steps_per_fit": steps})
     arm = f"run_flat_{steps}"
     recorded = {s - refits * REFIT_EVERY + k * REFIT_EVERY: (s, k) for s in sizes for k in range(1, refits + 1)}
     done = done_rows(out)
-    resume_at = max([n for n, (s, k) in recorded.items() if (s, arm, k) in done], default=0)
+    latest = checkpoint(f"{arm}_latest{out.stem}")
     first_n = 5000
-    if resume_at and load_trainer(trainer, checkpoint(f"{arm}_{resume_at}{out.stem}")):
-        first_n = resume_at + REFIT_EVERY
-        print(f"{arm}: resumed after {resume_at}")
-    for n in range(first_n, sizes[-1] + 1, REFIT_EVERY):
+    if load_trainer(trainer, latest):
+        first_n = int(th.load(latest, weights_only=False)["n"]) + REFIT_EVERY
+        print(f"{arm}: resumed after {first_n - REFIT_EVERY} transitions")
+    for i, n in enumerate(range(first_n, sizes[-1] + 1, REFIT_EVERY), start=1):
         t0 = time.perf_counter()
         info = trainer.fit(*first(data, n), generator=th.Generator().manual_seed(n))
         if n in recorded:
             size, k = recorded[n]
-            append_row(out, refit_row(size, arm, k, n, time.perf_counter() - t0, info, trainer.ensemble, data))
-            save_trainer(trainer, checkpoint(f"{arm}_{n}{out.stem}"))
+            row = refit_row(size, arm, k, n, time.perf_counter() - t0, info, trainer.ensemble, data)
+            if (size, arm, k) in done:
+                print(f"already recorded, not written again: {row}", flush=True)
+            else:
+                append_row(out, row)
+        if n in recorded or i % checkpoint_every == 0:
+            save_trainer(trainer, latest, n=n)
 
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
@@ -284,6 +300,9 @@ def main() -> None:
             run_windows(data, settings, sizes, args.refits, steps, out)
     rows = read_rows(out)
     summary = summarise(rows)
+    if not summary:
+        print(f"no size of {out} has the mbpo arm's rows yet: nothing to summarise")
+        return
     write_rows(out.with_name(f"{out.stem}_summary.csv"), summary)
     plot(summary, out.with_suffix(".png"))
     for row in summary:

@@ -18,9 +18,10 @@ the previous size's model, as refits are in a training run; the first size from 
   interleaved with SAC's (``sac_step_ms``) and with no refit inside the window;
 * ``ratio_all_in = (step_ms + (refit_s * 1000 + rollouts_ms) / model_train_freq) / sac_step_ms``.
 
-Contenders: ``eager`` and ``compiled`` (``compile_updates=True``, the same agent reloaded), with MBPO's refit
-rule, and ``compiled_flat<S>``: the compiled step with the flat refit (``model_fit_steps=S``, ``--flat-steps``),
-timed on the same buffer right after MBPO's refit. Writes
+Contenders: ``eager``, ``compiled`` (``compile_updates=True``: the two update losses, the same agent reloaded) and
+``compiled_update`` (``compile_updates="update"``: each whole update one graph), with MBPO's refit rule, and
+``<compiled contender>_flat<S>``: that step with the flat refit (``model_fit_steps=S``, ``--flat-steps``), timed on
+the same buffer right after MBPO's refit. Writes
 ``benchmarks/results/speed_scale_Hopper-v5.csv`` (one row per size and contender, medians over repeats), a PNG of
 the cost against the buffer size and a machine file.
 """
@@ -129,11 +130,12 @@ def run(
             refits["flat"] = (flat_s, flat_epochs)
         contenders = {"eager": pomp}
         if compiled:
-            contenders["compiled"] = compiled_copy(pomp, ENV_ID)
+            contenders["compiled"] = compiled_copy(pomp, ENV_ID)  # the two update losses compiled
+            contenders["compiled_update"] = compiled_copy(pomp, ENV_ID, "update")  # each whole update one graph
         for name, agent in contenders.items():
             step_ms, sac_ms = measure(agent, sac, window, repeats)
             for rule, (seconds, n_epochs) in refits.items():
-                if rule == "flat" and name != "compiled":
+                if rule == "flat" and name == "eager":
                     continue
                 all_in = step_ms + (seconds * 1000 + rollouts_ms) / pomp.model_train_freq
                 row = dict(
