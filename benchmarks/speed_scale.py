@@ -14,14 +14,17 @@ the previous size's model, as refits are in a training run; the first size from 
 
 * ``refit_s``, ``refit_epochs``: one more refit on the same buffer (MBPO's rule: what every 250 steps cost);
 * ``rollouts_ms``: one regeneration of the model buffer (the schedule's length at that many steps);
-* ``step_ms``: the median env step of ``learn`` (collection with D3P, N_p critic and actor updates), in windows
-  interleaved with SAC's (``sac_step_ms``) and with no refit inside the window;
-* ``ratio_all_in = (step_ms + (refit_s * 1000 + rollouts_ms) / model_train_freq) / sac_step_ms``.
+* ``step_ms``: the mean env step of ``learn`` in a window (collection with D3P, N_p critic and actor updates, no
+  refit inside the window), median over ``--repeats`` rounds; in each round every contender's window comes right
+  after a window of SAC (``sac_step_ms``, the same median), in an order that rotates from round to round;
+* ``ratio_all_in``: the median over the rounds of ``(step + (refit_s * 1000 + rollouts_ms) / model_train_freq) /
+  SAC step``, each contender's window with the SAC window just before it.
 
-Contenders: ``eager``, ``compiled`` (``compile_updates=True``: the two update losses, the same agent reloaded) and
-``compiled_update`` (``compile_updates="update"``: each whole update one graph), with MBPO's refit rule, and
+Contenders (``--contenders``): ``eager``, ``compiled`` (``compile_updates=True``: the two update losses, the same
+agent reloaded), ``compiled_update`` (``compile_updates="update"``: each whole update one graph) and
+``compiled_all`` (that, and D3P's iteration compiled in the collection loop), with MBPO's refit rule, and
 ``<compiled contender>_flat<S>``: that step with the flat refit (``model_fit_steps=S``, ``--flat-steps``), timed on
-the same buffer right after MBPO's refit. Writes
+the same buffer right after MBPO's refit. Merges its rows into
 ``benchmarks/results/speed_scale_Hopper-v5.csv`` (one row per size and contender, medians over repeats), a PNG of
 the cost against the buffer size and a machine file.
 """
@@ -29,6 +32,7 @@ the cost against the buffer size and a machine file.
 from __future__ import annotations
 
 import argparse
+import csv
 import pickle
 import statistics
 import time
@@ -41,13 +45,25 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from benchmarks.common import RESULTS, write_machine_info, write_rows
-from benchmarks.speed import compiled_copy, end_to_end
+from benchmarks.speed import compiled_copy
 from benchmarks.study import pomp_hyperparams
 from sb3_pomp import POMP
 
 ENV_ID = "Hopper-v5"
 DEFAULT_BUFFER = RESULTS / "checkpoints" / f"{ENV_ID}_sac_0_resume_100000.pkl"
 COLUMNS = ["buffer", "contender", "step_ms", "sac_step_ms", "ratio_all_in", "refit_s", "refit_epochs", "rollouts_ms"]
+#: ``eager``; ``compiled``: ``compile_updates=True`` (the two update losses); ``compiled_update``:
+#: ``compile_updates="update"`` (each whole update one graph); ``compiled_all``: that and D3P compiled in the loop.
+#: ``compiled_update_no_planner``: ``compiled_update`` with ``planner=None`` (what D3P in the loop costs).
+CONTENDERS = ("eager", "compiled", "compiled_update", "compiled_all", "compiled_update_no_planner")
+
+
+def _contender_key(name: str) -> tuple[int, str]:
+    """Rows in the order of :data:`CONTENDERS`, each flat variant after its contender."""
+    base = name.split("_flat")[0]
+    return (CONTENDERS.index(base) if base in CONTENDERS else len(CONTENDERS), name)
+
+
 QUICK = dict(model_hidden_sizes=(64, 64), n_ensemble=3, n_elites=2, rollout_batch_size=2000, model_max_epochs=3)
 
 
@@ -83,14 +99,27 @@ def timed_refit(pomp: POMP) -> tuple[float, int, float]:
     return info.seconds, info.epochs, 1000 * (time.perf_counter() - start)
 
 
-def measure(pomp: POMP, sac: SAC, window: int, repeats: int) -> tuple[float, float]:
-    """Median env step of POMP and of SAC in interleaved windows, with no refit due inside POMP's windows."""
-    pomp_steps, sac_steps = [], []
-    for _ in range(repeats):
-        pomp._last_model_fit_timestep = pomp._agent_timesteps  # the next refit is model_train_freq steps away
-        sac_steps.append(end_to_end(sac, window))
-        pomp_steps.append(end_to_end(pomp, window))
-    return statistics.median(pomp_steps), statistics.median(sac_steps)
+def window_ms(model: Any, steps: int) -> float:
+    """The mean wall time of one env step of ``model.learn`` over ``steps`` steps (what a run pays), in ms."""
+    start = time.perf_counter()
+    model.learn(steps, reset_num_timesteps=False)
+    return 1000 * (time.perf_counter() - start) / steps
+
+
+def measure(agents: dict[str, POMP], sac: SAC, window: int, repeats: int) -> dict[str, list[tuple[float, float]]]:
+    """
+    ``repeats`` rounds; in each, every agent (in an order that rotates from round to round) runs one window right
+    after a window of SAC, with no refit due inside it: per agent, the ``(POMP ms, SAC ms)`` pairs.
+    """
+    pairs: dict[str, list[tuple[float, float]]] = {name: [] for name in agents}
+    names = list(agents)
+    for r in range(repeats):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            pomp = agents[name]
+            pomp._last_model_fit_timestep = pomp._agent_timesteps  # the next refit is model_train_freq steps away
+            sac_ms = window_ms(sac, window)
+            pairs[name].append((window_ms(pomp, window), sac_ms))
+    return pairs
 
 
 def run(
@@ -99,10 +128,17 @@ def run(
     window: int,
     repeats: int,
     quick: bool,
-    compiled: bool,
+    contenders: tuple[str, ...] = CONTENDERS,
     flat_steps: int = 0,
     out: Path | None = None,
 ) -> list[dict]:
+    """
+    Measure ``contenders`` (names of :data:`CONTENDERS`) at every size; with ``out``, the rows are merged into
+    that CSV after every row (a row of the same buffer and contender is replaced, others are kept).
+    """
+    unknown = set(contenders) - set(CONTENDERS)
+    if unknown:
+        raise ValueError(f"unknown contenders {sorted(unknown)}: choose among {', '.join(CONTENDERS)}")
     source = load_transitions(buffer_path)
     if source.size() < max(sizes):
         raise ValueError(f"{buffer_path} holds {source.size()} transitions, fewer than the largest size {max(sizes)}.")
@@ -128,26 +164,50 @@ def run(
             flat_s, flat_epochs, _ = timed_refit(pomp)
             trainer.steps_per_fit = None
             refits["flat"] = (flat_s, flat_epochs)
-        contenders = {"eager": pomp}
-        if compiled:
-            contenders["compiled"] = compiled_copy(pomp, ENV_ID)  # the two update losses compiled
-            contenders["compiled_update"] = compiled_copy(pomp, ENV_ID, "update")  # each whole update one graph
-        for name, agent in contenders.items():
-            step_ms, sac_ms = measure(agent, sac, window, repeats)
+        agents = {name: make_contender(pomp, name) for name in contenders}
+        for name, pairs in measure(agents, sac, window, repeats).items():
             for rule, (seconds, n_epochs) in refits.items():
-                if rule == "flat" and name == "eager":
+                if rule == "flat" and name in ("eager", "compiled_update_no_planner"):
                     continue
-                all_in = step_ms + (seconds * 1000 + rollouts_ms) / pomp.model_train_freq
+                amortised = (seconds * 1000 + rollouts_ms) / pomp.model_train_freq
                 row = dict(
                     buffer=size, contender=name if rule == "mbpo" else f"{name}_flat{flat_steps}",
-                    step_ms=round(step_ms, 2), sac_step_ms=round(sac_ms, 2), ratio_all_in=round(all_in / sac_ms, 2),
+                    step_ms=round(statistics.median(p for p, _ in pairs), 2),
+                    sac_step_ms=round(statistics.median(s for _, s in pairs), 2),
+                    ratio_all_in=round(statistics.median((p + amortised) / s for p, s in pairs), 2),
                     refit_s=round(seconds, 2), refit_epochs=n_epochs, rollouts_ms=round(rollouts_ms, 1),
                 )  # fmt: skip
                 rows.append(row)
                 print(row, flush=True)
                 if out is not None:
-                    write_rows(out, rows, COLUMNS)  # after every row: a stopped run keeps what it measured
+                    merge_rows(out, [row])  # after every row: a stopped run keeps what it measured
     return rows
+
+
+def make_contender(pomp: POMP, name: str) -> POMP:
+    """``pomp`` itself (``eager``) or a reloaded copy of it with the contender's compilation."""
+    if name == "eager":
+        return pomp
+    agent = compiled_copy(pomp, ENV_ID, True if name == "compiled" else "update")
+    if name == "compiled_update_no_planner":  # what the same agent costs without D3P in the loop (MAAC's step)
+        agent.set_planner(None)
+    if name == "compiled_all":  # and D3P's iteration compiled in the collection loop (the same plans)
+        agent.set_planner(agent.planner, **{**agent.planner_kwargs, "compile": True})
+        start = time.perf_counter()
+        agent.learn(5, reset_num_timesteps=False)
+        print(f"compiled D3P: first decisions (compilation) took {time.perf_counter() - start:.1f} s", flush=True)
+    return agent
+
+
+def merge_rows(path: Path, rows: list[dict]) -> None:
+    """Write ``rows`` into the CSV at ``path``, replacing the rows there of the same buffer and contender."""
+    keys = {(int(r["buffer"]), r["contender"]) for r in rows}
+    kept = []
+    if path.exists():
+        with path.open() as f:
+            kept = [r for r in csv.DictReader(f) if (int(r["buffer"]), r["contender"]) not in keys]
+    merged = sorted(kept + rows, key=lambda r: (int(r["buffer"]), _contender_key(r["contender"])))
+    write_rows(path, merged, COLUMNS)
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -173,10 +233,12 @@ def main() -> None:
     parser.add_argument("--sizes", default="20000,50000,100000")
     parser.add_argument("--buffer", type=Path, default=DEFAULT_BUFFER)
     parser.add_argument("--window", type=int, default=30, help="env steps of learn() timed per repeat")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="a small model and planner: a smoke run")
-    parser.add_argument("--no-compiled", action="store_true")
+    parser.add_argument(
+        "--contenders", default=",".join(CONTENDERS), help=f"comma-separated, of {', '.join(CONTENDERS)}"
+    )
     parser.add_argument(
         "--flat-steps", type=int, default=250, help="also the compiled step with flat refits (model_fit_steps); 0: off"
     )
@@ -187,8 +249,13 @@ def main() -> None:
     write_machine_info(f"speed_scale{args.tag}")
     sizes = [int(s) for s in args.sizes.split(",")]
     out = RESULTS / f"speed_scale_{ENV_ID}{args.tag}.csv"
-    rows = run(sizes, args.buffer, args.window, args.repeats, args.quick, not args.no_compiled, args.flat_steps, out)
-    plot(rows, out.with_suffix(".png"))
+    contenders = tuple(c for c in args.contenders.split(",") if c)
+    run(sizes, args.buffer, args.window, args.repeats, args.quick, contenders, args.flat_steps, out)
+    with out.open() as f:
+        plot(
+            [{**r, "buffer": int(r["buffer"]), "ratio_all_in": float(r["ratio_all_in"])} for r in csv.DictReader(f)],
+            out.with_suffix(".png"),
+        )
     print(f"wrote {out}")
 
 
