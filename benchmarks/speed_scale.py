@@ -210,20 +210,33 @@ def merge_rows(path: Path, rows: list[dict]) -> None:
     write_rows(path, merged, COLUMNS)
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, model_train_freq: int = 250) -> None:
+    """Left: the all-in ratio to SAC per contender. Right: the refit and the rollouts, amortised per env step."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name in sorted({r["contender"] for r in rows}):
-        mine = [r for r in rows if r["contender"] == name]
+    fig, (ax, parts) = plt.subplots(1, 2, figsize=(11, 4))
+    for name in sorted({r["contender"] for r in rows}, key=_contender_key):
+        mine = sorted((r for r in rows if r["contender"] == name), key=lambda r: r["buffer"])
         ax.plot([r["buffer"] for r in mine], [r["ratio_all_in"] for r in mine], marker="o", label=name)
     ax.set_xlabel("real transitions in the buffer")
     ax.set_ylabel("all-in POMP step / SB3 SAC step")
     ax.set_title(f"{ENV_ID}: POMP's all-in cost vs buffer size")
-    ax.legend()
+    ax.legend(fontsize=8)
+    for label, flat in (("refit, MBPO's rule", False), ("refit, flat", True)):
+        mine = {r["buffer"]: r for r in rows if ("_flat" in r["contender"]) == flat}
+        sizes = sorted(mine)
+        if sizes:
+            parts.plot(sizes, [1000 * mine[b]["refit_s"] / model_train_freq for b in sizes], marker="o", label=label)
+    by_size = {r["buffer"]: r for r in rows}
+    sizes = sorted(by_size)
+    parts.plot(sizes, [by_size[b]["rollouts_ms"] / model_train_freq for b in sizes], marker="o", label="model rollouts")
+    parts.set_xlabel("real transitions in the buffer")
+    parts.set_ylabel(f"ms per env step (one every {model_train_freq} steps)")
+    parts.set_title("amortised model work")
+    parts.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
@@ -252,10 +265,8 @@ def main() -> None:
     contenders = tuple(c for c in args.contenders.split(",") if c)
     run(sizes, args.buffer, args.window, args.repeats, args.quick, contenders, args.flat_steps, out)
     with out.open() as f:
-        plot(
-            [{**r, "buffer": int(r["buffer"]), "ratio_all_in": float(r["ratio_all_in"])} for r in csv.DictReader(f)],
-            out.with_suffix(".png"),
-        )
+        rows = [{k: (v if k == "contender" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+    plot(rows, out.with_suffix(".png"))
     print(f"wrote {out}")
 
 
