@@ -1,0 +1,76 @@
+"""The benchmarks' own bookkeeping: a stopped refit chain resumes bit for bit, speed_scale merges its rows."""
+
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+
+from benchmarks import refit, speed_scale
+from sb3_pomp.buffers import RealBufferView
+
+SIZES = [5500, 6000]  # the chain's first fit is on 5000 transitions, then one refit every 250
+
+
+@pytest.fixture(scope="module")
+def hopper_transitions():
+    """6000 + the 5000 future transitions the chain scores on: random actions on the real Hopper-v5."""
+    env = gym.make("Hopper-v5")
+    n = SIZES[-1] + refit.N_FUTURE
+    buffer = ReplayBuffer(n, env.observation_space, env.action_space, device="cpu", n_envs=1)
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(n):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs[None], next_obs[None], action[None], np.array([reward]), np.array([terminated]), [{}])
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    return RealBufferView(buffer, th.device("cpu")).all()
+
+
+def _chain(data, sizes, out, monkeypatch, tmp_path):
+    monkeypatch.setattr(refit, "RESULTS", tmp_path)  # the chain's checkpoints go under the test's folder
+    th.manual_seed(0)
+    refit.run_chain(data, dict(refit.QUICK), sizes, refits=2, steps=20, out=out, checkpoint_every=1)
+    with out.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_stopped_refit_chain_resumes_bit_for_bit_and_writes_no_row_twice(
+    hopper_transitions, tmp_path, monkeypatch, capsys
+):
+    whole = _chain(hopper_transitions, SIZES, tmp_path / "whole" / "refit.csv", monkeypatch, tmp_path / "whole")
+    assert [(r["size"], r["refit"]) for r in whole] == [("5500", "1"), ("5500", "2"), ("6000", "1"), ("6000", "2")]
+    pieces = tmp_path / "pieces" / "refit.csv"
+    _chain(hopper_transitions, SIZES[:1], pieces, monkeypatch, tmp_path / "pieces")  # stopped after 5500
+    capsys.readouterr()
+    resumed = _chain(hopper_transitions, SIZES, pieces, monkeypatch, tmp_path / "pieces")
+    assert "resumed after 5500 transitions" in capsys.readouterr().out  # from the checkpoint, not from scratch
+    again = _chain(hopper_transitions, SIZES, pieces, monkeypatch, tmp_path / "pieces")  # nothing left to do
+    keys = ("size", "refit", "n_transitions", "gradient_steps", "holdout_mse", "future_mse")
+    assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in whole]
+    assert len(again) == len(whole)
+
+
+def test_speed_scale_merges_rows_by_buffer_and_contender(tmp_path):
+    path = tmp_path / "speed.csv"
+
+    def row(buffer, contender, step_ms):
+        values = dict(sac_step_ms=10.0, ratio_all_in=step_ms / 10, refit_s=1.0, refit_epochs=5, rollouts_ms=1.0)
+        return dict(buffer=buffer, contender=contender, step_ms=step_ms, **values)
+
+    speed_scale.merge_rows(path, [row(20000, "compiled", 150.0), row(20000, "eager", 200.0)])
+    speed_scale.merge_rows(path, [row(100000, "eager", 210.0)])
+    speed_scale.merge_rows(path, [row(20000, "eager", 190.0), row(20000, "compiled_update_flat250", 140.0)])
+    with path.open() as f:
+        rows = [(int(r["buffer"]), r["contender"], float(r["step_ms"])) for r in csv.DictReader(f)]
+    assert rows == [
+        (20000, "eager", 190.0),  # replaced, and in the order of speed_scale.CONTENDERS
+        (20000, "compiled", 150.0),
+        (20000, "compiled_update_flat250", 140.0),
+        (100000, "eager", 210.0),
+    ]
