@@ -105,14 +105,14 @@ def save_trainer(trainer: EnsembleTrainer, path: Path, **extra: Any) -> None:
     tmp.replace(path)
 
 
-def load_trainer(trainer: EnsembleTrainer, path: Path) -> bool:
-    """Restore a saved model and Adam state into ``trainer`` (False if there is none)."""
+def load_trainer(trainer: EnsembleTrainer, path: Path) -> dict[str, Any] | None:
+    """Restore a saved model and Adam state into ``trainer``; the saved entries (with the extras), or ``None``."""
     if not path.exists():
-        return False
+        return None
     state = th.load(path, weights_only=False)
     trainer.ensemble.load_state_dict(state["model"])
     trainer.optimizer.load_state_dict(state["optimizer"])
-    return True
+    return state
 
 
 def append_row(path: Path, row: dict[str, Any]) -> None:
@@ -150,7 +150,7 @@ def run_windows(
     done = done_rows(out)
     for size in sizes:
         n0 = size - refits * REFIT_EVERY
-        if load_trainer(start, checkpoint(f"start_{n0}{out.stem}")):
+        if load_trainer(start, checkpoint(f"start_{n0}{out.stem}")) is not None:
             print(f"start model at {n0}: loaded")
         else:
             info = start.fit(*first(data, n0), generator=th.Generator().manual_seed(n0))
@@ -194,8 +194,9 @@ def run_chain(
     done = done_rows(out)
     latest = checkpoint(f"{arm}_latest{out.stem}")
     first_n = 5000
-    if load_trainer(trainer, latest):
-        first_n = int(th.load(latest, weights_only=False)["n"]) + REFIT_EVERY
+    saved = load_trainer(trainer, latest)
+    if saved is not None:
+        first_n = int(saved["n"]) + REFIT_EVERY
         print(f"{arm}: resumed after {first_n - REFIT_EVERY} transitions")
     for i, n in enumerate(range(first_n, sizes[-1] + 1, REFIT_EVERY), start=1):
         t0 = time.perf_counter()
