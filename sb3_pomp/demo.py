@@ -6,12 +6,16 @@ python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --net 256 256 --model-net 
 The demo trains POMP as the paper does (N_p = 10 updates per step, H = 4, a 7/5 ensemble refit every 250
 steps, D3P in the loop) with networks sized for a 4-dimensional task: 64 x 64 actor and critic, 4 x 64 ensemble
 members (``--net`` / ``--model-net``; the paper's 256 x 256 and 4 x 200 are ``hyperparams/pomp.yml``'s), which
-makes it several times faster than with the full-size networks (README.md has the timing).
+makes it several times faster than with the full-size networks (README.md has the timing). Each update is one
+``torch.compile`` graph (``compile_updates="update"``, about twice as fast as eager on these sizes) when a C++
+compiler is found (``--compile auto``, the default; ``on`` / ``off`` force it); the choice is printed.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import time
 
 import numpy as np
@@ -19,6 +23,39 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_pomp import POMP
+
+#: Compilers looked for by ``--compile auto`` (after ``$CXX``): inductor's default on Linux and the usual others.
+CPP_COMPILERS = ("g++", "c++", "clang++")
+
+
+def resolve_compile(choice: str, environ: dict[str, str] | None = None) -> tuple[bool, str]:
+    """
+    Whether the demo compiles its updates, and the line it prints about that choice.
+
+    :param choice: ``"on"``, ``"off"`` or ``"auto"`` (on when a C++ compiler is on the ``PATH``: ``$CXX`` first,
+        then :data:`CPP_COMPILERS`; torch.compile needs one on CPU).
+    :param environ: The environment to read ``CXX`` and ``PATH`` from (default: ``os.environ``).
+    :return: ``(compile, message)``.
+    """
+    if choice not in ("auto", "on", "off"):
+        raise ValueError(f"--compile must be auto, on or off, got {choice!r}.")
+    if choice == "off":
+        return False, "updates run eagerly (--compile off)"
+    if choice == "on":
+        return True, "each update compiled with torch.compile (--compile on; the first updates take up to a minute)"
+    environ = os.environ if environ is None else environ
+    candidates = [environ["CXX"]] if environ.get("CXX") else []
+    for name in [*candidates, *CPP_COMPILERS]:
+        found = shutil.which(name, path=environ.get("PATH"))
+        if found:
+            return True, (
+                f"each update compiled with torch.compile (C++ compiler {found}; the first updates take up to a "
+                "minute; --compile off runs them eagerly)"
+            )
+    return False, (
+        "no C++ compiler found ($CXX, " + ", ".join(CPP_COMPILERS) + "): updates run eagerly, about 2x slower; "
+        "install one (e.g. `apt install g++`) to compile them, or pass --compile off to skip this check"
+    )
 
 
 def evaluate_planner_vs_policy(
@@ -51,6 +88,12 @@ def main() -> None:
     parser.add_argument(
         "--model-net", type=int, nargs="+", default=[64] * 4, help="ensemble member hidden sizes (the paper's: 200 x 4)"
     )
+    parser.add_argument(
+        "--compile",
+        default="auto",
+        choices=("auto", "on", "off"),
+        help="compile each update with torch.compile (auto: when a C++ compiler is found)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=3)
     parser.add_argument("--eval-max-steps", type=int, default=300, help="episode cap during the evaluation")
@@ -58,6 +101,7 @@ def main() -> None:
     parser.add_argument("--save", default=None, help="where to save the trained agent (.zip)")
     args = parser.parse_args()
 
+    compile_updates, compile_message = resolve_compile(args.compile)
     model = POMP(
         "MlpPolicy",
         args.env,
@@ -65,6 +109,7 @@ def main() -> None:
         n_policy_updates=args.updates,
         horizon=args.horizon,
         model_fit_steps=args.fit_steps,
+        compile_updates="update" if compile_updates else False,
         policy_kwargs={"net_arch": args.net},
         model_hidden_sizes=tuple(args.model_net),
         rollout_batch_size=20_000,
@@ -72,7 +117,7 @@ def main() -> None:
         device=args.device,
         verbose=0,
     )
-    print(f"Training POMP (D3P planner) on {args.env} for {args.steps} steps on {model.device} ...")
+    print(f"Training POMP (D3P planner) on {args.env} for {args.steps} steps on {model.device}: {compile_message} ...")
     start = time.perf_counter()
     model.learn(args.steps, progress_bar=True)
     print(f"trained in {time.perf_counter() - start:.0f} s; dynamics model refit {model._n_model_fits} times")
