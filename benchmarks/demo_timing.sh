@@ -25,6 +25,7 @@ while [ ! -e "$WORK/old.end" ]; do
   date +%s > "$WORK/new_$i.end"
 done
 wait
+cd "$REPO"  # machine_info reads the repository's git state
 "$PY" - "$WORK" "$OLD" "$NEW" "$REPO" <<'PYEOF'
 import csv, json, re, subprocess, sys
 from pathlib import Path
@@ -43,8 +44,8 @@ def parse(log, tree):
     planner = float(re.search(r"planner \(\w+\)\s+([-\d.]+)", text).group(1))
     return train, policy, planner
 old_end = int((work / "old.end").read_text())
-rows = [dict(demo="old", commit=commit(old), run=1, train_s=None, policy=None, planner=None, side_by_side=True)]
-rows[0].update(zip(("train_s", "policy", "planner"), parse(work / "old.log", old)))
+train, policy, planner = parse(work / "old.log", old)
+rows = [dict(demo="old", commit=commit(old), run=1, train_s=train, policy=policy, planner=planner, side_by_side=True)]
 for log in sorted(work.glob("new_*.log"), key=lambda p: int(p.stem.split("_")[1])):
     i = int(log.stem.split("_")[1])
     train, policy, planner = parse(log, new)

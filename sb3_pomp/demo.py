@@ -27,6 +27,9 @@ from sb3_pomp import POMP
 #: Compilers looked for by ``--compile auto`` (after ``$CXX``): inductor's default on Linux and the usual others.
 CPP_COMPILERS = ("g++", "c++", "clang++")
 
+#: The values of ``--compile``.
+COMPILE_CHOICES = ("auto", "on", "off")
+
 
 def resolve_compile(choice: str, environ: dict[str, str] | None = None) -> tuple[bool, str]:
     """
@@ -37,7 +40,7 @@ def resolve_compile(choice: str, environ: dict[str, str] | None = None) -> tuple
     :param environ: The environment to read ``CXX`` and ``PATH`` from (default: ``os.environ``).
     :return: ``(compile, message)``.
     """
-    if choice not in ("auto", "on", "off"):
+    if choice not in COMPILE_CHOICES:
         raise ValueError(f"--compile must be auto, on or off, got {choice!r}.")
     if choice == "off":
         return False, "updates run eagerly (--compile off)"
@@ -91,7 +94,7 @@ def main() -> None:
     parser.add_argument(
         "--compile",
         default="auto",
-        choices=("auto", "on", "off"),
+        choices=COMPILE_CHOICES,
         help="compile each update with torch.compile (auto: when a C++ compiler is found)",
     )
     parser.add_argument("--seed", type=int, default=0)
