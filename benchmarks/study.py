@@ -543,6 +543,25 @@ def unpack(study: Study, results: Path = RESULTS, checkpoints: Path | None = Non
         print(f"unpacked {paths.stem} at t={packed['timestep']} from {source}")
 
 
+def unfinished_runs(
+    study: Study, results: Path = RESULTS, checkpoints: Path | None = None, only: list[str] | None = None
+) -> list[str]:
+    """
+    The names of the study's runs (of ``only``, when given) that this checkout's :func:`_run_is_done` finds
+    unfinished. :func:`launch` hands the lanes this list, because the lanes run the code of the study's commit,
+    whose own test may be older (before ``22a78e4``'s successors it trusted the checkpoints alone, so a
+    finished run whose checkpoints were deleted would start again and overwrite its tracked CSV).
+    """
+    checkpoints = checkpoints or default_checkpoints()
+    names = []
+    for spec in study.runs:
+        if only and spec.name not in only:
+            continue
+        if not _run_is_done(RunPaths(results, checkpoints, study.env_id, spec)):
+            names.append(spec.name)
+    return names
+
+
 def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] | None = None) -> None:
     """Start (``start=True``: at HEAD) or resume the study's lanes in the background, ``nice``d."""
     from benchmarks.common import machine_info
@@ -562,11 +581,15 @@ def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] |
     unpack(study)
     checkpoints = default_checkpoints()
     checkpoints.mkdir(parents=True, exist_ok=True)
+    todo = unfinished_runs(study, RESULTS, checkpoints, only)
+    if not todo:
+        print(f"study {study.name}: every selected run is done (see `status`); no lane started")
+        return
     first = len(list(checkpoints.glob(f"lane_{study.name}_*.pid")))
     for i in range(first, first + jobs):
         command = ["nice", "-n", "10", sys.executable, "-m", "benchmarks.study", "lane", "--study", study.name]
         command += ["--threads", str(threads), "--results", str(RESULTS), "--checkpoints", str(checkpoints)]
-        command += ["--runs", ",".join(only)] if only else []
+        command += ["--runs", ",".join(todo)]
         log = (checkpoints / f"lane_{study.name}_{i}.log").open("a")
         proc = subprocess.Popen(command, cwd=tree, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         (checkpoints / f"lane_{study.name}_{i}.pid").write_text(f"{proc.pid}\n")

@@ -630,3 +630,15 @@ def test_a_run_done_by_its_tracked_csv_is_done_without_checkpoints(runs, tmp_pat
     assert study.read_meta(paths) is None and study._run_is_done(paths)  # from the CSV alone
     longer = study.RunPaths(results, checkpoints, ENV, study.RunSpec("sac", 0, 10_000))
     assert not study._run_is_done(longer)
+
+
+def test_lanes_are_handed_only_the_unfinished_runs(runs, tmp_path):
+    """``launch`` names the unfinished runs for the lanes, so a lane at an older commit never re-runs a done one."""
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    mini = study.Study("mini", ENV, (study.RunSpec("sac", 0, 600), study.RunSpec("sac", 1, 600)))
+    for file in checkpoints.iterdir():
+        file.unlink()  # a finished run whose checkpoints are gone: only its tracked CSV says it is done
+    assert study.unfinished_runs(mini, results, checkpoints) == ["sac_1"]
+    assert study.unfinished_runs(mini, results, checkpoints, only=["sac_0"]) == []
+    longer = study.Study("longer", ENV, (study.RunSpec("sac", 0, 10_000),))
+    assert study.unfinished_runs(longer, results, checkpoints) == ["sac_0"]

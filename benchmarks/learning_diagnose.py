@@ -1,0 +1,385 @@
+"""
+Why a POMP learning run is where it is: its model, critic and planner measured against the real env.
+
+The learning study (``benchmarks/study.py``) keeps an agent snapshot every 10k steps
+(``<checkpoints>/<env>_<arm>_<seed>_<t>_steps.zip``). For each snapshot this script plays deterministic
+episodes of the policy alone, takes states evenly spaced along them and, from each state (the MuJoCo state
+is reset to it: Hopper is deterministic given its state, so this retraces the env up to rounding, the
+solver's warm start being the only state ``set_state`` leaves out), compares three plans of length H:
+
+* ``policy``: the policy's mean actions rolled through the model (what the MAAC loss differentiates, Eq. 5);
+* ``d3p_eval``: POMP's evaluation decision (D3P at the agent's own settings, conservative term included,
+  argmax over the step sizes, Eq. 9-11);
+* ``d3p_train``: its data-collection decision at the full ``N_d`` (a policy sample as the initial plan, no
+  conservative term, softmax selection over the step sizes).
+
+and measures, per plan:
+
+* **model error along the plan**: the model's (elite mean) predicted states ``x_1 .. x_{H-1}`` against the
+  real env's for the same open-loop actions, as the RMS over dimensions in the model's own target units
+  (``target_std`` of each delta dimension), and the reward error of each model step;
+* **the objective it claims and what the real env gives**: ``J`` = the model's discounted H-1 rewards plus
+  the critic at the last state (no conservative term, no entropy bonus), against the real env's rewards for
+  the same actions plus the critic at the real last state;
+* **the decision's real value**: the discounted return of taking the plan's first action and then the policy
+  for ``follow`` steps;
+* **the critic's bias**: ``min Q(x_0, a_0)`` against that real value (the policy's discounted return, its
+  tail beyond ``follow`` steps valued by the critic);
+* the chosen step size ``Delta`` (against ``Delta_max``), the conservative term ``c * log pi(a_0 | x_0)`` of
+  the evaluation plan, and the planner's claimed improvement (what ``planner/improvement`` logs in training).
+
+    python -m benchmarks.learning_diagnose --run pomp_1 --steps 10000,20000,30000
+    python -m benchmarks.learning_diagnose --run pomp_1 --terminal-action policy   # the critic at pi(x_{H-1})
+
+Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per state and plan),
+``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import RESULTS, machine_info, write_rows
+
+PLANS = ("policy", "d3p_eval", "d3p_train")
+
+
+def snapshot_path(checkpoints: Path, env_id: str, run: str, step: int) -> Path:
+    """The study's agent snapshot of ``run`` at ``step`` env steps."""
+    return checkpoints / f"{env_id}_{run}_{step}_steps.zip"
+
+
+def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed: int) -> list[tuple]:
+    """
+    ``(obs, qpos, qvel)`` at ``n_states`` evenly spaced steps of each of ``n_episodes`` deterministic episodes
+    of the policy alone (the planner detached meanwhile).
+    """
+    import gymnasium as gym
+
+    policy = agent.policy
+    planner, policy.planner = policy.planner, None
+    env = gym.make(env_id)
+    states: list[tuple] = []
+    try:
+        for episode in range(n_episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            visited, done = [], False
+            while not done:
+                data = env.unwrapped.data
+                visited.append((obs.copy(), data.qpos.copy(), data.qvel.copy()))
+                obs, _, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
+                done = terminated or truncated
+            picks = np.linspace(0, len(visited) - 1, min(n_states, len(visited))).round().astype(int)
+            states += [visited[i] for i in picks]
+    finally:
+        policy.planner = planner
+        env.close()
+    return states
+
+
+def real_open_loop(env: Any, qpos: Any, qvel: Any, actions: np.ndarray) -> tuple[list, list, bool]:
+    """
+    From the simulator state ``(qpos, qvel)``, execute the first ``H-1`` actions of a plan ``[H, m]`` (in
+    ``[-1, 1]``) open loop. Returns the real states ``x_1 .. x_{H-1}`` reached (until a termination), the
+    real rewards and whether the env terminated.
+    """
+    env.reset()
+    env.unwrapped.set_state(qpos, qvel)
+    states, rewards = [], []
+    for a in actions[:-1]:
+        obs, r, terminated, _, _ = env.unwrapped.step(scale_action(env, a))
+        states.append(obs)
+        rewards.append(float(r))
+        if terminated:
+            return states, rewards, True
+    return states, rewards, False
+
+
+def scale_action(env: Any, action: np.ndarray) -> np.ndarray:
+    """An action in ``[-1, 1]`` mapped to the env's bounds (as SB3 unscales its squashed actions)."""
+    low, high = env.action_space.low, env.action_space.high
+    return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+
+
+def decision_value(env: Any, qpos: Any, qvel: Any, first: np.ndarray, agent: Any, follow: int, gamma: float) -> float:
+    """
+    The real discounted return of ``first`` from ``(qpos, qvel)``, then the policy alone for ``follow`` steps,
+    plus the critic's value of the state reached (discounted by ``gamma^follow``) if the episode is still alive.
+    """
+    import torch as th
+
+    from sb3_pomp.pomp.losses import min_q
+
+    env.reset()
+    env.unwrapped.set_state(qpos, qvel)
+    obs, r, done, _, _ = env.unwrapped.step(scale_action(env, first))
+    total = float(r)
+    for t in range(1, follow + 1):
+        if done:
+            break
+        with th.no_grad():
+            x = th.as_tensor(obs, dtype=th.float32).unsqueeze(0)
+            action = agent.policy.actor(x, deterministic=True)
+            if t == follow:  # the critic's value of the rest (gamma^follow weighs it little)
+                return total + gamma**t * float(min_q(agent.policy.critic, x, action).reshape(-1)[0])
+        obs, r, done, _, _ = env.unwrapped.step(scale_action(env, action.numpy()[0]))
+        total += gamma**t * float(r)
+    return total
+
+
+def plain_problem(agent: Any) -> Any:
+    """The agent's planning objective without the conservative term and the entropy bonus (model + critic only)."""
+    from sb3_pomp.decision_rule import DecisionRule, DecisionSettings
+    from sb3_pomp.pomp.decision import policy_parts
+
+    rule = agent.policy.planner.rule
+    settings = DecisionSettings(
+        conservative_coef=0.0, entropy_bonus=False, terminal_action=rule.settings.terminal_action
+    )
+    plain = DecisionRule(settings, rule.gamma, rule.termination_fn, rule.temperature)
+    return plain.problem(policy_parts(agent.policy), agent.policy.dynamics, deterministic=True)
+
+
+def plans(agent: Any, obs: Any, seed: int) -> dict[str, Any]:
+    """The three plans ``[B, H, m]`` from ``obs`` and the planner's own diagnostics for the D3P ones."""
+    import torch as th
+
+    decision = agent.policy.planner
+    horizon = decision.planner.horizon
+    out: dict[str, Any] = {}
+    with th.no_grad():
+        out["policy"] = (plain_problem(agent).proposal_plan(obs, horizon).stacked_actions(), {})
+    th.manual_seed(seed)
+    for name, deterministic in (("d3p_eval", True), ("d3p_train", False)):
+        with agent.policy.dynamics.frozen_elites():
+            problem = decision.problem(agent.policy, deterministic)
+            result = decision.planner.plan(obs, problem, deterministic=deterministic)
+        info = {k: v.detach() for k, v in result.diagnostics.items() if v.ndim == 1}
+        out[name] = (result.actions.detach(), info)
+    return out
+
+
+def diagnose_snapshot(
+    agent: Any, env_id: str, step: int, n_episodes: int, n_states: int, follow: int, seed: int
+) -> list[dict[str, Any]]:
+    """One row per (state, plan) for the snapshot ``agent`` (see the module docstring)."""
+    import gymnasium as gym
+    import torch as th
+
+    from sb3_pomp.pomp.losses import min_q
+
+    agent.policy.set_training_mode(False)
+    states = visited_states(agent, env_id, n_episodes, n_states, seed)
+    obs = th.as_tensor(np.stack([s[0] for s in states]), dtype=th.float32)
+    problem = plain_problem(agent)
+    dynamics = agent.policy.dynamics
+    delta_std = dynamics.target_std[1:].detach().numpy()
+    gamma = float(agent.gamma)
+    decision = agent.policy.planner
+    horizon = decision.planner.horizon
+    conservative = decision.rule.settings.conservative_coef
+    all_plans = plans(agent, obs, seed)
+    env = gym.make(env_id)
+    rows = []
+    for name, (actions, info) in all_plans.items():
+        with th.no_grad():
+            trajectory = problem.rollout(obs, horizon, lambda h, _x, a=actions: a[:, h])
+            claimed = trajectory.objective.numpy()
+            model_states = [x.numpy() for x in trajectory.states[1:]]
+            model_rewards = [r.numpy() for r in trajectory.terms[:-1]]
+            # The claimed J split: the H-1 model rewards, and the critic's discounted value at the last step.
+            model_tail = (gamma ** (horizon - 1) * trajectory.alive[-1] * trajectory.terms[-1]).numpy()
+            log_p = agent.policy.actor.log_prob(obs, actions[:, 0]).reshape(-1).numpy()
+            q_first = min_q(agent.policy.critic, obs, actions[:, 0]).reshape(-1).numpy()
+        for i, (_, qpos, qvel) in enumerate(states):
+            plan = actions[i].numpy()
+            real_states, real_rewards, terminated = real_open_loop(env, qpos, qvel, plan)
+            real_j = real_rewards_part = sum(gamma**h * r for h, r in enumerate(real_rewards))
+            if not terminated:
+                with th.no_grad():
+                    last = (
+                        th.as_tensor(real_states[-1], dtype=th.float32).unsqueeze(0) if real_states else obs[i : i + 1]
+                    )
+                    q = problem.terminal_value(last, actions[i : i + 1, -1]).reshape(-1)
+                real_j += gamma ** (horizon - 1) * float(q[0])
+            row: dict[str, Any] = dict(step=step, state=i, plan=name, model_J=float(claimed[i]), real_J=real_j)
+            row["model_rewards_part"] = float(claimed[i] - model_tail[i])
+            row["real_rewards_part"] = real_rewards_part
+            row["terminated"] = int(terminated)
+            for h in range(horizon - 1):
+                ok = h < len(real_states)
+                err = (model_states[h][i] - real_states[h]) / delta_std if ok else None
+                row[f"state_err_{h + 1}"] = float(np.sqrt(np.mean(err**2))) if ok else math.nan
+                row[f"reward_err_{h}"] = float(model_rewards[h][i] - real_rewards[h]) if ok else math.nan
+            row["G_first"] = decision_value(env, qpos, qvel, plan[0], agent, follow, gamma)
+            row["critic_Q_a0"] = float(q_first[i])
+            row["critic_bias"] = float(q_first[i]) - row["G_first"]
+            row["log_pi_a0"] = float(log_p[i])
+            row["conservative_term"] = conservative * float(log_p[i]) if name == "d3p_eval" else 0.0
+            row["first_action_change"] = float(np.abs(plan[0] - all_plans["policy"][0][i, 0].numpy()).max())
+            for key in ("improvement", "step_size"):
+                row[key] = float(info[key][i]) if key in info else math.nan
+            rows.append(row)
+    env.close()
+    return rows
+
+
+def _corr(a: Any, b: Any) -> float:
+    """Pearson correlation (NaN where either side is constant, e.g. the policy's plan against itself)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if len(a) < 2 or a.std() == 0 or b.std() == 0:
+        return math.nan
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def summarise(rows: list[dict[str, Any]], max_improvement: float) -> list[dict[str, Any]]:
+    """Per (snapshot, plan): means (medians) of the measures, and the plan's gains over the policy's plan."""
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    base = df[df.plan == "policy"].set_index(["step", "state"])
+    out = []
+    for (step, plan), group in df.groupby(["step", "plan"], sort=False):
+        g = group.set_index(["step", "state"])
+        row: dict[str, Any] = dict(step=step, plan=plan, n_states=len(g))
+        for col in [c for c in g.columns if c.startswith(("state_err", "reward_err"))]:
+            row[f"{col}_mean_abs"] = float(g[col].abs().mean())
+        for col in ("model_J", "real_J", "model_rewards_part", "real_rewards_part", "G_first"):
+            gain = g[col] - base[col]
+            row[f"{col}_gain_mean"] = float(gain.mean())
+            row[f"{col}_gain_median"] = float(gain.median())
+        row["critic_bias_mean"] = float(g["critic_bias"].mean())
+        row["G_first_mean"] = float(g["G_first"].mean())
+        # Across states: does the gain the model claims show in the real env, and in the decision's real value?
+        d_model, d_real = g["model_J"] - base["model_J"], g["real_J"] - base["real_J"]
+        d_value, d_critic = g["G_first"] - base["G_first"], g["critic_Q_a0"] - base["critic_Q_a0"]
+        row["corr_claimed_real_J"] = _corr(d_model, d_real)
+        row["corr_claimed_G_first"] = _corr(d_model, d_value)
+        row["corr_critic_a0_G_first"] = _corr(d_critic, d_value)
+        row["G_first_gain_se"] = float(d_value.std() / math.sqrt(len(d_value))) if len(d_value) > 1 else math.nan
+        row["real_J_gain_positive_frac"] = float(((g["real_J"] - base["real_J"]) > 0).mean())
+        row["G_first_gain_positive_frac"] = float(((g["G_first"] - base["G_first"]) > 0).mean())
+        row["claimed_improvement_mean"] = float(g["improvement"].mean())
+        row["step_size_mean"] = float(g["step_size"].mean())
+        row["step_size_at_max_frac"] = float((g["step_size"] >= 0.99 * max_improvement).mean())
+        row["conservative_term_mean"] = float(g["conservative_term"].mean())
+        row["first_action_change_mean"] = float(g["first_action_change"].mean())
+        row["terminated_frac"] = float(g["terminated"].mean())
+        out.append(row)
+    return out
+
+
+def plot(summary: list[dict[str, Any]], path: Path, title: str) -> None:
+    """Model error along the plans, and claimed vs real gains over the policy's plan, per snapshot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    steps = sorted({r["step"] for r in summary})
+    for plan in PLANS:
+        rows = sorted((r for r in summary if r["plan"] == plan), key=lambda r: r["step"])
+        errs = [r.get("state_err_2_mean_abs", r["state_err_1_mean_abs"]) for r in rows]
+        axes[0].plot([r["step"] for r in rows], errs, marker="o", label=plan)
+    axes[0].set(
+        xlabel="env steps of the snapshot", ylabel="state error at the plan's last model step\n(RMS, target-std units)"
+    )
+    axes[0].legend()
+    width = 0.25 * (steps[1] - steps[0] if len(steps) > 1 else 5000)
+    for k, (plan, key, label) in enumerate(
+        (
+            ("d3p_eval", "model_J_gain_mean", "claimed by the model"),
+            ("d3p_eval", "real_J_gain_mean", "same actions, real env (critic at the real last state)"),
+            ("d3p_eval", "G_first_gain_mean", "first action, then policy (real)"),
+        )
+    ):
+        rows = sorted((r for r in summary if r["plan"] == plan), key=lambda r: r["step"])
+        axes[1].bar([r["step"] + (k - 1) * width for r in rows], [r[key] for r in rows], width=width, label=label)
+    axes[1].axhline(0, color="k", lw=0.5)
+    axes[1].set(xlabel="env steps of the snapshot", ylabel="D3P (evaluation) minus the policy's plan")
+    axes[1].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    import torch as th
+
+    from benchmarks.study import default_checkpoints
+    from sb3_pomp import POMP
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--study", default="hopper", help="the study the run belongs to (for its commit)")
+    parser.add_argument("--run", default="pomp_1", help="the study's run, e.g. pomp_1 or maac_0")
+    parser.add_argument("--steps", default="10000,20000,30000", help="its snapshots (env steps), comma-separated")
+    parser.add_argument("--episodes", type=int, default=2, help="policy episodes the states are taken from")
+    parser.add_argument("--states", type=int, default=32, help="states per episode")
+    parser.add_argument("--follow", type=int, default=300, help="policy steps after the decision's first action")
+    parser.add_argument("--seed", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--checkpoints", type=Path, default=None)
+    parser.add_argument(
+        "--terminal-action",
+        choices=["plan", "policy"],
+        default=None,
+        help="plan with this terminal_action instead of the agent's own (a variant; its files get a suffix)",
+    )
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    checkpoints = args.checkpoints or default_checkpoints()
+    rows: list[dict[str, Any]] = []
+    max_improvement = math.nan
+    for step in (int(s) for s in args.steps.split(",")):
+        path = snapshot_path(checkpoints, args.env, args.run, step)
+        if not path.exists():
+            raise SystemExit(f"no snapshot {path}: run the study to {step} steps first (benchmarks/study.py)")
+        agent = POMP.load(path, device="cpu")
+        if agent.policy.planner is None:
+            # A MAAC run has no planner of its own: diagnose it with the POMP arm's (pomp.yml) settings.
+            from benchmarks.study import pomp_hyperparams
+
+            agent.set_planner("d3p", **pomp_hyperparams(args.env).get("planner_kwargs", {}))
+        if args.terminal_action is not None:
+            agent.set_planner(agent.planner, **{**agent.planner_kwargs, "terminal_action": args.terminal_action})
+        max_improvement = float(getattr(agent.policy.planner.planner, "max_improvement", math.nan))
+        start = time.perf_counter()
+        rows += diagnose_snapshot(agent, args.env, step, args.episodes, args.states, args.follow, args.seed)
+        print(f"{args.run} at {step}: {len(rows)} rows so far ({time.perf_counter() - start:.0f} s)", flush=True)
+    suffix = f"_terminal_{args.terminal_action}" if args.terminal_action else ""
+    stem = RESULTS / f"learning_diagnose_{args.env}_{args.run}{suffix}"
+    write_rows(stem.with_suffix(".csv"), rows)
+    summary = summarise(rows, max_improvement)
+    write_rows(Path(f"{stem}_summary.csv"), summary)
+    plot(summary, stem.with_suffix(".png"), f"{args.env} {args.run}: model, critic and D3P against the real env")
+    info = machine_info() | {"run": args.run, "snapshots": args.steps, "arguments": str(vars(args))}
+    study_file = RESULTS / f"study_{args.study}_machine.json"
+    if study_file.exists():  # the code that trained the snapshots (this file's "commit" is the diagnosis's)
+        info["snapshots_trained_at_commit"] = json.loads(study_file.read_text())["commit"]
+    (RESULTS / f"learning_diagnose_{args.run}{suffix}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    for r in summary:
+        print(
+            f"{r['step']:>6} {r['plan']:9s} err1 {r['state_err_1_mean_abs']:.3f} "
+            f"err2 {r.get('state_err_2_mean_abs', math.nan):.3f} rerr0 {r['reward_err_0_mean_abs']:.3f} | "
+            f"gain model {r['model_J_gain_mean']:+.3f} real {r['real_J_gain_mean']:+.3f} "
+            f"(rewards {r['model_rewards_part_gain_mean']:+.3f} / {r['real_rewards_part_gain_mean']:+.3f}) "
+            f"G {r['G_first_gain_mean']:+.3f} (real>0 {r['real_J_gain_positive_frac']:.2f}) | "
+            f"claimed {r['claimed_improvement_mean']:+.3f} Delta {r['step_size_mean']:.2f} "
+            f"(at max {r['step_size_at_max_frac']:.2f}) cons {r['conservative_term_mean']:+.3f} | "
+            f"G {r['G_first_mean']:.1f} Q-G {r['critic_bias_mean']:+.1f} | corr claimed~real "
+            f"{r['corr_claimed_real_J']:+.2f} claimed~G {r['corr_claimed_G_first']:+.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,94 @@
+"""benchmarks/learning_diagnose.py: its measurements of a POMP snapshot against the real env are exact."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from settings import TINY_POMP_KWARGS
+
+from benchmarks import learning_diagnose as diag
+from sb3_pomp import POMP
+
+ENV = "Hopper-v5"
+
+
+@pytest.fixture(scope="module")
+def agent():
+    """A briefly trained POMP agent (its model fitted) that plans with a small D3P."""
+    model = POMP(
+        "MlpPolicy",
+        ENV,
+        seed=0,
+        planner="d3p",
+        planner_kwargs=dict(n_iterations=2, n_step_sizes=4),
+        **{**TINY_POMP_KWARGS, "policy_kwargs": dict(net_arch=[32, 32])},
+    )
+    model.learn(260)
+    assert model.policy.dynamics.is_fitted
+    return model
+
+
+def policy_episode(agent, seed: int):
+    """The policy's own deterministic episode: (qpos, qvel) before each step, its actions, rewards, next obs."""
+    env = gym.make(ENV)
+    obs, _ = env.reset(seed=seed)
+    record, done = [], False
+    while not done:
+        qpos, qvel = env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy()
+        with th.no_grad():
+            a = agent.policy.actor(th.as_tensor(obs, dtype=th.float32)[None], deterministic=True).numpy()[0]
+        obs, r, terminated, truncated, _ = env.step(diag.scale_action(env, a))
+        record.append((qpos, qvel, a, float(r), obs.copy(), terminated))
+        done = terminated or truncated
+    env.close()
+    return record
+
+
+def test_open_loop_from_a_reset_state_retraces_the_episode_exactly(agent):
+    """
+    Resetting MuJoCo to a visited state and replaying the episode's actions gives its states and rewards (up to
+    rounding: the solver's warm start is not part of ``set_state``, about 1e-17 here).
+    """
+    record = policy_episode(agent, seed=5)
+    assert len(record) >= 4
+    env = gym.make(ENV)
+    k = len(record) // 2 - 1
+    qpos, qvel = record[k][0], record[k][1]
+    plan = np.stack([record[k + h][2] for h in range(3)])
+    states, rewards, terminated = diag.real_open_loop(env, qpos, qvel, plan)
+    assert len(states) == 2 and not terminated
+    for h in range(2):
+        np.testing.assert_allclose(states[h], record[k + h][4], rtol=1e-9, atol=1e-12)
+        assert rewards[h] == pytest.approx(record[k + h][3], rel=1e-9, abs=1e-12)
+
+
+def test_decision_value_is_the_policy_episode_discounted_return(agent):
+    """From the episode's first state, the first action then the policy is the episode's own discounted return."""
+    record = policy_episode(agent, seed=6)
+    assert record[-1][5], "the barely trained hopper falls within its episode"
+    gamma = float(agent.gamma)
+    expected = sum(gamma**t * step[3] for t, step in enumerate(record))
+    env = gym.make(ENV)
+    value = diag.decision_value(env, record[0][0], record[0][1], record[0][2], agent, follow=1000, gamma=gamma)
+    assert value == pytest.approx(expected, rel=1e-9, abs=1e-9)
+    # Cut short, the rest of a live episode is valued by the critic, not dropped.
+    short = diag.decision_value(env, record[0][0], record[0][1], record[0][2], agent, follow=2, gamma=gamma)
+    assert short != pytest.approx(sum(gamma**t * step[3] for t, step in enumerate(record[:2])))
+
+
+def test_snapshot_rows_and_summary(agent):
+    """One row per state and plan; the policy's plan is the baseline of every gain; D3P moves the first action."""
+    rows = diag.diagnose_snapshot(agent, ENV, step=260, n_episodes=1, n_states=4, follow=5, seed=0)
+    plans = [r["plan"] for r in rows]
+    n = plans.count("policy")
+    assert n >= 2 and plans.count("d3p_eval") == n and plans.count("d3p_train") == n
+    for r in rows:
+        assert r["state_err_1"] >= 0 and math.isfinite(r["model_J"]) and math.isfinite(r["G_first"])
+        if r["plan"] == "policy":
+            assert r["first_action_change"] == 0.0 and r["conservative_term"] == 0.0
+    assert any(r["first_action_change"] > 1e-4 for r in rows if r["plan"] == "d3p_eval")
+    summary = {s["plan"]: s for s in diag.summarise(rows, max_improvement=20.0)}
+    assert summary["policy"]["model_J_gain_mean"] == 0.0 and summary["policy"]["G_first_gain_mean"] == 0.0
+    assert summary["d3p_eval"]["claimed_improvement_mean"] >= 0.0  # never worse than the proposal in the model
