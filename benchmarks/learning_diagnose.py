@@ -248,24 +248,25 @@ def summarise(rows: list[dict[str, Any]], max_improvement: float) -> list[dict[s
     out = []
     for (step, plan), group in df.groupby(["step", "plan"], sort=False):
         g = group.set_index(["step", "state"])
+        b = base.loc[g.index]  # the policy's plan from the same states of the same snapshot
         row: dict[str, Any] = dict(step=step, plan=plan, n_states=len(g))
         for col in [c for c in g.columns if c.startswith(("state_err", "reward_err"))]:
             row[f"{col}_mean_abs"] = float(g[col].abs().mean())
         for col in ("model_J", "real_J", "model_rewards_part", "real_rewards_part", "G_first"):
-            gain = g[col] - base[col]
+            gain = g[col] - b[col]
             row[f"{col}_gain_mean"] = float(gain.mean())
             row[f"{col}_gain_median"] = float(gain.median())
         row["critic_bias_mean"] = float(g["critic_bias"].mean())
         row["G_first_mean"] = float(g["G_first"].mean())
         # Across states: does the gain the model claims show in the real env, and in the decision's real value?
-        d_model, d_real = g["model_J"] - base["model_J"], g["real_J"] - base["real_J"]
-        d_value, d_critic = g["G_first"] - base["G_first"], g["critic_Q_a0"] - base["critic_Q_a0"]
+        d_model, d_real = g["model_J"] - b["model_J"], g["real_J"] - b["real_J"]
+        d_value, d_critic = g["G_first"] - b["G_first"], g["critic_Q_a0"] - b["critic_Q_a0"]
         row["corr_claimed_real_J"] = _corr(d_model, d_real)
         row["corr_claimed_G_first"] = _corr(d_model, d_value)
         row["corr_critic_a0_G_first"] = _corr(d_critic, d_value)
         row["G_first_gain_se"] = float(d_value.std() / math.sqrt(len(d_value))) if len(d_value) > 1 else math.nan
-        row["real_J_gain_positive_frac"] = float(((g["real_J"] - base["real_J"]) > 0).mean())
-        row["G_first_gain_positive_frac"] = float(((g["G_first"] - base["G_first"]) > 0).mean())
+        row["real_J_gain_positive_frac"] = float(((g["real_J"] - b["real_J"]) > 0).mean())
+        row["G_first_gain_positive_frac"] = float(((g["G_first"] - b["G_first"]) > 0).mean())
         row["claimed_improvement_mean"] = float(g["improvement"].mean())
         row["step_size_mean"] = float(g["step_size"].mean())
         row["step_size_at_max_frac"] = float((g["step_size"] >= 0.99 * max_improvement).mean())

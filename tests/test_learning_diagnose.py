@@ -89,6 +89,18 @@ def test_snapshot_rows_and_summary(agent):
         if r["plan"] == "policy":
             assert r["first_action_change"] == 0.0 and r["conservative_term"] == 0.0
     assert any(r["first_action_change"] > 1e-4 for r in rows if r["plan"] == "d3p_eval")
-    summary = {s["plan"]: s for s in diag.summarise(rows, max_improvement=20.0)}
-    assert summary["policy"]["model_J_gain_mean"] == 0.0 and summary["policy"]["G_first_gain_mean"] == 0.0
-    assert summary["d3p_eval"]["claimed_improvement_mean"] >= 0.0  # never worse than the proposal in the model
+    # A second snapshot in the same table: each snapshot's gains are taken against its own policy plans only.
+    later = diag.diagnose_snapshot(agent, ENV, step=261, n_episodes=1, n_states=3, follow=5, seed=1)
+    summary = {(s["step"], s["plan"]): s for s in diag.summarise(rows + later, max_improvement=20.0)}
+    assert summary[260, "policy"]["model_J_gain_mean"] == 0.0 and summary[260, "policy"]["G_first_gain_mean"] == 0.0
+    assert summary[260, "d3p_eval"]["claimed_improvement_mean"] >= 0.0  # never worse than the proposal in the model
+    for step, table in ((260, rows), (261, later)):
+        base = {r["state"]: r for r in table if r["plan"] == "policy"}
+        d3p = [r for r in table if r["plan"] == "d3p_eval"]
+        gains = np.array([r["real_J"] - base[r["state"]]["real_J"] for r in d3p])
+        values = np.array([r["G_first"] - base[r["state"]]["G_first"] for r in d3p])
+        s = summary[step, "d3p_eval"]
+        assert s["n_states"] == len(d3p)
+        assert s["real_J_gain_positive_frac"] == pytest.approx(float((gains > 0).mean()))
+        assert s["G_first_gain_mean"] == pytest.approx(float(values.mean()))
+        assert s["G_first_gain_se"] == pytest.approx(float(values.std(ddof=1) / np.sqrt(len(values))))
