@@ -30,6 +30,7 @@ and measures, per plan:
 
     python -m benchmarks.learning_diagnose --run pomp_1 --steps 10000,20000,30000
     python -m benchmarks.learning_diagnose --run pomp_1 --terminal-action policy   # the critic at pi(x_{H-1})
+    python -m benchmarks.learning_diagnose --run pomp_1 --horizon 6                # plan longer than the agent's H
 
 Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per state and plan),
 ``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``.
@@ -336,6 +337,7 @@ def main() -> None:
         default=None,
         help="plan with this terminal_action instead of the agent's own (a variant; its files get a suffix)",
     )
+    parser.add_argument("--horizon", type=int, default=None, help="plan with this H instead of the agent's (a variant)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     checkpoints = args.checkpoints or default_checkpoints()
@@ -351,13 +353,16 @@ def main() -> None:
             from benchmarks.study import pomp_hyperparams
 
             agent.set_planner("d3p", **pomp_hyperparams(args.env).get("planner_kwargs", {}))
-        if args.terminal_action is not None:
-            agent.set_planner(agent.planner, **{**agent.planner_kwargs, "terminal_action": args.terminal_action})
+        variant = {"terminal_action": args.terminal_action, "horizon": args.horizon}
+        variant = {k: v for k, v in variant.items() if v is not None}
+        if variant:
+            agent.set_planner(agent.planner, **{**agent.planner_kwargs, **variant})
         max_improvement = float(getattr(agent.policy.planner.planner, "max_improvement", math.nan))
         start = time.perf_counter()
         rows += diagnose_snapshot(agent, args.env, step, args.episodes, args.states, args.follow, args.seed)
         print(f"{args.run} at {step}: {len(rows)} rows so far ({time.perf_counter() - start:.0f} s)", flush=True)
     suffix = f"_terminal_{args.terminal_action}" if args.terminal_action else ""
+    suffix += f"_H{args.horizon}" if args.horizon else ""
     stem = RESULTS / f"learning_diagnose_{args.env}_{args.run}{suffix}"
     write_rows(stem.with_suffix(".csv"), rows)
     summary = summarise(rows, max_improvement)
