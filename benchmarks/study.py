@@ -27,6 +27,17 @@ evaluation episodes do not depend on what ran before (a resumed run evaluates th
 wall time (``wall_s``, cumulative, evaluations and checkpoints excluded) and evaluation time (``eval_s``) are
 recorded apart.
 
+Training log: the run's SB3 logger writes every dump (every 4 episodes, and at the end of every evaluation
+interval) of its numeric ``train/``, ``planner/``, ``model/``, ``rollout/`` and ``reliability/`` values to
+``benchmarks/results/trainlog_<env>_<run>.csv``: the critic and actor losses, the temperature, the model's
+holdout MSE at each refit, the training episodes' returns and, for the ``pomp`` arm, the D3P improvement
+the model claims during data collection (``planner/improvement``) and the step size it picks. Evaluation
+decisions stay out of it. (Runs of a study started before this log existed have none.)
+
+Compilation: a study's ``compile_updates`` (``"off"``, or ``"auto"`` for the HalfCheetah study) makes each
+POMP/MAAC update one ``torch.compile`` graph where a C++ compiler is found; each process's choice is
+printed to the run's log and kept in its checkpoint meta (``compile_updates``: ``[timestep, mode]``).
+
 Exact resume: training advances in ``learn()`` calls of ``eval_freq`` steps; between two calls the agent,
 its replay buffer, the RNG states and the training env's simulator state (:mod:`sb3_pomp.envstate`) are
 saved, so a run killed at any moment loses at most one evaluation interval and continues in a new process
@@ -90,6 +101,8 @@ class Study:
     name: str
     env_id: str
     runs: tuple[RunSpec, ...]
+    #: ``compile_updates`` of the POMP/MAAC arms (:func:`resolve_compile_updates`): ``"off"`` or ``"auto"``.
+    compile_updates: str = "off"
 
 
 def _interleave(env_steps: dict[str, int], seeds: dict[str, tuple[int, ...]], order: list[tuple[str, int]]) -> tuple:
@@ -105,7 +118,9 @@ _SEEDS = {"pomp": (0, 1, 2), "maac": (0, 1, 2), "sac": (0, 1, 2), "crossq": (0,)
 _STEPS = {"pomp": 30_000, "maac": 30_000, "sac": 100_000, "crossq": 30_000}
 STUDIES = {
     "hopper": Study("hopper", "Hopper-v5", _interleave(_STEPS, _SEEDS, _ORDER)),
-    "halfcheetah": Study("halfcheetah", "HalfCheetah-v5", _interleave(_STEPS, _SEEDS, _ORDER)),
+    # Started after the Hopper study, so with what that study lacked: each update compiled where a C++ compiler
+    # is found (the issue's "compile_updates for the long POMP runs if it is faster": 0.67x eager on one core).
+    "halfcheetah": Study("halfcheetah", "HalfCheetah-v5", _interleave(_STEPS, _SEEDS, _ORDER), compile_updates="auto"),
     # The fixed policies of the offline planning study (issue 12): SAC seed 0 on toward 300k steps, forked
     # from the learning study's sac_0 (identical up to its 100k: a buffer that never wraps samples the same).
     "hopper_sac_long": Study(
@@ -164,12 +179,14 @@ def study_env_kwargs(env_id: str) -> dict[str, Any]:
     return dict(pomp_hyperparams(env_id).get("env_kwargs") or {})
 
 
-def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BUFFER_SIZE) -> Any:
-    """A fresh agent of ``arm`` on ``env`` (see the module docstring)."""
+def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BUFFER_SIZE, **overrides: Any) -> Any:
+    """A fresh agent of ``arm`` on ``env`` (see the module docstring); ``overrides`` go to POMP (e.g. compile)."""
+    if overrides and arm not in ("pomp", "maac"):
+        raise ValueError(f"overrides {sorted(overrides)} apply to the pomp and maac arms only, not {arm!r}")
     if arm in ("pomp", "maac"):
         from sb3_pomp import POMP
 
-        kwargs = pomp_hyperparams(env_id)
+        kwargs = {**pomp_hyperparams(env_id), **overrides}
         if arm == "maac":
             kwargs["planner"], kwargs["planner_kwargs"] = None, None
         kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None)
@@ -205,6 +222,84 @@ def _agent_class(arm: str) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- one run
+#: The values of a study's ``compile_updates``.
+COMPILE_CHOICES = ("off", "auto")
+
+
+def resolve_compile_updates(choice: str, environ: dict[str, str] | None = None) -> tuple[bool | str, str]:
+    """
+    The ``compile_updates`` a POMP/MAAC run uses on this machine, and a line for its log.
+
+    :param choice: ``"off"`` (eager) or ``"auto"``: the whole update as one ``torch.compile`` graph
+        (``"update"``) when a C++ compiler is on the ``PATH``, eager otherwise (said in the line). Compiled and
+        eager updates agree up to float rounding (``tests/test_compile.py``), so a run may go on either way.
+    :param environ: The environment to look for the compiler in (default: ``os.environ``).
+    """
+    from sb3_pomp.torch_compile import find_cpp_compiler
+
+    if choice not in COMPILE_CHOICES:
+        raise ValueError(f"compile_updates must be one of {COMPILE_CHOICES}, got {choice!r}")
+    if choice == "off":
+        return False, "compile_updates: eager (the study's 'off')"
+    found = find_cpp_compiler(environ)
+    if found is None:
+        return False, "compile_updates: eager (the study asks for 'auto', but no C++ compiler is on the PATH)"
+    return "update", f"compile_updates: 'update' (each update one torch.compile graph; C++ compiler {found})"
+
+
+#: Groups of the SB3 logger's keys that a run's training log keeps (``time/`` is wall-clock, left out).
+TRAIN_LOG_GROUPS = ("train", "planner", "model", "rollout", "reliability")
+
+
+class TrainLog:
+    """
+    An SB3 logger output (a ``KVWriter``) that keeps every dump of the numeric ``train/``, ``planner/``,
+    ``model/``, ``rollout/`` and ``reliability/`` values as a row ``{"timestep": ..., key: value}`` in ``rows``
+    (the run's checkpoint meta holds them, so a resumed run goes on with its log). ``planner/improvement`` is
+    the D3P improvement the model claims during data collection, averaged since the previous dump.
+    """
+
+    def __init__(self, rows: list[dict[str, Any]]) -> None:
+        self.rows = rows
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, Any], step: int = 0) -> None:
+        import numbers
+
+        row: dict[str, Any] = {"timestep": int(step)}
+        for key, value in sorted(key_values.items()):
+            numeric = isinstance(value, numbers.Number) and not isinstance(value, bool)
+            if numeric and key.split("/")[0] in TRAIN_LOG_GROUPS:
+                row[key] = float(value)  # type: ignore[arg-type]
+        if len(row) > 1:
+            self.rows.append(row)
+
+    def close(self) -> None:
+        pass
+
+
+def attach_train_log(model: Any, rows: list[dict[str, Any]]) -> None:
+    """Make ``model``'s SB3 logger write into ``rows`` (and nowhere else): see :class:`TrainLog`."""
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    # SB3's Logger writes only to KVWriter instances; TrainLog itself does not subclass it so that importing
+    # this module (for `status`, `launch`) imports no torch.
+    writer = type("TrainLogWriter", (TrainLog, KVWriter), {})(rows)
+    model.set_logger(Logger(folder=None, output_formats=[writer]))
+
+
+def write_train_log(path: Path, rows: list[dict[str, Any]]) -> None:
+    """The training log as a CSV (every key any row has; empty cells where a dump lacked it), atomically."""
+    if not rows:
+        return
+    keys = sorted({k for row in rows for k in row} - {"timestep"})
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["timestep", *keys])
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
@@ -224,6 +319,7 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner: bool) -> tuple[float, float, float]:
     """Deterministic return of the policy alone (``planner=False``) or of POMP's full decision rule."""
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.logger import Logger
 
     from sb3_pomp.pomp.safety import capture_rng_state, restore_rng_state
 
@@ -232,6 +328,10 @@ def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner
     rng = capture_rng_state(model.action_space)
     if not planner and saved_planner is not None:
         policy.planner = None
+    # The planner's statistics of evaluation decisions stay out of the training log (TrainLog).
+    training_logger = getattr(model, "_logger", None)
+    if training_logger is not None:
+        model.set_logger(Logger(folder=None, output_formats=[]))
     start = time.perf_counter()
     try:
         eval_env.seed(eval_seed)
@@ -239,6 +339,8 @@ def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner
     finally:
         if saved_planner is not None:
             policy.planner = saved_planner
+        if training_logger is not None:
+            model.set_logger(training_logger)
         restore_rng_state(rng, model.action_space)  # evaluation never changes the training streams
     return float(mean), float(std), time.perf_counter() - start
 
@@ -261,6 +363,11 @@ class RunPaths:
         # Tagged runs are not learning-study arms: their CSVs stay out of the study's report.
         prefix = self.run.tag if self.run.tag else "learning"
         return self.results / f"{prefix}_{self.env_id}_{self.run.arm}_{self.run.seed}.csv"
+
+    @property
+    def train_csv(self) -> Path:
+        """The run's training log (:class:`TrainLog`): the SB3 logger's values at every dump."""
+        return self.results / f"trainlog_{self.env_id}_{self.run.name}.csv"
 
     @property
     def meta(self) -> Path:
@@ -303,13 +410,14 @@ def _save_checkpoint(model: Any, env: Any, paths: RunPaths, meta: dict[str, Any]
             paths.at(int(previous["timestep"]), suffix).unlink(missing_ok=True)
 
 
-def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any) -> Any:
+def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any, overrides: dict[str, Any] | None = None) -> Any:
+    """The run's agent at its checkpoint, with its buffer, env and RNG state; ``overrides`` replace saved attributes."""
     from sb3_pomp.envstate import restore_env_state
     from sb3_pomp.pomp.safety import restore_rng_state
 
     t = int(meta["timestep"])
     cls = _agent_class(paths.run.arm)
-    model = cls.load(paths.at(t, ".zip"), env=env, device="cpu", force_reset=False)
+    model = cls.load(paths.at(t, ".zip"), env=env, device="cpu", force_reset=False, custom_objects=overrides or None)
     model.load_replay_buffer(paths.at(t, ".pkl"))
     model.buffer_size = model.replay_buffer.buffer_size  # a forked run may have an enlarged buffer
     extra = pickle.loads(paths.at(t, ".state.pkl").read_bytes())
@@ -376,11 +484,14 @@ def run(
     n_planner_eval: int = 5,
     snapshot_freq: int = 10_000,
     make: Any = None,
+    compile_updates: str = "off",
 ) -> Path:
     """
     Train one run to ``spec.steps`` env steps, resuming from its checkpoint when there is one.
 
     :param make: ``(arm, env_id, env, seed) -> agent`` (default :func:`make_agent`; tests pass small agents).
+    :param compile_updates: The study's ``compile_updates`` for POMP/MAAC arms (:func:`resolve_compile_updates`);
+        what each process used is recorded in the checkpoint meta (``"compile_updates"``: ``[timestep, mode]``).
     :return: The run's CSV.
     """
     import torch as th
@@ -397,19 +508,33 @@ def run(
     env = make_vec_env(env_id, n_envs=1, seed=spec.seed, env_kwargs=env_kwargs)
     eval_env = make_vec_env(env_id, n_envs=1, seed=spec.seed + 1000, env_kwargs=env_kwargs)
     meta = read_meta(paths)
+    overrides: dict[str, Any] = {}
+    if spec.arm in ("pomp", "maac"):
+        mode, message = resolve_compile_updates(compile_updates)
+        overrides["compile_updates"] = mode
+        print(message, flush=True)
     if meta is not None:
-        model = _load_checkpoint(paths, meta, env)
+        model = _load_checkpoint(paths, meta, env, overrides)
         print(f"resumed {paths.stem} at t={meta['timestep']} ({meta['train_wall_s']:.0f} s of training)", flush=True)
     else:
-        model = make(spec.arm, env_id, env, spec.seed) if make else make_agent(**_agent_args(spec, env_id, env))
+        if make:
+            model = make(spec.arm, env_id, env, spec.seed, **overrides)
+        else:
+            model = make_agent(**_agent_args(spec, env_id, env), **overrides)
         meta = {"timestep": 0, "train_wall_s": 0.0, "eval_wall_s": 0.0, "rows": [], "steps": spec.steps}
         print(f"started {paths.stem}", flush=True)
+    if overrides:
+        meta.setdefault("compile_updates", []).append([int(meta["timestep"]), overrides["compile_updates"] or "eager"])
     print(f"code: sb3_pomp from {Path(sb3_pomp.__file__).parent}, torch threads {th.get_num_threads()}", flush=True)
     planner_arm = getattr(model.policy, "planner", None) is not None
+    attach_train_log(model, meta.setdefault("train_log", []))
     while int(meta["timestep"]) < spec.steps:
         start = time.perf_counter()
         chunk = min(eval_freq, spec.steps - int(meta["timestep"]))
         model.learn(chunk, reset_num_timesteps=False)
+        # Flush what the logger averaged since its last dump, so that every window ends at a checkpoint and a
+        # resumed run logs the same rows as an uninterrupted one.
+        model.logger.dump(step=model.num_timesteps)
         meta["train_wall_s"] += time.perf_counter() - start
         t = int(meta["timestep"]) + chunk
         assert model.num_timesteps == t, (model.num_timesteps, t)
@@ -428,6 +553,7 @@ def run(
             model.save(paths.snapshot(t))
         _save_checkpoint(model, env, paths, meta, rng)
         write_csv(paths.csv, meta["rows"])
+        write_train_log(paths.train_csv, meta["train_log"])
     return paths.csv
 
 
@@ -479,6 +605,7 @@ def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: lis
             command = [sys.executable, "-m", "benchmarks.study", "run", "--env", study.env_id, "--arm", spec.arm]
             command += ["--seed", str(spec.seed), "--steps", str(spec.steps), "--threads", str(threads)]
             command += ["--tag", spec.tag, "--buffer-size", str(spec.buffer_size)]
+            command += ["--compile-updates", study.compile_updates]
             command += ["--results", str(results), "--checkpoints", str(checkpoints)]
             with paths.log.open("a") as log:
                 log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
@@ -736,6 +863,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, help="run: env-step budget")
     parser.add_argument("--tag", default="", help="run: tag of a run outside the learning study")
     parser.add_argument("--buffer-size", type=int, default=BUFFER_SIZE, help="run: replay buffer size")
+    parser.add_argument(
+        "--compile-updates", choices=COMPILE_CHOICES, default="off", help="run: compile_updates of pomp/maac arms"
+    )
     parser.add_argument("--from-study", help="fork: the study whose run is forked into --study's first run")
     parser.add_argument("--from-run", help="fork: that run's name, e.g. sac_0")
     parser.add_argument("--runs", help="start/resume/lane: only these runs, e.g. 'sac_0,pomp_0' (default: all)")
@@ -775,7 +905,7 @@ def main(argv: list[str] | None = None) -> None:
 
         th.set_num_threads(args.threads)
         spec = RunSpec(args.arm, args.seed, args.steps, args.tag, args.buffer_size)
-        run(args.env, spec, args.results, args.checkpoints)
+        run(args.env, spec, args.results, args.checkpoints, compile_updates=args.compile_updates)
 
 
 if __name__ == "__main__":

@@ -14,8 +14,6 @@ compiler is found (``--compile auto``, the default; ``on`` / ``off`` force it); 
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import time
 
 import numpy as np
@@ -23,9 +21,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_pomp import POMP
-
-#: Compilers looked for by ``--compile auto`` (after ``$CXX``): inductor's default on Linux and the usual others.
-CPP_COMPILERS = ("g++", "c++", "clang++")
+from sb3_pomp.torch_compile import CPP_COMPILERS, find_cpp_compiler
 
 #: The values of ``--compile``.
 COMPILE_CHOICES = ("auto", "on", "off")
@@ -36,7 +32,7 @@ def resolve_compile(choice: str, environ: dict[str, str] | None = None) -> tuple
     Whether the demo compiles its updates, and the line it prints about that choice.
 
     :param choice: ``"on"``, ``"off"`` or ``"auto"`` (on when a C++ compiler is on the ``PATH``: ``$CXX`` first,
-        then :data:`CPP_COMPILERS`; torch.compile needs one on CPU).
+        then :data:`sb3_pomp.torch_compile.CPP_COMPILERS`; torch.compile needs one on CPU).
     :param environ: The environment to read ``CXX`` and ``PATH`` from (default: ``os.environ``).
     :return: ``(compile, message)``.
     """
@@ -46,15 +42,12 @@ def resolve_compile(choice: str, environ: dict[str, str] | None = None) -> tuple
         return False, "updates run eagerly (--compile off)"
     if choice == "on":
         return True, "each update compiled with torch.compile (--compile on; the first updates take up to a minute)"
-    environ = os.environ if environ is None else environ
-    candidates = [environ["CXX"]] if environ.get("CXX") else []
-    for name in [*candidates, *CPP_COMPILERS]:
-        found = shutil.which(name, path=environ.get("PATH"))
-        if found:
-            return True, (
-                f"each update compiled with torch.compile (C++ compiler {found}; the first updates take up to a "
-                "minute; --compile off runs them eagerly)"
-            )
+    found = find_cpp_compiler(environ)
+    if found:
+        return True, (
+            f"each update compiled with torch.compile (C++ compiler {found}; the first updates take up to a "
+            "minute; --compile off runs them eagerly)"
+        )
     return False, (
         "no C++ compiler found ($CXX, " + ", ".join(CPP_COMPILERS) + "): updates run eagerly, about 2x slower; "
         "install one (e.g. `apt install g++`) to compile them, or pass --compile off to skip this check"

@@ -21,7 +21,9 @@ on CPU inductor skips them and the mode compiles as the default one.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import os
+import shutil
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch as th
@@ -38,6 +40,25 @@ TOOLCHAIN_HINT = (
     "torch.compile needs a working C++ compiler on CPU (gcc/clang, e.g. `apt install g++`) or Triton on CUDA, "
     "and a Python version that your torch's Dynamo supports."
 )
+
+#: C++ compilers looked for by :func:`find_cpp_compiler` (after ``$CXX``): inductor's default on Linux and others.
+CPP_COMPILERS = ("g++", "c++", "clang++")
+
+
+def find_cpp_compiler(environ: Mapping[str, str] | None = None) -> str | None:
+    """
+    The path of the C++ compiler that ``torch.compile`` would use on CPU: ``$CXX`` if it is on the ``PATH``, else
+    the first of :data:`CPP_COMPILERS`; ``None`` when there is none (compiled updates would then fail).
+
+    :param environ: The environment to read ``CXX`` and ``PATH`` from (default: ``os.environ``).
+    """
+    environ = os.environ if environ is None else environ
+    candidates = [environ["CXX"]] if environ.get("CXX") else []
+    for name in [*candidates, *CPP_COMPILERS]:
+        found = shutil.which(name, path=environ.get("PATH"))
+        if found:
+            return found
+    return None
 
 
 class SharedSubexpressions(CustomGraphPass):

@@ -220,13 +220,13 @@ def tiny_sac(arm: str, env_id: str, env: Any, seed: int) -> SAC:
     return SAC("MlpPolicy", env, seed=seed, device="cpu", **kwargs)
 
 
-def tiny_pomp(arm: str, env_id: str, env: Any, seed: int) -> POMP:
-    assert arm == "pomp"
+def tiny_pomp(arm: str, env_id: str, env: Any, seed: int, **overrides: Any) -> POMP:
+    assert arm == "pomp" and overrides == {"compile_updates": False}  # the study's default: eager
     # Refits at 101, 201, ...: every checkpoint (multiples of eval_freq=100) is followed by a refit, which is
     # where a resume is exact (docs/reliability.md, "How exact is a resume?").
     kwargs = {**TINY_POMP_KWARGS, "learning_starts": 100, "model_train_freq": 100}
     planner = dict(planner="d3p", planner_kwargs=dict(n_iterations=3, n_step_sizes=8))
-    return POMP("MlpPolicy", env, seed=seed, device="cpu", **kwargs, **planner)
+    return POMP("MlpPolicy", env, seed=seed, device="cpu", **kwargs, **planner, **overrides)
 
 
 #: arm -> (make, budget, where run B stops and is resumed, protocol).
@@ -259,9 +259,9 @@ def runs(tmp_path_factory) -> dict[str, Any]:
     for arm, (make, steps, stop_at, protocol) in CASES.items():
         made = []
 
-        def counted(*args: Any, make: Any = make, made: list = made) -> Any:
+        def counted(*args: Any, make: Any = make, made: list = made, **overrides: Any) -> Any:
             made.append(args[0])
-            return make(*args)
+            return make(*args, **overrides)
 
         protocol = dict(protocol, n_eval=1, n_planner_eval=1, make=counted)
         study.run(ENV, study.RunSpec(arm, 0, steps), *dirs(out["A"]), **protocol)
@@ -292,6 +292,10 @@ def latest_checkpoint(root: Path | Any, arm: str) -> tuple[Any, dict, Any]:
     return model, meta, pickle.loads(paths.at(t, ".state.pkl").read_bytes())
 
 
+def without_keys(row: dict, *keys: str) -> dict:
+    return {k: v for k, v in row.items() if k not in keys}
+
+
 def without_wall_clock(state: dict) -> dict:
     """The env/RNG state pickle minus the Monitor's episode wall-clock times."""
     state = dict(state, env=[dict(s, wrappers=[list(w) for w in s["wrappers"]]) for s in state["env"]])
@@ -320,6 +324,11 @@ def test_resumed_run_equals_uninterrupted_run(runs, arm):
     for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
         np.testing.assert_array_equal(getattr(b.replay_buffer, key)[:n], getattr(a.replay_buffer, key)[:n], key)
     nested_equal(without_wall_clock(b_state), without_wall_clock(a_state), "state.pkl")  # env and RNGs
+    # The training log too: the same dumps with the same values (the refit's wall time aside).
+    a_log, b_log = (read_rows(paths_of(runs[r], arm).train_csv) for r in "AB")
+    assert len(a_log) > 1 and [without_keys(r, "model/fit_seconds") for r in b_log] == [
+        without_keys(r, "model/fit_seconds") for r in a_log
+    ]
     if arm == "pomp":
         assert a._n_model_fits == b._n_model_fits == 2  # steps 101 and 201: the resumed half refitted
         assert a._last_model_fit_timestep == b._last_model_fit_timestep == 201
@@ -353,6 +362,19 @@ def test_run_files(runs, arm):
 
         meta = json.loads(paths.meta.read_text())
         assert meta["timestep"] == steps
+        # The training log: SB3's train/ (and for POMP planner/ and model/) values, a dump at the end of every
+        # interval once training started (learning_starts=100 in both cases), in time order.
+        log = read_rows(paths.train_csv)
+        steps_logged = [int(r["timestep"]) for r in log]
+        assert steps_logged == sorted(steps_logged) and {t for t in evals if t > 100} <= set(steps_logged)
+        assert not any(k.startswith("time/") for k in log[0])
+        assert any(r.get("train/critic_loss") for r in log)
+        if arm == "pomp":
+            improvements = [float(r["planner/improvement"]) for r in log if r.get("planner/improvement")]
+            assert improvements and all(math.isfinite(v) for v in improvements)
+            assert any(r.get("model/holdout_mse") for r in log)
+            compiled = meta["compile_updates"]
+            assert compiled[0] == [0, "eager"] and len(compiled) == (1 if root == runs["A"] else 2)
         assert [{k: str(v) for k, v in row.items()} for row in meta["rows"]] == rows  # the CSV matches the checkpoint
         assert checkpoint_files(paths.checkpoints, arm) == sorted(
             [paths.meta.name] + [paths.at(steps, s).name for s in (".zip", ".pkl", ".state.pkl")]
@@ -421,7 +443,7 @@ def test_run_gives_the_pomp_arm_the_env_pomp_yml_configures(tmp_path):
     class Built(Exception):
         pass
 
-    def probe(arm: str, env_id: str, env: Any, seed: int) -> Any:
+    def probe(arm: str, env_id: str, env: Any, seed: int, **overrides: Any) -> Any:
         seen["space"] = env.observation_space
         raise Built
 
@@ -642,3 +664,21 @@ def test_lanes_are_handed_only_the_unfinished_runs(runs, tmp_path):
     assert study.unfinished_runs(mini, results, checkpoints, only=["sac_0"]) == []
     longer = study.Study("longer", ENV, (study.RunSpec("sac", 0, 10_000),))
     assert study.unfinished_runs(longer, results, checkpoints) == ["sac_0"]
+
+
+def test_compile_updates_follow_the_compiler_on_the_path(tmp_path):
+    """'auto' compiles the whole update only where a C++ compiler is found (and says which); 'off' never does."""
+    empty, with_gxx = tmp_path / "empty", tmp_path / "bin"
+    empty.mkdir(), with_gxx.mkdir()
+    (with_gxx / "g++").write_text("#!/bin/sh\n")
+    (with_gxx / "g++").chmod(0o755)
+    assert study.resolve_compile_updates("auto", {"PATH": str(with_gxx)}) == (
+        "update",
+        f"compile_updates: 'update' (each update one torch.compile graph; C++ compiler {with_gxx / 'g++'})",
+    )
+    mode, message = study.resolve_compile_updates("auto", {"PATH": str(empty)})
+    assert mode is False and "no C++ compiler" in message
+    assert study.resolve_compile_updates("off", {"PATH": str(with_gxx)})[0] is False
+    with pytest.raises(ValueError, match="compile_updates must be one of"):
+        study.resolve_compile_updates("on")
+    assert study.STUDIES["halfcheetah"].compile_updates == "auto" and study.STUDIES["hopper"].compile_updates == "off"
