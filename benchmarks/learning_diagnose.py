@@ -31,9 +31,12 @@ and measures, per plan:
     python -m benchmarks.learning_diagnose --run pomp_1 --steps 10000,20000,30000
     python -m benchmarks.learning_diagnose --run pomp_1 --terminal-action policy   # the critic at pi(x_{H-1})
     python -m benchmarks.learning_diagnose --run pomp_1 --horizon 6                # plan longer than the agent's H
+    python -m benchmarks.learning_diagnose --run pomp_1 --buffer <checkpoints>/Hopper-v5_pomp_1_resume_30000.pkl
 
 Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per state and plan),
-``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``.
+``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``; with
+``--buffer``, ``..._termination.csv``: whether the model's next states terminate where the real ones do on
+the run's own transitions (the critic's model data, 95% of its batches, depends on it).
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ import numpy as np
 from benchmarks.common import RESULTS, machine_info, write_rows
 
 PLANS = ("policy", "d3p_eval", "d3p_train")
+TERMINATION_SOURCES = ("real_next_state", "model_elite_mean", "model_random_elite_sample")
 
 
 def snapshot_path(checkpoints: Path, env_id: str, run: str, step: int) -> Path:
@@ -232,6 +236,43 @@ def diagnose_snapshot(
     return rows
 
 
+def termination_check(agent: Any, step: int, buffer: Any, seed: int = 0) -> list[dict[str, Any]]:
+    """
+    Whether the critic's model data terminates where the real env does: on the real transitions of ``buffer``
+    up to ``step``, the agent's termination function applied to the real next states and to the model's (its
+    elite mean, and a random elite's sample as in the branched rollouts), against the real terminations
+    (time-limit truncations excluded). One row per source.
+    """
+    import torch as th
+
+    n = min(step, buffer.buffer_size if buffer.full else buffer.pos)
+    keys = ("observations", "next_observations", "actions")
+    obs, next_obs, act = (th.as_tensor(getattr(buffer, k)[:n, 0], dtype=th.float32) for k in keys)
+    real = th.as_tensor((buffer.dones[:n, 0] > 0) & ~(buffer.timeouts[:n, 0] > 0))
+    fn, dynamics = agent.policy.planner.rule.termination_fn, agent.policy.dynamics
+    th.manual_seed(seed)
+    with th.no_grad():
+        sources = {
+            "real_next_state": next_obs,
+            "model_elite_mean": dynamics.step_elite_mean(obs, act)[0],
+            "model_random_elite_sample": dynamics.step_random_elite(obs, act, sample=True)[0],
+        }
+    rows = []
+    for name, predicted_next in sources.items():
+        flagged = fn(obs, act, predicted_next).bool()
+        rows.append(
+            dict(
+                step=step,
+                next_state=name,
+                transitions=n,
+                real_terminations=int(real.sum()),
+                caught=float(flagged[real].float().mean()),
+                false_alarms=float(flagged[~real].float().mean()),
+            )
+        )
+    return rows
+
+
 def _corr(a: Any, b: Any) -> float:
     """Pearson correlation (NaN where either side is constant, e.g. the policy's plan against itself)."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
@@ -337,11 +378,24 @@ def main() -> None:
         default=None,
         help="plan with this terminal_action instead of the agent's own (a variant; its files get a suffix)",
     )
+    parser.add_argument(
+        "--buffer",
+        type=Path,
+        default=None,
+        help="a replay buffer of the run (e.g. its latest checkpoint's .pkl): also check the terminations of the "
+        "model's next states against the real ones on its transitions up to each snapshot",
+    )
     parser.add_argument("--horizon", type=int, default=None, help="plan with this H instead of the agent's (a variant)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     checkpoints = args.checkpoints or default_checkpoints()
     rows: list[dict[str, Any]] = []
+    terminations: list[dict[str, Any]] = []
+    buffer = None
+    if args.buffer is not None:
+        from stable_baselines3.common.save_util import load_from_pkl
+
+        buffer = load_from_pkl(args.buffer)
     max_improvement = math.nan
     for step in (int(s) for s in args.steps.split(",")):
         path = snapshot_path(checkpoints, args.env, args.run, step)
@@ -360,6 +414,8 @@ def main() -> None:
         max_improvement = float(getattr(agent.policy.planner.planner, "max_improvement", math.nan))
         start = time.perf_counter()
         rows += diagnose_snapshot(agent, args.env, step, args.episodes, args.states, args.follow, args.seed)
+        if buffer is not None:
+            terminations += termination_check(agent, step, buffer)
         print(f"{args.run} at {step}: {len(rows)} rows so far ({time.perf_counter() - start:.0f} s)", flush=True)
     suffix = f"_terminal_{args.terminal_action}" if args.terminal_action else ""
     suffix += f"_H{args.horizon}" if args.horizon else ""
@@ -367,6 +423,13 @@ def main() -> None:
     write_rows(stem.with_suffix(".csv"), rows)
     summary = summarise(rows, max_improvement)
     write_rows(Path(f"{stem}_summary.csv"), summary)
+    if terminations:
+        write_rows(Path(f"{stem}_termination.csv"), terminations)
+        for r in terminations:
+            print(
+                f"{r['step']:>6} terminations from {r['next_state']:26s} caught {r['caught']:.3f} of "
+                f"{r['real_terminations']}, false alarms {r['false_alarms']:.4f} of {r['transitions']} transitions"
+            )
     plot(summary, stem.with_suffix(".png"), f"{args.env} {args.run}: model, critic and D3P against the real env")
     info = machine_info() | {"run": args.run, "snapshots": args.steps, "arguments": str(vars(args))}
     study_file = RESULTS / f"study_{args.study}_machine.json"

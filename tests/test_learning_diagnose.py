@@ -104,3 +104,12 @@ def test_snapshot_rows_and_summary(agent):
         assert s["real_J_gain_positive_frac"] == pytest.approx(float((gains > 0).mean()))
         assert s["G_first_gain_mean"] == pytest.approx(float(values.mean()))
         assert s["G_first_gain_se"] == pytest.approx(float(values.std(ddof=1) / np.sqrt(len(values))))
+
+
+def test_termination_check_is_exact_on_real_next_states(agent):
+    """On the agent's own transitions the termination function applied to the real next states is the env's."""
+    rows = {r["next_state"]: r for r in diag.termination_check(agent, 260, agent.replay_buffer)}
+    real = rows["real_next_state"]
+    assert real["transitions"] == 260 and real["real_terminations"] >= 1  # the barely trained hopper falls
+    assert real["caught"] == 1.0 and real["false_alarms"] == 0.0
+    assert 0.0 <= rows["model_elite_mean"]["caught"] <= 1.0 and set(rows) == set(diag.TERMINATION_SOURCES)
