@@ -32,6 +32,7 @@ and measures, per plan:
     python -m benchmarks.learning_diagnose --run pomp_1 --terminal-action policy   # the critic at pi(x_{H-1})
     python -m benchmarks.learning_diagnose --run pomp_1 --horizon 6                # plan longer than the agent's H
     python -m benchmarks.learning_diagnose --run pomp_1 --buffer <checkpoints>/Hopper-v5_pomp_1_resume_30000.pkl
+    python -m benchmarks.learning_diagnose --run sac_1 --steps 20000,30000,100000   # model-free: the critic only
 
 Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per state and plan),
 ``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``; with
@@ -69,7 +70,9 @@ def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed
     import gymnasium as gym
 
     policy = agent.policy
-    planner, policy.planner = policy.planner, None
+    planner = getattr(policy, "planner", None)
+    if planner is not None:
+        policy.planner = None
     env = gym.make(env_id)
     states: list[tuple] = []
     try:
@@ -84,7 +87,8 @@ def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed
             picks = np.linspace(0, len(visited) - 1, min(n_states, len(visited))).round().astype(int)
             states += [visited[i] for i in picks]
     finally:
-        policy.planner = planner
+        if planner is not None:
+            policy.planner = planner
         env.close()
     return states
 
@@ -236,6 +240,34 @@ def diagnose_snapshot(
     return rows
 
 
+def critic_check(
+    agent: Any, env_id: str, step: int, n_episodes: int, n_states: int, follow: int, seed: int
+) -> list[dict[str, Any]]:
+    """
+    The critic's bias for any SB3 actor-critic snapshot (SAC's too): on the states of :func:`visited_states`,
+    ``min Q(x, pi(x))`` against the real value of the policy's action there (:func:`decision_value`). One row
+    per state.
+    """
+    import gymnasium as gym
+    import torch as th
+
+    from sb3_pomp.pomp.losses import min_q
+
+    agent.policy.set_training_mode(False)
+    states = visited_states(agent, env_id, n_episodes, n_states, seed)
+    obs = th.as_tensor(np.stack([s[0] for s in states]), dtype=th.float32)
+    with th.no_grad():
+        actions = agent.policy.actor(obs, deterministic=True)
+        q = min_q(agent.policy.critic, obs, actions).reshape(-1).numpy()
+    env = gym.make(env_id)
+    rows = []
+    for i, (_, qpos, qvel) in enumerate(states):
+        value = decision_value(env, qpos, qvel, actions[i].numpy(), agent, follow, float(agent.gamma))
+        rows.append(dict(step=step, state=i, critic_Q=float(q[i]), G=value, critic_bias=float(q[i]) - value))
+    env.close()
+    return rows
+
+
 def termination_check(agent: Any, step: int, buffer: Any, seed: int = 0) -> list[dict[str, Any]]:
     """
     Whether the critic's model data terminates where the real env does: on the real transitions of ``buffer``
@@ -355,6 +387,33 @@ def plot(summary: list[dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def write_machine_file(args: argparse.Namespace, suffix: str) -> None:
+    """``learning_diagnose_<run><suffix>_machine.json``: the machine, this code's commit and the snapshots'."""
+    info = machine_info() | {"run": args.run, "snapshots": args.steps, "arguments": str(vars(args))}
+    study_file = RESULTS / f"study_{args.study}_machine.json"
+    if study_file.exists():  # the code that trained the snapshots (this file's "commit" is the diagnosis's)
+        info["snapshots_trained_at_commit"] = json.loads(study_file.read_text())["commit"]
+    (RESULTS / f"learning_diagnose_{args.run}{suffix}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
+    """A model-free run (SAC, CrossQ): only the critic's bias (:func:`critic_check`), per snapshot."""
+    from sb3_contrib import CrossQ
+    from stable_baselines3 import SAC
+
+    cls = SAC if args.run.startswith("sac") else CrossQ
+    rows: list[dict[str, Any]] = []
+    for path, step in zip(paths, steps):
+        agent = cls.load(path, device="cpu")
+        rows += critic_check(agent, args.env, step, args.episodes, args.states, args.follow, args.seed)
+    write_rows(RESULTS / f"learning_diagnose_{args.env}_{args.run}_critic.csv", rows)
+    write_machine_file(args, "_critic")
+    for step in steps:
+        bias = np.array([r["critic_bias"] for r in rows if r["step"] == step])
+        value = np.array([r["G"] for r in rows if r["step"] == step])
+        print(f"{args.run} at {step}: G {value.mean():.1f}, critic bias Q - G {bias.mean():+.1f} (+- {bias.std():.1f})")
+
+
 def main() -> None:
     import torch as th
 
@@ -397,10 +456,15 @@ def main() -> None:
 
         buffer = load_from_pkl(args.buffer)
     max_improvement = math.nan
-    for step in (int(s) for s in args.steps.split(",")):
-        path = snapshot_path(checkpoints, args.env, args.run, step)
+    steps = [int(s) for s in args.steps.split(",")]
+    paths = [snapshot_path(checkpoints, args.env, args.run, step) for step in steps]
+    for path, step in zip(paths, steps):
         if not path.exists():
             raise SystemExit(f"no snapshot {path}: run the study to {step} steps first (benchmarks/study.py)")
+    if args.run.split("_")[0] in ("sac", "crossq"):
+        critic_only(args, steps, paths)
+        return
+    for path, step in zip(paths, steps):
         agent = POMP.load(path, device="cpu")
         if agent.policy.planner is None:
             # A MAAC run has no planner of its own: diagnose it with the POMP arm's (pomp.yml) settings.
@@ -431,11 +495,7 @@ def main() -> None:
                 f"{r['real_terminations']}, false alarms {r['false_alarms']:.4f} of {r['transitions']} transitions"
             )
     plot(summary, stem.with_suffix(".png"), f"{args.env} {args.run}: model, critic and D3P against the real env")
-    info = machine_info() | {"run": args.run, "snapshots": args.steps, "arguments": str(vars(args))}
-    study_file = RESULTS / f"study_{args.study}_machine.json"
-    if study_file.exists():  # the code that trained the snapshots (this file's "commit" is the diagnosis's)
-        info["snapshots_trained_at_commit"] = json.loads(study_file.read_text())["commit"]
-    (RESULTS / f"learning_diagnose_{args.run}{suffix}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    write_machine_file(args, suffix)
     for r in summary:
         print(
             f"{r['step']:>6} {r['plan']:9s} err1 {r['state_err_1_mean_abs']:.3f} "

@@ -113,3 +113,15 @@ def test_termination_check_is_exact_on_real_next_states(agent):
     assert real["transitions"] == 260 and real["real_terminations"] >= 1  # the barely trained hopper falls
     assert real["caught"] == 1.0 and real["false_alarms"] == 0.0
     assert 0.0 <= rows["model_elite_mean"]["caught"] <= 1.0 and set(rows) == set(diag.TERMINATION_SOURCES)
+
+
+def test_critic_check_of_a_model_free_agent():
+    """An SB3 SAC snapshot gets the critic's bias: min Q at the policy's action against its real value there."""
+    from stable_baselines3 import SAC
+
+    sac = SAC("MlpPolicy", ENV, seed=0, learning_starts=50, batch_size=32, policy_kwargs=dict(net_arch=[32, 32]))
+    sac.learn(120)
+    rows = diag.critic_check(sac, ENV, step=120, n_episodes=1, n_states=3, follow=5, seed=0)
+    assert 2 <= len(rows) <= 3
+    for r in rows:
+        assert r["critic_bias"] == pytest.approx(r["critic_Q"] - r["G"]) and math.isfinite(r["G"])
