@@ -37,7 +37,8 @@ and measures, per plan:
 Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per state and plan),
 ``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``; with
 ``--buffer``, ``..._termination.csv``: whether the model's next states terminate where the real ones do on
-the run's own transitions (the critic's model data, 95% of its batches, depends on it).
+the run's own transitions (the critic's model data, 95% of its batches, depends on it); ``..._gait.csv``: the
+policy's return, episode length and forward distance in ``--gait-episodes`` episodes per snapshot.
 """
 
 from __future__ import annotations
@@ -240,6 +241,35 @@ def diagnose_snapshot(
     return rows
 
 
+def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -> list[dict[str, Any]]:
+    """
+    What the policy alone does in deterministic episodes: return, length and forward distance (``qpos[0]``):
+    a Hopper return near 1000 over 1000 steps with no distance is the alive bonus of standing still.
+    """
+    import gymnasium as gym
+
+    policy = agent.policy
+    planner = getattr(policy, "planner", None)
+    if planner is not None:
+        policy.planner = None
+    env = gym.make(env_id)
+    rows = []
+    try:
+        for episode in range(n_episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            x0, total, length, done = float(env.unwrapped.data.qpos[0]), 0.0, 0, False
+            while not done:
+                obs, r, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
+                total, length, done = total + float(r), length + 1, terminated or truncated
+            distance = float(env.unwrapped.data.qpos[0]) - x0
+            rows.append(dict(step=step, episode=episode, episode_return=total, length=length, distance=distance))
+    finally:
+        if planner is not None:
+            policy.planner = planner
+        env.close()
+    return rows
+
+
 def critic_check(
     agent: Any, env_id: str, step: int, n_episodes: int, n_states: int, follow: int, seed: int
 ) -> list[dict[str, Any]]:
@@ -396,6 +426,19 @@ def write_machine_file(args: argparse.Namespace, suffix: str) -> None:
     (RESULTS / f"learning_diagnose_{args.run}{suffix}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
+def write_gaits(stem: Path, gaits: list[dict[str, Any]]) -> None:
+    """``<stem>_gait.csv`` and a line per snapshot (nothing when the gait check was off)."""
+    if not gaits:
+        return
+    write_rows(Path(f"{stem}_gait.csv"), gaits)
+    for step in sorted({g["step"] for g in gaits}):
+        mine = [g for g in gaits if g["step"] == step]
+        print(
+            f"{step:>6} gait: return {np.mean([g['episode_return'] for g in mine]):.0f}, length "
+            f"{np.mean([g['length'] for g in mine]):.0f}, distance {np.mean([g['distance'] for g in mine]):.2f} m"
+        )
+
+
 def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
     """A model-free run (SAC, CrossQ): only the critic's bias (:func:`critic_check`), per snapshot."""
     from sb3_contrib import CrossQ
@@ -403,10 +446,13 @@ def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -
 
     cls = SAC if args.run.startswith("sac") else CrossQ
     rows: list[dict[str, Any]] = []
+    gaits: list[dict[str, Any]] = []
     for path, step in zip(paths, steps):
         agent = cls.load(path, device="cpu")
         rows += critic_check(agent, args.env, step, args.episodes, args.states, args.follow, args.seed)
+        gaits += gait_check(agent, args.env, step, args.gait_episodes, args.seed)
     write_rows(RESULTS / f"learning_diagnose_{args.env}_{args.run}_critic.csv", rows)
+    write_gaits(RESULTS / f"learning_diagnose_{args.env}_{args.run}", gaits)
     write_machine_file(args, "_critic")
     for step in steps:
         bias = np.array([r["critic_bias"] for r in rows if r["step"] == step])
@@ -444,12 +490,14 @@ def main() -> None:
         help="a replay buffer of the run (e.g. its latest checkpoint's .pkl): also check the terminations of the "
         "model's next states against the real ones on its transitions up to each snapshot",
     )
+    parser.add_argument("--gait-episodes", type=int, default=3, help="policy episodes for the gait check (0: none)")
     parser.add_argument("--horizon", type=int, default=None, help="plan with this H instead of the agent's (a variant)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     checkpoints = args.checkpoints or default_checkpoints()
     rows: list[dict[str, Any]] = []
     terminations: list[dict[str, Any]] = []
+    gaits: list[dict[str, Any]] = []
     buffer = None
     if args.buffer is not None:
         from stable_baselines3.common.save_util import load_from_pkl
@@ -480,6 +528,7 @@ def main() -> None:
         rows += diagnose_snapshot(agent, args.env, step, args.episodes, args.states, args.follow, args.seed)
         if buffer is not None:
             terminations += termination_check(agent, step, buffer)
+        gaits += gait_check(agent, args.env, step, args.gait_episodes, args.seed)
         print(f"{args.run} at {step}: {len(rows)} rows so far ({time.perf_counter() - start:.0f} s)", flush=True)
     suffix = f"_terminal_{args.terminal_action}" if args.terminal_action else ""
     suffix += f"_H{args.horizon}" if args.horizon else ""
@@ -487,6 +536,7 @@ def main() -> None:
     write_rows(stem.with_suffix(".csv"), rows)
     summary = summarise(rows, max_improvement)
     write_rows(Path(f"{stem}_summary.csv"), summary)
+    write_gaits(stem, gaits)
     if terminations:
         write_rows(Path(f"{stem}_termination.csv"), terminations)
         for r in terminations:

@@ -125,3 +125,11 @@ def test_critic_check_of_a_model_free_agent():
     assert 2 <= len(rows) <= 3
     for r in rows:
         assert r["critic_bias"] == pytest.approx(r["critic_Q"] - r["G"]) and math.isfinite(r["G"])
+
+
+def test_gait_check_measures_the_policy_alone(agent):
+    """Return, length and forward distance of the policy's own episodes, the planner detached meanwhile."""
+    record = policy_episode(agent, seed=6)
+    (row,) = diag.gait_check(agent, ENV, step=260, n_episodes=1, seed=6)
+    assert row["length"] == len(record) and row["episode_return"] == pytest.approx(sum(r[3] for r in record))
+    assert math.isfinite(row["distance"]) and agent.policy.planner is not None
