@@ -804,8 +804,9 @@ def report(study: Study, results: Path = RESULTS) -> Path:
     colors = {algo: f"C{i}" for i, algo in enumerate(sorted(df["algo"].unique()))}
     for (algo, decision), group in df.groupby(["algo", "decision"]):
         curve = group.groupby("timestep")["mean_return"].agg(["mean", "min", "max", "count"])
-        n = int(curve["count"].max())
-        label = f"{algo}{' + planner' if decision == 'planner' else ''} ({n} seed{'s' if n > 1 else ''})"
+        n, last = int(curve["count"].max()), int(curve["count"].iloc[-1])
+        seeds = f"{n} seed{'s' if n > 1 else ''}" + (f", {last} at {curve.index[-1] // 1000}k" if last != n else "")
+        label = f"{algo}{' + planner' if decision == 'planner' else ''} ({seeds})"
         style = dict(marker="o", linestyle="--") if decision == "planner" else {}
         ax.plot(curve.index, curve["mean"], label=label, color=colors[algo], **style)
         ax.fill_between(curve.index, curve["min"], curve["max"], alpha=0.15, color=colors[algo])
