@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -9,7 +10,8 @@ import platform
 import statistics
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -92,3 +94,45 @@ def median_ms(fn: Callable[[], Any], n: int) -> float:
         synchronize()
         samples.append(time.perf_counter() - start)
     return 1000 * statistics.median(samples)
+
+
+@contextlib.contextmanager
+def policy_alone(agent: Any) -> Iterator[None]:
+    """Within the block ``agent.predict`` is its policy alone: a POMP planner is detached, then put back."""
+    policy = agent.policy
+    planner = getattr(policy, "planner", None)
+    if planner is not None:
+        policy.planner = None
+    try:
+        yield
+    finally:
+        if planner is not None:
+            policy.planner = planner
+
+
+def env_action(agent: Any, action: Any) -> Any:
+    """An action in ``[-1, 1]`` (clipped there) mapped to the env's bounds, as SB3 does with squashed actions."""
+    import numpy as np
+
+    return agent.policy.unscale_action(np.clip(action, -1.0, 1.0))
+
+
+@dataclass
+class Episode:
+    """One deterministic episode: ``(obs, qpos, qvel)`` before each step, its return and the final ``qpos``."""
+
+    states: list[tuple[Any, Any, Any]]
+    total_return: float
+    final_qpos: Any
+
+
+def record_episode(agent: Any, env: Any, seed: int) -> Episode:
+    """Play one deterministic episode of ``agent.predict`` on a MuJoCo ``env`` reset with ``seed``."""
+    obs, _ = env.reset(seed=seed)
+    states, total, done = [], 0.0, False
+    while not done:
+        data = env.unwrapped.data
+        states.append((obs.copy(), data.qpos.copy(), data.qvel.copy()))
+        obs, r, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
+        total, done = total + float(r), terminated or truncated
+    return Episode(states, total, env.unwrapped.data.qpos.copy())

@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS, machine_info, write_rows
+from benchmarks.common import RESULTS, env_action, machine_info, policy_alone, record_episode, write_rows
 
 PLANS = ("policy", "d3p_eval", "d3p_train")
 TERMINATION_SOURCES = ("real_next_state", "model_elite_mean", "model_random_elite_sample")
@@ -70,52 +70,35 @@ def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed
     """
     import gymnasium as gym
 
-    policy = agent.policy
-    planner = getattr(policy, "planner", None)
-    if planner is not None:
-        policy.planner = None
     env = gym.make(env_id)
     states: list[tuple] = []
     try:
-        for episode in range(n_episodes):
-            obs, _ = env.reset(seed=seed + episode)
-            visited, done = [], False
-            while not done:
-                data = env.unwrapped.data
-                visited.append((obs.copy(), data.qpos.copy(), data.qvel.copy()))
-                obs, _, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
-                done = terminated or truncated
-            picks = np.linspace(0, len(visited) - 1, min(n_states, len(visited))).round().astype(int)
-            states += [visited[i] for i in picks]
+        with policy_alone(agent):
+            for episode in range(n_episodes):
+                visited = record_episode(agent, env, seed + episode).states
+                picks = np.linspace(0, len(visited) - 1, min(n_states, len(visited))).round().astype(int)
+                states += [visited[i] for i in picks]
     finally:
-        if planner is not None:
-            policy.planner = planner
         env.close()
     return states
 
 
-def real_open_loop(env: Any, qpos: Any, qvel: Any, actions: np.ndarray) -> tuple[list, list, bool]:
+def real_open_loop(env: Any, qpos: Any, qvel: Any, actions: np.ndarray, agent: Any) -> tuple[list, list, bool]:
     """
     From the simulator state ``(qpos, qvel)``, execute the first ``H-1`` actions of a plan ``[H, m]`` (in
-    ``[-1, 1]``) open loop. Returns the real states ``x_1 .. x_{H-1}`` reached (until a termination), the
-    real rewards and whether the env terminated.
+    ``[-1, 1]``, mapped to the env's bounds as ``agent`` maps its own) open loop. Returns the real states
+    ``x_1 .. x_{H-1}`` reached (until a termination), the real rewards and whether the env terminated.
     """
     env.reset()
     env.unwrapped.set_state(qpos, qvel)
     states, rewards = [], []
     for a in actions[:-1]:
-        obs, r, terminated, _, _ = env.unwrapped.step(scale_action(env, a))
+        obs, r, terminated, _, _ = env.unwrapped.step(env_action(agent, a))
         states.append(obs)
         rewards.append(float(r))
         if terminated:
             return states, rewards, True
     return states, rewards, False
-
-
-def scale_action(env: Any, action: np.ndarray) -> np.ndarray:
-    """An action in ``[-1, 1]`` mapped to the env's bounds (as SB3 unscales its squashed actions)."""
-    low, high = env.action_space.low, env.action_space.high
-    return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
 
 
 def decision_value(env: Any, qpos: Any, qvel: Any, first: np.ndarray, agent: Any, follow: int, gamma: float) -> float:
@@ -129,7 +112,7 @@ def decision_value(env: Any, qpos: Any, qvel: Any, first: np.ndarray, agent: Any
 
     env.reset()
     env.unwrapped.set_state(qpos, qvel)
-    obs, r, done, _, _ = env.unwrapped.step(scale_action(env, first))
+    obs, r, done, _, _ = env.unwrapped.step(env_action(agent, first))
     total = float(r)
     for t in range(1, follow + 1):
         if done:
@@ -139,7 +122,7 @@ def decision_value(env: Any, qpos: Any, qvel: Any, first: np.ndarray, agent: Any
             action = agent.policy.actor(x, deterministic=True)
             if t == follow:  # the critic's value of the rest (gamma^follow weighs it little)
                 return total + gamma**t * float(min_q(agent.policy.critic, x, action).reshape(-1)[0])
-        obs, r, done, _, _ = env.unwrapped.step(scale_action(env, action.numpy()[0]))
+        obs, r, done, _, _ = env.unwrapped.step(env_action(agent, action.numpy()[0]))
         total += gamma**t * float(r)
     return total
 
@@ -157,15 +140,18 @@ def plain_problem(agent: Any) -> Any:
     return plain.problem(policy_parts(agent.policy), agent.policy.dynamics, deterministic=True)
 
 
-def plans(agent: Any, obs: Any, seed: int) -> dict[str, Any]:
-    """The three plans ``[B, H, m]`` from ``obs`` and the planner's own diagnostics for the D3P ones."""
+def plans(agent: Any, obs: Any, seed: int, plain: Any) -> dict[str, Any]:
+    """
+    The three plans ``[B, H, m]`` from ``obs`` and the planner's own diagnostics for the D3P ones; ``plain`` is
+    :func:`plain_problem`'s (its proposal gives the policy's mean plan).
+    """
     import torch as th
 
     decision = agent.policy.planner
     horizon = decision.planner.horizon
     out: dict[str, Any] = {}
     with th.no_grad():
-        out["policy"] = (plain_problem(agent).proposal_plan(obs, horizon).stacked_actions(), {})
+        out["policy"] = (plain.proposal_plan(obs, horizon).stacked_actions(), {})
     th.manual_seed(seed)
     for name, deterministic in (("d3p_eval", True), ("d3p_train", False)):
         with agent.policy.dynamics.frozen_elites():
@@ -195,7 +181,7 @@ def diagnose_snapshot(
     decision = agent.policy.planner
     horizon = decision.planner.horizon
     conservative = decision.rule.settings.conservative_coef
-    all_plans = plans(agent, obs, seed)
+    all_plans = plans(agent, obs, seed, problem)
     env = gym.make(env_id)
     rows = []
     for name, (actions, info) in all_plans.items():
@@ -210,7 +196,7 @@ def diagnose_snapshot(
             q_first = min_q(agent.policy.critic, obs, actions[:, 0]).reshape(-1).numpy()
         for i, (_, qpos, qvel) in enumerate(states):
             plan = actions[i].numpy()
-            real_states, real_rewards, terminated = real_open_loop(env, qpos, qvel, plan)
+            real_states, real_rewards, terminated = real_open_loop(env, qpos, qvel, plan, agent)
             real_j = real_rewards_part = sum(gamma**h * r for h, r in enumerate(real_rewards))
             if not terminated:
                 with th.no_grad():
@@ -248,24 +234,23 @@ def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -
     """
     import gymnasium as gym
 
-    policy = agent.policy
-    planner = getattr(policy, "planner", None)
-    if planner is not None:
-        policy.planner = None
     env = gym.make(env_id)
     rows = []
     try:
-        for episode in range(n_episodes):
-            obs, _ = env.reset(seed=seed + episode)
-            x0, total, length, done = float(env.unwrapped.data.qpos[0]), 0.0, 0, False
-            while not done:
-                obs, r, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
-                total, length, done = total + float(r), length + 1, terminated or truncated
-            distance = float(env.unwrapped.data.qpos[0]) - x0
-            rows.append(dict(step=step, episode=episode, episode_return=total, length=length, distance=distance))
+        with policy_alone(agent):
+            for episode in range(n_episodes):
+                played = record_episode(agent, env, seed + episode)
+                distance = float(played.final_qpos[0]) - float(played.states[0][1][0])
+                rows.append(
+                    dict(
+                        step=step,
+                        episode=episode,
+                        episode_return=played.total_return,
+                        length=len(played.states),
+                        distance=distance,
+                    )
+                )
     finally:
-        if planner is not None:
-            policy.planner = planner
         env.close()
     return rows
 

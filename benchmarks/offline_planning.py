@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import RESULTS, machine_info
+from benchmarks.common import RESULTS, env_action, machine_info, record_episode
 
 ENV_ID = "Hopper-v5"
 #: The SAC run (``python -m benchmarks.study ... --study hopper_sac_long``): the learning study's sac_0 forked at
@@ -430,13 +430,7 @@ def _policy_states(agent: Any, n_states: int, seed: int) -> list[tuple[Any, Any,
     import gymnasium as gym
 
     env = gym.make(ENV_ID)
-    obs, _ = env.reset(seed=seed)
-    visited, done = [], False
-    while not done:
-        data = env.unwrapped.data
-        visited.append((obs.copy(), data.qpos.copy(), data.qvel.copy()))
-        obs, _, terminated, truncated, _ = env.step(agent.predict(obs, deterministic=True)[0])
-        done = terminated or truncated
+    visited = record_episode(agent, env, seed).states
     env.close()
     step = max(1, len(visited) // n_states)
     return visited[::step][:n_states]
@@ -448,22 +442,18 @@ def _real_rollout(env: Any, qpos: Any, qvel: Any, actions: Any, agent: Any, foll
     steps. Returns (discounted reward of the open-loop steps but the last, whether it terminated there, the
     state reached before the last action, the discounted return of the whole ``actions[0]`` + policy tail).
     """
-    import numpy as np
-
     env.reset()
     env.unwrapped.set_state(qpos, qvel)
-    low, high = agent.action_space.low, agent.action_space.high
-    scale = lambda a: low + (np.clip(a, -1, 1) + 1) * 0.5 * (high - low)  # noqa: E731
     plan_reward, terminated, obs = 0.0, False, env.unwrapped._get_obs()
     for h, a in enumerate(actions[:-1]):
-        obs, r, terminated, _, _ = env.unwrapped.step(scale(a))
+        obs, r, terminated, _, _ = env.unwrapped.step(env_action(agent, a))
         plan_reward += gamma**h * r
         if terminated:
             break
     # The decision's real value: its first action, then the policy.
     env.reset()
     env.unwrapped.set_state(qpos, qvel)
-    obs, r, done, _, _ = env.unwrapped.step(scale(actions[0]))
+    obs, r, done, _, _ = env.unwrapped.step(env_action(agent, actions[0]))
     total = r
     for t in range(1, follow):
         if done:

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import csv
 import fcntl
 import json
@@ -289,15 +290,8 @@ def attach_train_log(model: Any, rows: list[dict[str, Any]]) -> None:
 
 def write_train_log(path: Path, rows: list[dict[str, Any]]) -> None:
     """The training log as a CSV (every key any row has; empty cells where a dump lacked it), atomically."""
-    if not rows:
-        return
-    keys = sorted({k for row in rows for k in row} - {"timestep"})
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["timestep", *keys])
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    if rows:
+        write_csv(path, rows, ["timestep", *sorted({k for row in rows for k in row} - {"timestep"})])
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -306,11 +300,11 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+def write_csv(path: Path, rows: list[dict[str, Any]], fieldnames: list[str] = CSV_COLUMNS) -> None:
     """Write ``rows`` as the run's CSV (atomically: the file always matches a checkpoint)."""
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=fieldnames)
         writer.writeheader()
         writer.writerows(rows)
     os.replace(tmp, path)
@@ -321,24 +315,20 @@ def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.logger import Logger
 
+    from benchmarks.common import policy_alone
     from sb3_pomp.pomp.safety import capture_rng_state, restore_rng_state
 
-    policy = model.policy
-    saved_planner = getattr(policy, "planner", None)
     rng = capture_rng_state(model.action_space)
-    if not planner and saved_planner is not None:
-        policy.planner = None
     # The planner's statistics of evaluation decisions stay out of the training log (TrainLog).
     training_logger = getattr(model, "_logger", None)
     if training_logger is not None:
         model.set_logger(Logger(folder=None, output_formats=[]))
     start = time.perf_counter()
     try:
-        eval_env.seed(eval_seed)
-        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
+        with contextlib.nullcontext() if planner else policy_alone(model):
+            eval_env.seed(eval_seed)
+            mean, std = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
     finally:
-        if saved_planner is not None:
-            policy.planner = saved_planner
         if training_logger is not None:
             model.set_logger(training_logger)
         restore_rng_state(rng, model.action_space)  # evaluation never changes the training streams

@@ -39,7 +39,7 @@ def policy_episode(agent, seed: int):
         qpos, qvel = env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy()
         with th.no_grad():
             a = agent.policy.actor(th.as_tensor(obs, dtype=th.float32)[None], deterministic=True).numpy()[0]
-        obs, r, terminated, truncated, _ = env.step(diag.scale_action(env, a))
+        obs, r, terminated, truncated, _ = env.step(agent.policy.unscale_action(np.clip(a, -1, 1)))
         record.append((qpos, qvel, a, float(r), obs.copy(), terminated))
         done = terminated or truncated
     env.close()
@@ -57,7 +57,7 @@ def test_open_loop_from_a_reset_state_retraces_the_episode_exactly(agent):
     k = len(record) // 2 - 1
     qpos, qvel = record[k][0], record[k][1]
     plan = np.stack([record[k + h][2] for h in range(3)])
-    states, rewards, terminated = diag.real_open_loop(env, qpos, qvel, plan)
+    states, rewards, terminated = diag.real_open_loop(env, qpos, qvel, plan, agent)
     assert len(states) == 2 and not terminated
     for h in range(2):
         np.testing.assert_allclose(states[h], record[k + h][4], rtol=1e-9, atol=1e-12)
