@@ -313,24 +313,19 @@ def write_csv(path: Path, rows: list[dict[str, Any]], fieldnames: list[str] = CS
 def evaluate(model: Any, eval_env: Any, n_episodes: int, eval_seed: int, planner: bool) -> tuple[float, float, float]:
     """Deterministic return of the policy alone (``planner=False``) or of POMP's full decision rule."""
     from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.logger import Logger
 
     from benchmarks.common import policy_alone
     from sb3_pomp.pomp.safety import capture_rng_state, restore_rng_state
 
     rng = capture_rng_state(model.action_space)
-    # The planner's statistics of evaluation decisions stay out of the training log (TrainLog).
-    training_logger = getattr(model, "_logger", None)
-    if training_logger is not None:
-        model.set_logger(Logger(folder=None, output_formats=[]))
+    # The planner's statistics of these decisions go to planner_eval/ (PlannedDecision), which the training
+    # log (TrainLog) does not keep.
     start = time.perf_counter()
     try:
         with contextlib.nullcontext() if planner else policy_alone(model):
             eval_env.seed(eval_seed)
             mean, std = evaluate_policy(model, eval_env, n_eval_episodes=n_episodes, deterministic=True)
     finally:
-        if training_logger is not None:
-            model.set_logger(training_logger)
         restore_rng_state(rng, model.action_space)  # evaluation never changes the training streams
     return float(mean), float(std), time.perf_counter() - start
 

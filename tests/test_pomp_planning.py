@@ -2,9 +2,12 @@
 
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.decision import PlannedDecision
@@ -87,6 +90,25 @@ def test_stochastic_decisions_and_logging(agent):
     assert actions.std(axis=0).max() > 0
     keys = agent.logger.name_to_value
     assert "planner/improvement" in keys and "planner/n_fallback" in keys
+
+
+def test_evaluation_decisions_are_logged_apart_from_data_collection(agent):
+    # What an EvalCallback does inside learn(): deterministic episodes through predict. Their planner
+    # statistics must not mix into planner/, which describes the decisions that collect the data.
+    agent.logger.dump(step=agent.num_timesteps)  # start from an empty window
+    env = Monitor(gym.make("Hopper-v5", max_episode_steps=5))
+    evaluate_policy(agent, env, n_eval_episodes=1, deterministic=True)
+    keys = dict(agent.logger.name_to_value)
+    assert {"planner_eval/improvement", "planner_eval/objective", "planner_eval/step_size"} <= set(keys)
+    assert not {"planner/improvement", "planner/objective", "planner/step_size"} & set(keys)
+    assert np.isfinite(keys["planner_eval/improvement"]) and keys["planner_eval/improvement"] >= -1e-5
+    agent.logger.dump(step=agent.num_timesteps)
+    obs = _obs(agent, n=1, seed=4)[0]
+    th.manual_seed(1)
+    for _ in range(10):
+        agent.predict(obs, deterministic=False)
+    keys = dict(agent.logger.name_to_value)
+    assert "planner/improvement" in keys and "planner_eval/improvement" not in keys
 
 
 def test_every_planner_wires_in(agent):

@@ -368,6 +368,7 @@ def test_run_files(runs, arm):
         steps_logged = [int(r["timestep"]) for r in log]
         assert steps_logged == sorted(steps_logged) and {t for t in evals if t > 100} <= set(steps_logged)
         assert not any(k.startswith("time/") for k in log[0])
+        assert not any(k.startswith("planner_eval/") for row in log for k in row)  # evaluation decisions
         assert any(r.get("train/critic_loss") for r in log)
         if arm == "pomp":
             improvements = [float(r["planner/improvement"]) for r in log if r.get("planner/improvement")]

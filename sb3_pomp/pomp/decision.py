@@ -44,7 +44,9 @@ class PlannedDecision:
     :param planner: The planner (its ``horizon`` is the plan length).
     :param rule: The decision rule (:class:`sb3_pomp.decision_rule.DecisionRule`).
     :param sb3_logger: Returns the agent's SB3 logger, or ``None`` before ``learn`` set one up (planner
-        statistics are then not recorded).
+        statistics are then not recorded). Data-collection decisions are recorded under ``planner/``,
+        evaluation decisions (e.g. those of an ``EvalCallback``) under ``planner_eval/``, so that the two
+        modes' statistics never mix; ``planner/n_fallback`` counts the fallbacks of both.
     """
 
     def __init__(
@@ -122,10 +124,10 @@ class PlannedDecision:
         result = self.plan(policy, unnormalize_obs(normalization, obs), deterministic, normalization)
         if result is None:
             return policy.actor(obs, deterministic=deterministic)
-        self._log(result)
+        self._log(result, deterministic)
         return result.first_action
 
-    def _log(self, result: PlanResult) -> None:
+    def _log(self, result: PlanResult, deterministic: bool) -> None:
         n_fallback = int(result.n_fallback)
         self.n_fallback_total += n_fallback
         if n_fallback:
@@ -136,8 +138,9 @@ class PlannedDecision:
         sb3_logger = self.sb3_logger()
         if sb3_logger is None:
             return
-        sb3_logger.record_mean("planner/improvement", float(result.diagnostics["improvement"].mean()))
-        sb3_logger.record_mean("planner/objective", float(result.objective.mean()))
+        group = "planner_eval" if deterministic else "planner"
+        sb3_logger.record_mean(f"{group}/improvement", float(result.diagnostics["improvement"].mean()))
+        sb3_logger.record_mean(f"{group}/objective", float(result.objective.mean()))
         if "step_size" in result.diagnostics:
-            sb3_logger.record_mean("planner/step_size", float(result.diagnostics["step_size"].float().mean()))
+            sb3_logger.record_mean(f"{group}/step_size", float(result.diagnostics["step_size"].float().mean()))
         sb3_logger.record("planner/n_fallback", self.n_fallback_total)
