@@ -773,14 +773,19 @@ def _seconds_per_1k(rows: list[dict[str, Any]], window: int = 5) -> float:
 
 # ---------------------------------------------------------------------------------------------- report
 def report(study: Study, results: Path = RESULTS) -> Path:
-    """Curves (mean and spread over seeds), a table every 10k steps and the training cost per env step."""
+    """
+    Curves (mean and spread over seeds), a table every 10k steps, every run's evaluations up to the POMP/MAAC
+    budget (``learning_<env>_runs.md``) and the training cost per env step.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import pandas as pd
 
-    frames = [pd.read_csv(p) for p in sorted(results.glob(f"learning_{study.env_id}_*_*.csv"))]
+    # The runs' own CSVs (learning_<env>_<arm>_<seed>.csv), not this report's outputs beside them.
+    csvs = sorted(results.glob(f"learning_{study.env_id}_*_*.csv"))
+    frames = [pd.read_csv(p) for p in csvs if p.stem.split("_")[-2] in ARMS and p.stem.split("_")[-1].isdigit()]
     frames = [f for f in frames if "decision" in f.columns and len(f)]
     if not frames:
         raise SystemExit(f"no study CSVs for {study.env_id} in {results}")
@@ -806,11 +811,35 @@ def report(study: Study, results: Path = RESULTS) -> Path:
     table = at_10k.groupby(["timestep", "algo", "decision"])["mean_return"].agg(["mean", "std", "count"])
     table.to_csv(results / f"learning_{study.env_id}_by_10k.csv", float_format="%.1f")
     print(table.to_string(float_format=lambda v: f"{v:.1f}"))
+    until = max(_STEPS["pomp"], _STEPS["maac"])
+    (results / f"learning_{study.env_id}_runs.md").write_text(runs_table(df, until))
     cost = _cost_table(df)
     cost.to_csv(results / f"learning_{study.env_id}_cost.csv", float_format="%.1f")
     print("\ntraining seconds per 1000 env steps (all-in: refits, rollouts, in-loop planning), per 10k segment")
     print(cost.to_string(float_format=lambda v: f"{v:.0f}"))
     return png
+
+
+def runs_table(df: Any, until: int) -> str:
+    """
+    Every run's evaluations up to ``until`` env steps as a Markdown table (one row per run and decision,
+    one column per evaluation step; rounded to whole returns), for ``docs/results.md``.
+    """
+    steps = sorted(int(t) for t in df["timestep"].unique() if t <= until)
+    arm_order = {arm: i for i, arm in enumerate(ARMS)}
+    keys = sorted(
+        {(int(seed), str(algo), str(decision)) for algo, seed, decision in zip(df["algo"], df["seed"], df["decision"])},
+        key=lambda k: (k[0], arm_order.get(k[1], len(ARMS)), k[1], k[2] != "policy"),
+    )
+    lines = ["| env steps (k) | " + " | ".join(f"{t / 1000:g}" for t in steps) + " |"]
+    lines.append("|---" * (len(steps) + 1) + "|")
+    for seed, algo, decision in keys:
+        mine = df[(df["seed"] == seed) & (df["algo"] == algo) & (df["decision"] == decision)]
+        value = dict(zip(mine["timestep"].astype(int), mine["mean_return"]))
+        label = f"{algo} seed {seed}" + (f", {decision}" if algo == "pomp" else "")
+        cells = [f"{value[t]:.0f}" if t in value else "" for t in steps]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _cost_table(df: Any) -> Any:

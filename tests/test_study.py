@@ -564,6 +564,20 @@ def test_report(tmp_path):
     assert list(cost["sac"]) == pytest.approx([1.1, 2.2, 3.3])
     assert list(cost["pomp"]) == pytest.approx([11.0, 22.0, 33.0])
 
+    # Every run's evaluations up to the POMP/MAAC budget (30k), by seed, then arm, policy before planner.
+    lines = (results / f"learning_{ENV}_runs.md").read_text().splitlines()
+    assert lines[0] == "| env steps (k) | 5 | 10 | 15 | 20 | 25 |" and lines[1] == "|---" * 6 + "|"
+    assert lines[2:] == [
+        "| pomp seed 0, policy | 10 | 100 | 150 | 200 | 250 |",
+        "| pomp seed 0, planner |  | 150 |  | 250 |  |",
+        "| sac seed 0 | 10 | 100 | 150 | 200 | 250 |",
+        "| pomp seed 1, policy | 20 | 300 | 350 | 400 | 450 |",
+        "| pomp seed 1, planner |  | 350 |  | 450 |  |",
+        "| sac seed 1 | 20 | 300 | 350 | 400 | 450 |",
+    ]
+    outputs.append(results / f"learning_{ENV}_runs.md")
+    first.append(outputs[-1].read_text())
+
     study.report(mini, results)  # again: its own outputs in the results folder do not change it
     assert [p.read_text() for p in outputs] == first
 
