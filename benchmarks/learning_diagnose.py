@@ -38,12 +38,17 @@ Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per s
 ``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``; with
 ``--buffer``, ``..._termination.csv``: whether the model's next states terminate where the real ones do on
 the run's own transitions (the critic's model data, 95% of its batches, depends on it); ``..._gait.csv``: the
-policy's return, episode length and forward distance in ``--gait-episodes`` episodes per snapshot.
+policy's return, episode length and forward distance in ``--gait-episodes`` episodes per snapshot;
+``..._paired.csv`` (``--paired-episodes N``): whole episodes from the same seeds with the policy alone and
+with the planner, the episode-level effect of planning (``--paired-only``: just these, snapshot by snapshot).
+
+    python -m benchmarks.learning_diagnose --run pomp_1 --steps 30000 --paired-episodes 20 --paired-only
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import time
@@ -253,6 +258,66 @@ def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -
     finally:
         env.close()
     return rows
+
+
+def paired_returns(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -> list[dict[str, Any]]:
+    """
+    Whole deterministic episodes from the same reset seeds, once with the policy alone and once with the
+    agent's planner at every step (its evaluation decision): the episode-level effect of planning at decision
+    time, paired by seed (the study's evaluation plays 10 policy and 5 planner episodes on different seeds).
+    """
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    rows = []
+    try:
+        for episode in range(n_episodes):
+            episode_seed = seed + 1000 + episode
+            with policy_alone(agent):
+                alone = record_episode(agent, env, episode_seed)
+            start = time.perf_counter()
+            planned = record_episode(agent, env, episode_seed)
+            rows.append(
+                dict(
+                    step=step,
+                    episode=episode,
+                    seed=episode_seed,
+                    policy_return=alone.total_return,
+                    planned_return=planned.total_return,
+                    gain=planned.total_return - alone.total_return,
+                    policy_length=len(alone.states),
+                    planned_length=len(planned.states),
+                    planned_s=time.perf_counter() - start,
+                )
+            )
+    finally:
+        env.close()
+    return rows
+
+
+def write_paired(stem: Path, paired: list[dict[str, Any]]) -> None:
+    """
+    ``<stem>_paired.csv`` and a line per snapshot: mean gain +- SE, wins, mean returns. The file keeps the
+    rows of the snapshots not played this time, so snapshots can be added one at a time.
+    """
+    if not paired:
+        return
+    path = Path(f"{stem}_paired.csv")
+    steps = {r["step"] for r in paired}
+    kept = []
+    if path.exists():
+        with path.open(newline="") as f:
+            kept = [row for row in csv.DictReader(f) if int(row["step"]) not in steps]
+    write_rows(path, sorted(kept + paired, key=lambda r: (int(r["step"]), int(r["episode"]))))
+    for step in sorted(steps):
+        gains = np.array([r["gain"] for r in paired if r["step"] == step])
+        se = gains.std(ddof=1) / np.sqrt(len(gains)) if len(gains) > 1 else math.nan
+        alone = np.mean([r["policy_return"] for r in paired if r["step"] == step])
+        print(
+            f"{step:>6} paired episodes ({len(gains)}): policy {alone:.0f}, planner minus policy {gains.mean():+.1f} "
+            f"+- {se:.1f} (SE), median {np.median(gains):+.1f}, planner ahead in {(gains > 0).sum()}, "
+            f"behind in {(gains < 0).sum()}"
+        )
 
 
 def critic_check(
@@ -477,12 +542,27 @@ def main() -> None:
     )
     parser.add_argument("--gait-episodes", type=int, default=3, help="policy episodes for the gait check (0: none)")
     parser.add_argument("--horizon", type=int, default=None, help="plan with this H instead of the agent's (a variant)")
+    parser.add_argument(
+        "--paired-episodes",
+        type=int,
+        default=0,
+        help="also play this many whole episodes per snapshot with the policy alone and with the planner, paired by "
+        "seed (minutes each with the paper's D3P)",
+    )
+    parser.add_argument(
+        "--paired-only",
+        action="store_true",
+        help="only the paired episodes (--paired-episodes), added to <stem>_paired.csv; the other outputs are kept",
+    )
     args = parser.parse_args()
+    if args.paired_only and args.paired_episodes < 1:
+        parser.error("--paired-only needs --paired-episodes N (N >= 1)")
     th.set_num_threads(args.threads)
     checkpoints = args.checkpoints or default_checkpoints()
     rows: list[dict[str, Any]] = []
     terminations: list[dict[str, Any]] = []
     gaits: list[dict[str, Any]] = []
+    paired: list[dict[str, Any]] = []
     buffer = None
     if args.buffer is not None:
         from stable_baselines3.common.save_util import load_from_pkl
@@ -510,18 +590,28 @@ def main() -> None:
             agent.set_planner(agent.planner, **{**agent.planner_kwargs, **variant})
         max_improvement = float(getattr(agent.policy.planner.planner, "max_improvement", math.nan))
         start = time.perf_counter()
+        if args.paired_only:
+            paired += paired_returns(agent, args.env, step, args.paired_episodes, args.seed)
+            print(f"{args.run} at {step}: {len(paired)} paired episodes so far ({time.perf_counter() - start:.0f} s)")
+            continue
         rows += diagnose_snapshot(agent, args.env, step, args.episodes, args.states, args.follow, args.seed)
         if buffer is not None:
             terminations += termination_check(agent, step, buffer)
         gaits += gait_check(agent, args.env, step, args.gait_episodes, args.seed)
+        paired += paired_returns(agent, args.env, step, args.paired_episodes, args.seed)
         print(f"{args.run} at {step}: {len(rows)} rows so far ({time.perf_counter() - start:.0f} s)", flush=True)
     suffix = f"_terminal_{args.terminal_action}" if args.terminal_action else ""
     suffix += f"_H{args.horizon}" if args.horizon else ""
     stem = RESULTS / f"learning_diagnose_{args.env}_{args.run}{suffix}"
+    if args.paired_only:
+        write_paired(stem, paired)
+        write_machine_file(args, f"{suffix}_paired")
+        return
     write_rows(stem.with_suffix(".csv"), rows)
     summary = summarise(rows, max_improvement)
     write_rows(Path(f"{stem}_summary.csv"), summary)
     write_gaits(stem, gaits)
+    write_paired(stem, paired)
     if terminations:
         write_rows(Path(f"{stem}_termination.csv"), terminations)
         for r in terminations:

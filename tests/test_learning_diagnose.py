@@ -1,5 +1,6 @@
 """benchmarks/learning_diagnose.py: its measurements of a POMP snapshot against the real env are exact."""
 
+import csv
 import math
 
 import gymnasium as gym
@@ -133,3 +134,28 @@ def test_gait_check_measures_the_policy_alone(agent):
     (row,) = diag.gait_check(agent, ENV, step=260, n_episodes=1, seed=6)
     assert row["length"] == len(record) and row["episode_return"] == pytest.approx(sum(r[3] for r in record))
     assert math.isfinite(row["distance"]) and agent.policy.planner is not None
+
+
+def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, tmp_path):
+    """The policy-alone episode is the policy's own; the planned one is what predict (with D3P) plays."""
+    (row,) = diag.paired_returns(agent, ENV, step=260, n_episodes=1, seed=7)
+    record = policy_episode(agent, seed=row["seed"])
+    assert row["policy_length"] == len(record)
+    assert row["policy_return"] == pytest.approx(sum(r[3] for r in record))
+    env = gym.make(ENV)
+    planned = diag.record_episode(agent, env, row["seed"])  # the planner is attached: POMP's decision rule
+    env.close()
+    assert row["planned_length"] == len(planned.states)
+    assert row["planned_return"] == pytest.approx(planned.total_return)
+    assert row["planned_return"] != pytest.approx(row["policy_return"], abs=1e-9)  # D3P changed the actions
+    assert row["gain"] == pytest.approx(row["planned_return"] - row["policy_return"])
+    assert agent.policy.planner is not None
+
+    # Snapshots added one at a time: a snapshot's rows are replaced, the others' kept.
+    stem = tmp_path / "diag"
+    diag.write_paired(stem, [dict(row, step=10_000), dict(row, step=10_000, episode=1)])
+    diag.write_paired(stem, [dict(row, step=20_000)])
+    diag.write_paired(stem, [dict(row, step=10_000, gain=5.0)])
+    with open(f"{stem}_paired.csv") as f:
+        kept = [(int(r["step"]), int(r["episode"]), float(r["gain"])) for r in csv.DictReader(f)]
+    assert kept == [(10_000, 0, 5.0), (20_000, 0, pytest.approx(row["gain"]))]
