@@ -33,11 +33,13 @@ def machine_info() -> dict[str, str]:
                     break
     except OSError:
         pass
+    # The checkout these benchmarks belong to, whatever the working directory (e.g. /tmp, with PYTHONPATH).
+    git = dict(text=True, cwd=Path(__file__).resolve().parent.parent, stderr=subprocess.DEVNULL)
     try:
-        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], **git).strip()
         # Uncommitted changes to the code (results and docs excluded) make the commit alone misleading.
         changed = subprocess.check_output(
-            ["git", "status", "--porcelain", "--", "sb3_pomp", "benchmarks/*.py", "hyperparams"], text=True
+            ["git", "status", "--porcelain", "--", "sb3_pomp", "benchmarks/*.py", "hyperparams"], **git
         ).strip()
         if changed:
             commit += "+uncommitted"

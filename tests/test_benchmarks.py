@@ -74,3 +74,18 @@ def test_speed_scale_merges_rows_by_buffer_and_contender(tmp_path):
         (20000, "compiled_update_flat250", 140.0),
         (100000, "eager", 210.0),
     ]
+
+
+def test_machine_info_names_this_checkouts_commit_from_any_working_directory(tmp_path, monkeypatch):
+    import subprocess
+    from pathlib import Path
+
+    from benchmarks.common import machine_info
+
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=repo, text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    monkeypatch.chdir(tmp_path)  # not a git repository: the benchmarks are run from /tmp with PYTHONPATH too
+    assert machine_info()["commit"].split("+")[0] == head
