@@ -813,11 +813,62 @@ def report(study: Study, results: Path = RESULTS) -> Path:
     print(table.to_string(float_format=lambda v: f"{v:.1f}"))
     until = max(_STEPS["pomp"], _STEPS["maac"])
     (results / f"learning_{study.env_id}_runs.md").write_text(runs_table(df, until))
+    comparisons = comparison_table(df)
+    comparisons.to_csv(results / f"learning_{study.env_id}_comparisons.csv", index=False, float_format="%.1f")
+    print("\nissue 11's comparisons (means over seeds at each evaluation both arms have)")
+    print(comparisons.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
     cost = _cost_table(df)
     cost.to_csv(results / f"learning_{study.env_id}_cost.csv", float_format="%.1f")
     print("\ntraining seconds per 1000 env steps (all-in: refits, rollouts, in-loop planning), per 10k segment")
     print(cost.to_string(float_format=lambda v: f"{v:.0f}"))
     return png
+
+
+#: Issue 11's comparisons: (arm, decision) against (arm, decision), at every evaluation from a step on.
+COMPARISONS = (
+    (("pomp", "policy"), ("sac", "policy"), 10_000),
+    (("pomp", "planner"), ("sac", "policy"), 10_000),
+    (("pomp", "policy"), ("maac", "policy"), 20_000),
+    (("pomp", "planner"), ("maac", "policy"), 20_000),
+    (("pomp", "policy"), ("crossq", "policy"), 30_000),
+    (("pomp", "planner"), ("crossq", "policy"), 30_000),
+)
+
+
+def comparison_table(df: Any) -> Any:
+    """
+    For each of :data:`COMPARISONS`: at how many of the evaluations both have (from its first step on) the
+    first's mean over seeds is at least the second's, the two means averaged over those evaluations, and both
+    at the last of them (with the seed counts there).
+    """
+    import pandas as pd
+
+    means = df.groupby(["algo", "decision", "timestep"])["mean_return"].agg(["mean", "count"])
+    rows = []
+    for first, second, start in COMPARISONS:
+        if first not in means.index.droplevel(2) or second not in means.index.droplevel(2):
+            continue
+        a, b = means.loc[first], means.loc[second]
+        steps = sorted(t for t in set(a.index) & set(b.index) if t >= start)
+        if not steps:
+            continue
+        last = steps[-1]
+        rows.append(
+            dict(
+                first=" ".join(first),
+                second=" ".join(second),
+                from_step=start,
+                evaluations=len(steps),
+                first_at_least_second=int(sum(a.loc[t, "mean"] >= b.loc[t, "mean"] for t in steps)),
+                first_mean=float(a.loc[steps, "mean"].mean()),
+                second_mean=float(b.loc[steps, "mean"].mean()),
+                last_step=last,
+                first_at_last=float(a.loc[last, "mean"]),
+                second_at_last=float(b.loc[last, "mean"]),
+                seeds_at_last=f"{int(a.loc[last, 'count'])}/{int(b.loc[last, 'count'])}",
+            )
+        )
+    return pd.DataFrame(rows)
 
 
 def runs_table(df: Any, until: int) -> str:

@@ -577,6 +577,17 @@ def test_report(tmp_path):
     ]
     outputs.append(results / f"learning_{ENV}_runs.md")
     first.append(outputs[-1].read_text())
+    # The comparisons: POMP (policy: 5k..25k; planner: 10k, 20k) against SAC from 10k, equal returns
+    # here (no MAAC or CrossQ runs: those rows are left out).
+    comparisons = pd.read_csv(results / f"learning_{ENV}_comparisons.csv").set_index(["first", "second"])
+    assert list(comparisons.index) == [("pomp policy", "sac policy"), ("pomp planner", "sac policy")]
+    policy, planner = comparisons.loc[("pomp policy", "sac policy")], comparisons.loc[("pomp planner", "sac policy")]
+    assert (policy["evaluations"], policy["first_at_least_second"], policy["last_step"]) == (4, 4, 25_000)
+    assert policy["first_mean"] == pytest.approx(policy["second_mean"]) == pytest.approx((200 + 250 + 300 + 350) / 4)
+    assert (planner["evaluations"], planner["first_at_least_second"], planner["seeds_at_last"]) == (2, 2, "2/2")
+    assert planner["first_at_last"] - planner["second_at_last"] == pytest.approx(50.0)
+    outputs.append(results / f"learning_{ENV}_comparisons.csv")
+    first.append(outputs[-1].read_text())
 
     study.report(mini, results)  # again: its own outputs in the results folder do not change it
     assert [p.read_text() for p in outputs] == first
