@@ -264,7 +264,8 @@ def paired_returns(agent: Any, env_id: str, step: int, n_episodes: int, seed: in
     """
     Whole deterministic episodes from the same reset seeds, once with the policy alone and once with the
     agent's planner at every step (its evaluation decision): the episode-level effect of planning at decision
-    time, paired by seed (the study's evaluation plays 10 policy and 5 planner episodes on different seeds).
+    time, paired by seed (the study's evaluation compares the mean of 10 policy episodes with that of 5 planner
+    episodes, too few to separate the two).
     """
     import gymnasium as gym
 

@@ -844,9 +844,10 @@ def comparison_table(df: Any) -> Any:
     import pandas as pd
 
     means = df.groupby(["algo", "decision", "timestep"])["mean_return"].agg(["mean", "count"])
+    present = set(means.index.droplevel("timestep"))
     rows = []
     for first, second, start in COMPARISONS:
-        if first not in means.index.droplevel(2) or second not in means.index.droplevel(2):
+        if first not in present or second not in present:
             continue
         a, b = means.loc[first], means.loc[second]
         steps = sorted(t for t in set(a.index) & set(b.index) if t >= start)
