@@ -31,11 +31,12 @@ and measures, per plan:
     python -m benchmarks.learning_diagnose --run pomp_1 --steps 10000,20000,30000
     python -m benchmarks.learning_diagnose --run pomp_1 --terminal-action policy   # the critic at pi(x_{H-1})
     python -m benchmarks.learning_diagnose --run pomp_1 --horizon 6                # plan longer than the agent's H
+    python -m benchmarks.learning_diagnose --run pomp_1 --entropy-bonus off        # no -alpha log pi in the plan
     python -m benchmarks.learning_diagnose --run pomp_1 --buffer <checkpoints>/Hopper-v5_pomp_1_resume_30000.pkl
     python -m benchmarks.learning_diagnose --run sac_1 --steps 20000,30000,100000   # model-free: the critic only
 
 Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per state and plan),
-``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<run>_machine.json``; with
+``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<env>_<run>_machine.json``; with
 ``--buffer``, ``..._termination.csv``: whether the model's next states terminate where the real ones do on
 the run's own transitions (the critic's model data, 95% of its batches, depends on it); ``..._gait.csv``: the
 policy's return, episode length and forward distance in ``--gait-episodes`` episodes per snapshot;
@@ -468,13 +469,36 @@ def plot(summary: list[dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def apply_variant(
+    agent: Any, terminal_action: str | None = None, horizon: int | None = None, entropy_bonus: str | None = None
+) -> None:
+    """Re-attach ``agent``'s planner with the variant's settings (``None``: the agent's own; ``entropy_bonus``
+    is ``"on"`` or ``"off"``)."""
+    variant = {"terminal_action": terminal_action, "horizon": horizon}
+    if entropy_bonus is not None:
+        variant["entropy_bonus"] = entropy_bonus == "on"
+    variant = {k: v for k, v in variant.items() if v is not None}
+    if variant:
+        agent.set_planner(agent.planner, **{**agent.planner_kwargs, **variant})
+
+
+def variant_suffix(
+    terminal_action: str | None = None, horizon: int | None = None, entropy_bonus: str | None = None
+) -> str:
+    """The variant's file-name suffix (empty for the agent's own settings)."""
+    suffix = f"_terminal_{terminal_action}" if terminal_action else ""
+    suffix += f"_H{horizon}" if horizon else ""
+    return suffix + (f"_entropy_{entropy_bonus}" if entropy_bonus else "")
+
+
 def write_machine_file(args: argparse.Namespace, suffix: str) -> None:
-    """``learning_diagnose_<run><suffix>_machine.json``: the machine, this code's commit and the snapshots'."""
+    """``learning_diagnose_<env>_<run><suffix>_machine.json``: the machine, this code's commit and the snapshots'."""
     info = machine_info() | {"run": args.run, "snapshots": args.steps, "arguments": str(vars(args))}
     study_file = RESULTS / f"study_{args.study}_machine.json"
     if study_file.exists():  # the code that trained the snapshots (this file's "commit" is the diagnosis's)
         info["snapshots_trained_at_commit"] = json.loads(study_file.read_text())["commit"]
-    (RESULTS / f"learning_diagnose_{args.run}{suffix}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    path = RESULTS / f"learning_diagnose_{args.env}_{args.run}{suffix}_machine.json"
+    path.write_text(json.dumps(info, indent=2) + "\n")
 
 
 def write_gaits(stem: Path, gaits: list[dict[str, Any]]) -> None:
@@ -544,6 +568,12 @@ def main() -> None:
     parser.add_argument("--gait-episodes", type=int, default=3, help="policy episodes for the gait check (0: none)")
     parser.add_argument("--horizon", type=int, default=None, help="plan with this H instead of the agent's (a variant)")
     parser.add_argument(
+        "--entropy-bonus",
+        choices=["on", "off"],
+        default=None,
+        help="plan with the objective's -alpha log pi bonus on or off instead of the agent's own (a variant)",
+    )
+    parser.add_argument(
         "--paired-episodes",
         type=int,
         default=0,
@@ -585,10 +615,7 @@ def main() -> None:
             from benchmarks.study import pomp_hyperparams
 
             agent.set_planner("d3p", **pomp_hyperparams(args.env).get("planner_kwargs", {}))
-        variant = {"terminal_action": args.terminal_action, "horizon": args.horizon}
-        variant = {k: v for k, v in variant.items() if v is not None}
-        if variant:
-            agent.set_planner(agent.planner, **{**agent.planner_kwargs, **variant})
+        apply_variant(agent, args.terminal_action, args.horizon, args.entropy_bonus)
         max_improvement = float(getattr(agent.policy.planner.planner, "max_improvement", math.nan))
         start = time.perf_counter()
         if args.paired_only:
@@ -601,8 +628,7 @@ def main() -> None:
         gaits += gait_check(agent, args.env, step, args.gait_episodes, args.seed)
         paired += paired_returns(agent, args.env, step, args.paired_episodes, args.seed)
         print(f"{args.run} at {step}: {len(rows)} rows so far ({time.perf_counter() - start:.0f} s)", flush=True)
-    suffix = f"_terminal_{args.terminal_action}" if args.terminal_action else ""
-    suffix += f"_H{args.horizon}" if args.horizon else ""
+    suffix = variant_suffix(args.terminal_action, args.horizon, args.entropy_bonus)
     stem = RESULTS / f"learning_diagnose_{args.env}_{args.run}{suffix}"
     if args.paired_only:
         write_paired(stem, paired)

@@ -159,3 +159,38 @@ def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, 
     with open(f"{stem}_paired.csv") as f:
         kept = [(int(r["step"]), int(r["episode"]), float(r["gain"])) for r in csv.DictReader(f)]
     assert kept == [(10_000, 0, 5.0), (20_000, 0, pytest.approx(row["gain"]))]
+
+
+def test_entropy_bonus_variant_replans_without_the_bonus(agent, tmp_path):
+    """``--entropy-bonus off`` re-attaches D3P without ``-alpha log pi``: other plans, its own file names."""
+    agent.save(tmp_path / "agent.zip")
+    variant = POMP.load(tmp_path / "agent.zip", device="cpu")
+    assert variant.policy.planner.rule.settings.entropy_bonus
+    obs = th.as_tensor(np.stack([s[0] for s in diag.visited_states(agent, ENV, 1, 4, seed=3)]), dtype=th.float32)
+    plain = diag.plain_problem(variant)
+    before = diag.plans(variant, obs, seed=0, plain=plain)["d3p_eval"][0]
+    diag.apply_variant(variant, entropy_bonus="off")
+    assert not variant.policy.planner.rule.settings.entropy_bonus
+    settings = variant.policy.planner.rule.settings
+    assert settings.conservative_coef == agent.policy.planner.rule.settings.conservative_coef
+    after = diag.plans(variant, obs, seed=0, plain=diag.plain_problem(variant))["d3p_eval"][0]
+    assert not th.allclose(before, after)
+    assert diag.variant_suffix(entropy_bonus="off") == "_entropy_off"
+    assert diag.variant_suffix("policy", 6, "on") == "_terminal_policy_H6_entropy_on"
+    assert diag.variant_suffix() == ""
+
+
+def test_machine_file_is_named_after_env_and_run(tmp_path, monkeypatch):
+    """Two envs' diagnoses of a run with the same name (pomp_0) keep separate machine files."""
+    import argparse
+    import json
+
+    monkeypatch.setattr(diag, "RESULTS", tmp_path)
+    for env in ("Hopper-v5", "HalfCheetah-v5"):
+        diag.write_machine_file(argparse.Namespace(env=env, run="pomp_0", steps="10000", study="x"), "_paired")
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [
+        "learning_diagnose_HalfCheetah-v5_pomp_0_paired_machine.json",
+        "learning_diagnose_Hopper-v5_pomp_0_paired_machine.json",
+    ]
+    assert json.loads((tmp_path / names[0]).read_text())["run"] == "pomp_0"
