@@ -299,22 +299,26 @@ def paired_returns(agent: Any, env_id: str, step: int, n_episodes: int, seed: in
 
 def write_paired(stem: Path, paired: list[dict[str, Any]]) -> None:
     """
-    ``<stem>_paired.csv`` and a line per snapshot: mean gain +- SE, wins, mean returns. The file keeps the
-    rows of the snapshots not played this time, so snapshots can be added one at a time.
+    ``<stem>_paired.csv`` and a line per snapshot played: mean gain +- SE, wins, mean returns, over all of the
+    snapshot's episodes in the file. A new row replaces the file's row of the same snapshot and reset seed; the
+    others are kept, so snapshots, and more episodes of a snapshot (another ``--seed``), can be added a call at
+    a time.
     """
     if not paired:
         return
     path = Path(f"{stem}_paired.csv")
-    steps = {r["step"] for r in paired}
-    kept = []
+    played = {(int(r["step"]), int(r["seed"])) for r in paired}
+    kept: list[dict[str, Any]] = []
     if path.exists():
         with path.open(newline="") as f:
-            kept = [row for row in csv.DictReader(f) if int(row["step"]) not in steps]
-    write_rows(path, sorted(kept + paired, key=lambda r: (int(r["step"]), int(r["episode"]))))
-    for step in sorted(steps):
-        gains = np.array([r["gain"] for r in paired if r["step"] == step])
+            kept = [row for row in csv.DictReader(f) if (int(row["step"]), int(row["seed"])) not in played]
+    merged = sorted(kept + paired, key=lambda r: (int(r["step"]), int(r["seed"])))
+    write_rows(path, merged)
+    for step in sorted({step for step, _ in played}):
+        mine = [r for r in merged if int(r["step"]) == step]
+        gains = np.array([float(r["gain"]) for r in mine])
         se = gains.std(ddof=1) / np.sqrt(len(gains)) if len(gains) > 1 else math.nan
-        alone = np.mean([r["policy_return"] for r in paired if r["step"] == step])
+        alone = np.mean([float(r["policy_return"]) for r in mine])
         print(
             f"{step:>6} paired episodes ({len(gains)}): policy {alone:.0f}, planner minus policy {gains.mean():+.1f} "
             f"+- {se:.1f} (SE), median {np.median(gains):+.1f}, planner ahead in {(gains > 0).sum()}, "
@@ -498,6 +502,9 @@ def write_machine_file(args: argparse.Namespace, suffix: str) -> None:
     if study_file.exists():  # the code that trained the snapshots (this file's "commit" is the diagnosis's)
         info["snapshots_trained_at_commit"] = json.loads(study_file.read_text())["commit"]
     path = RESULTS / f"learning_diagnose_{args.env}_{args.run}{suffix}_machine.json"
+    if suffix.endswith("_paired"):  # its CSV gathers episodes over calls: so does this file, a call each
+        earlier = json.loads(path.read_text()).get("calls", []) if path.exists() else []
+        info["calls"] = [*earlier, {"commit": info["commit"], "arguments": info["arguments"]}]
     path.write_text(json.dumps(info, indent=2) + "\n")
 
 

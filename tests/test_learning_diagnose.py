@@ -151,14 +151,17 @@ def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, 
     assert row["gain"] == pytest.approx(row["planned_return"] - row["policy_return"])
     assert agent.policy.planner is not None
 
-    # Snapshots added one at a time: a snapshot's rows are replaced, the others' kept.
+    # Snapshots and episodes added a call at a time: a row replaces the one of the same snapshot and seed.
     stem = tmp_path / "diag"
-    diag.write_paired(stem, [dict(row, step=10_000), dict(row, step=10_000, episode=1)])
+    seed = row["seed"]
+    diag.write_paired(stem, [dict(row, step=10_000), dict(row, step=10_000, episode=1, seed=seed + 1)])
     diag.write_paired(stem, [dict(row, step=20_000)])
     diag.write_paired(stem, [dict(row, step=10_000, gain=5.0)])
+    diag.write_paired(stem, [dict(row, step=10_000, episode=0, seed=seed + 5, gain=7.0)])  # another --seed
     with open(f"{stem}_paired.csv") as f:
-        kept = [(int(r["step"]), int(r["episode"]), float(r["gain"])) for r in csv.DictReader(f)]
-    assert kept == [(10_000, 0, 5.0), (20_000, 0, pytest.approx(row["gain"]))]
+        kept = [(int(r["step"]), int(r["seed"]), float(r["gain"])) for r in csv.DictReader(f)]
+    first = pytest.approx(row["gain"])
+    assert kept == [(10_000, seed, 5.0), (10_000, seed + 1, first), (10_000, seed + 5, 7.0), (20_000, seed, first)]
 
 
 def test_entropy_bonus_variant_replans_without_the_bonus(agent, tmp_path):
@@ -194,3 +197,8 @@ def test_machine_file_is_named_after_env_and_run(tmp_path, monkeypatch):
         "learning_diagnose_Hopper-v5_pomp_0_paired_machine.json",
     ]
     assert json.loads((tmp_path / names[0]).read_text())["run"] == "pomp_0"
+    # A paired file gathers episodes over calls; its machine file lists every call.
+    diag.write_machine_file(argparse.Namespace(env="Hopper-v5", run="pomp_0", steps="20000", study="x"), "_paired")
+    calls = json.loads((tmp_path / names[1]).read_text())["calls"]
+    assert [c["arguments"].count("'steps': '10000'") for c in calls] == [1, 0]
+    assert [c["arguments"].count("'steps': '20000'") for c in calls] == [0, 1]
