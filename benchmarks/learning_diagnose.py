@@ -53,6 +53,7 @@ import csv
 import json
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -473,26 +474,36 @@ def plot(summary: list[dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def apply_variant(
-    agent: Any, terminal_action: str | None = None, horizon: int | None = None, entropy_bonus: str | None = None
-) -> None:
-    """Re-attach ``agent``'s planner with the variant's settings (``None``: the agent's own; ``entropy_bonus``
-    is ``"on"`` or ``"off"``)."""
-    variant = {"terminal_action": terminal_action, "horizon": horizon}
-    if entropy_bonus is not None:
-        variant["entropy_bonus"] = entropy_bonus == "on"
-    variant = {k: v for k, v in variant.items() if v is not None}
-    if variant:
-        agent.set_planner(agent.planner, **{**agent.planner_kwargs, **variant})
+@dataclass(frozen=True)
+class PlannerVariant:
+    """
+    A variant of the agent's planner: each setting that is not ``None`` replaces the agent's own
+    (``entropy_bonus`` is ``"on"`` or ``"off"``); the variant's files get :attr:`suffix`.
+    """
 
+    terminal_action: str | None = None
+    horizon: int | None = None
+    entropy_bonus: str | None = None
 
-def variant_suffix(
-    terminal_action: str | None = None, horizon: int | None = None, entropy_bonus: str | None = None
-) -> str:
-    """The variant's file-name suffix (empty for the agent's own settings)."""
-    suffix = f"_terminal_{terminal_action}" if terminal_action else ""
-    suffix += f"_H{horizon}" if horizon else ""
-    return suffix + (f"_entropy_{entropy_bonus}" if entropy_bonus else "")
+    @property
+    def settings(self) -> dict[str, Any]:
+        """The planner keyword arguments the variant replaces."""
+        settings = {"terminal_action": self.terminal_action, "horizon": self.horizon}
+        if self.entropy_bonus is not None:
+            settings["entropy_bonus"] = self.entropy_bonus == "on"
+        return {k: v for k, v in settings.items() if v is not None}
+
+    @property
+    def suffix(self) -> str:
+        """The variant's file-name suffix (empty for the agent's own settings)."""
+        suffix = f"_terminal_{self.terminal_action}" if self.terminal_action else ""
+        suffix += f"_H{self.horizon}" if self.horizon else ""
+        return suffix + (f"_entropy_{self.entropy_bonus}" if self.entropy_bonus else "")
+
+    def apply(self, agent: Any) -> None:
+        """Re-attach ``agent``'s planner with the variant's settings (nothing to do for none)."""
+        if self.settings:
+            agent.set_planner(agent.planner, **{**agent.planner_kwargs, **self.settings})
 
 
 def write_machine_file(args: argparse.Namespace, suffix: str) -> None:
@@ -615,6 +626,7 @@ def main() -> None:
     if args.run.split("_")[0] in ("sac", "crossq"):
         critic_only(args, steps, paths)
         return
+    variant = PlannerVariant(args.terminal_action, args.horizon, args.entropy_bonus)
     for path, step in zip(paths, steps):
         agent = POMP.load(path, device="cpu")
         if agent.policy.planner is None:
@@ -622,7 +634,7 @@ def main() -> None:
             from benchmarks.study import pomp_hyperparams
 
             agent.set_planner("d3p", **pomp_hyperparams(args.env).get("planner_kwargs", {}))
-        apply_variant(agent, args.terminal_action, args.horizon, args.entropy_bonus)
+        variant.apply(agent)
         max_improvement = float(getattr(agent.policy.planner.planner, "max_improvement", math.nan))
         start = time.perf_counter()
         if args.paired_only:
@@ -635,7 +647,7 @@ def main() -> None:
         gaits += gait_check(agent, args.env, step, args.gait_episodes, args.seed)
         paired += paired_returns(agent, args.env, step, args.paired_episodes, args.seed)
         print(f"{args.run} at {step}: {len(rows)} rows so far ({time.perf_counter() - start:.0f} s)", flush=True)
-    suffix = variant_suffix(args.terminal_action, args.horizon, args.entropy_bonus)
+    suffix = variant.suffix
     stem = RESULTS / f"learning_diagnose_{args.env}_{args.run}{suffix}"
     if args.paired_only:
         write_paired(stem, paired)

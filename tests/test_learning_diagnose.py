@@ -172,15 +172,15 @@ def test_entropy_bonus_variant_replans_without_the_bonus(agent, tmp_path):
     obs = th.as_tensor(np.stack([s[0] for s in diag.visited_states(agent, ENV, 1, 4, seed=3)]), dtype=th.float32)
     plain = diag.plain_problem(variant)
     before = diag.plans(variant, obs, seed=0, plain=plain)["d3p_eval"][0]
-    diag.apply_variant(variant, entropy_bonus="off")
+    diag.PlannerVariant(entropy_bonus="off").apply(variant)
     assert not variant.policy.planner.rule.settings.entropy_bonus
     settings = variant.policy.planner.rule.settings
     assert settings.conservative_coef == agent.policy.planner.rule.settings.conservative_coef
     after = diag.plans(variant, obs, seed=0, plain=diag.plain_problem(variant))["d3p_eval"][0]
     assert not th.allclose(before, after)
-    assert diag.variant_suffix(entropy_bonus="off") == "_entropy_off"
-    assert diag.variant_suffix("policy", 6, "on") == "_terminal_policy_H6_entropy_on"
-    assert diag.variant_suffix() == ""
+    assert diag.PlannerVariant(entropy_bonus="off").suffix == "_entropy_off"
+    assert diag.PlannerVariant("policy", 6, "on").suffix == "_terminal_policy_H6_entropy_on"
+    assert diag.PlannerVariant().suffix == ""
 
 
 def test_machine_file_is_named_after_env_and_run(tmp_path, monkeypatch):
