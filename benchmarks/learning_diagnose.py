@@ -141,7 +141,7 @@ def plain_problem(agent: Any) -> Any:
 
     rule = agent.policy.planner.rule
     settings = DecisionSettings(
-        conservative_coef=0.0, entropy_bonus=False, terminal_action=rule.settings.terminal_action
+        conservative_coef=0.0, entropy_bonus="never", terminal_action=rule.settings.terminal_action
     )
     plain = DecisionRule(settings, rule.gamma, rule.termination_fn, rule.temperature)
     return plain.problem(policy_parts(agent.policy), agent.policy.dynamics, deterministic=True)
@@ -478,7 +478,8 @@ def plot(summary: list[dict[str, Any]], path: Path, title: str) -> None:
 class PlannerVariant:
     """
     A variant of the agent's planner: each setting that is not ``None`` replaces the agent's own
-    (``entropy_bonus`` is ``"on"`` or ``"off"``); the variant's files get :attr:`suffix`.
+    (``entropy_bonus``: ``"on"`` is the authors' objective in both modes, ``"always"``, ``"off"`` none,
+    ``"never"``); the variant's files get :attr:`suffix`.
     """
 
     terminal_action: str | None = None
@@ -490,7 +491,7 @@ class PlannerVariant:
         """The planner keyword arguments the variant replaces."""
         settings = {"terminal_action": self.terminal_action, "horizon": self.horizon}
         if self.entropy_bonus is not None:
-            settings["entropy_bonus"] = self.entropy_bonus == "on"
+            settings["entropy_bonus"] = "always" if self.entropy_bonus == "on" else "never"
         return {k: v for k, v in settings.items() if v is not None}
 
     @property
@@ -504,6 +505,20 @@ class PlannerVariant:
         """Re-attach ``agent``'s planner with the variant's settings (nothing to do for none)."""
         if self.settings:
             agent.set_planner(agent.planner, **{**agent.planner_kwargs, **self.settings})
+
+
+def attach_study_planner(agent: Any, env_id: str) -> None:
+    """
+    A MAAC snapshot has no planner of its own: give it the POMP arm's (``pomp.yml``'s D3P for ``env_id``),
+    with the entropy-bonus mode of the code it was saved by (``"always"`` before the modes, see ``POMP.load``),
+    so that its planner is the one a POMP snapshot of the same study plans with. Agents with a planner keep it.
+    """
+    if agent.policy.planner is not None:
+        return
+    from benchmarks.study import pomp_hyperparams
+
+    own = {"entropy_bonus": agent.planner_kwargs["entropy_bonus"]}
+    agent.set_planner("d3p", **{**own, **pomp_hyperparams(env_id).get("planner_kwargs", {})})
 
 
 def write_machine_file(args: argparse.Namespace, suffix: str) -> None:
@@ -629,11 +644,7 @@ def main() -> None:
     variant = PlannerVariant(args.terminal_action, args.horizon, args.entropy_bonus)
     for path, step in zip(paths, steps):
         agent = POMP.load(path, device="cpu")
-        if agent.policy.planner is None:
-            # A MAAC run has no planner of its own: diagnose it with the POMP arm's (pomp.yml) settings.
-            from benchmarks.study import pomp_hyperparams
-
-            agent.set_planner("d3p", **pomp_hyperparams(args.env).get("planner_kwargs", {}))
+        attach_study_planner(agent, args.env)
         variant.apply(agent)
         max_improvement = float(getattr(agent.policy.planner.planner, "max_improvement", math.nan))
         start = time.perf_counter()

@@ -486,7 +486,7 @@ def diagnose(
     obs = th.as_tensor(np.stack([s[0] for s in states]), dtype=th.float32)
     result = planned.plan(obs, deterministic=True)
     plain = PlannedAgent.load(
-        model_path(model), agent=agent, env=ENV_ID, conservative_coef=0.0, entropy_bonus=False, terminal_action="plan"
+        model_path(model), agent=agent, env=ENV_ID, conservative_coef=0.0, entropy_bonus="never", terminal_action="plan"
     )
     problem = plain.problem(deterministic=True)
     with th.no_grad():

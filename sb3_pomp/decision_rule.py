@@ -21,6 +21,11 @@ from sb3_pomp.planning import PlanningProblem
 from sb3_pomp.termination import TerminationFn
 
 TERMINAL_ACTIONS = ("plan", "policy")
+#: Where the objective carries the entropy bonus ``-alpha log pi``: in both modes (the authors' objective), in
+#: data collection only (``deterministic=False``), or nowhere.
+ENTROPY_BONUS_MODES = ("always", "collection", "never")
+#: The default: the bonus in data collection (as the authors train), not in the evaluation decision.
+DEFAULT_ENTROPY_BONUS = "collection"
 
 
 @dataclass(frozen=True)
@@ -30,8 +35,11 @@ class DecisionSettings:
 
     :param conservative_coef: Weight ``c`` of the conservative term ``c * log pi(a_0 | x_0)`` at evaluation
         (``deterministic=True``; 0.1 in the authors' evaluation).
-    :param entropy_bonus: Add ``-alpha log pi(a_h | x_h)`` to every step of the objective, with the agent's
-        temperature (the authors' training-mode objective).
+    :param entropy_bonus: Where to add ``-alpha log pi(a_h | x_h)`` to every step of the objective, with the
+        agent's temperature: ``"always"`` (the authors' objective, both modes), ``"collection"`` (data
+        collection, ``deterministic=False``, only) or ``"never"``; ``True`` / ``False`` (older models) mean
+        ``"always"`` / ``"never"``. The default keeps it out of the evaluation decision: for one specific
+        planned action the bonus pays for improbability under the policy (``docs/design.md``).
     :param uncertainty_coef: Weight ``beta >= 0`` of the penalty on the ensemble's disagreement along the plan
         (the paper's future work, Sec. 6; 0: off).
     :param terminal_action: ``"plan"`` (the paper): the critic scores the plan's own last action.
@@ -42,12 +50,18 @@ class DecisionSettings:
     """
 
     conservative_coef: float = 0.1
-    entropy_bonus: bool = True
+    entropy_bonus: str = DEFAULT_ENTROPY_BONUS
     uncertainty_coef: float = 0.0
     terminal_action: str = "plan"
     train_iterations: str | int | None = "uniform"
 
     def __post_init__(self) -> None:
+        if isinstance(self.entropy_bonus, bool):  # models saved when the setting was a bool
+            object.__setattr__(self, "entropy_bonus", "always" if self.entropy_bonus else "never")
+        if self.entropy_bonus not in ENTROPY_BONUS_MODES:
+            raise ValueError(
+                f"entropy_bonus must be one of {ENTROPY_BONUS_MODES} (or a bool), got {self.entropy_bonus!r}."
+            )
         if not self.conservative_coef >= 0:
             raise ValueError(f"conservative_coef must be >= 0, got {self.conservative_coef}.")
         if not self.uncertainty_coef >= 0:
@@ -58,6 +72,10 @@ class DecisionSettings:
         valid_int = isinstance(iterations, int) and not isinstance(iterations, bool) and iterations >= 0
         if not (iterations is None or iterations == "uniform" or valid_int):
             raise ValueError(f"train_iterations must be 'uniform', an int >= 0 or None, got {iterations!r}.")
+
+    def entropy_in(self, deterministic: bool) -> bool:
+        """Whether the objective of a decision in this mode carries the entropy bonus."""
+        return self.entropy_bonus == "always" or (self.entropy_bonus == "collection" and not deterministic)
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
@@ -167,7 +185,7 @@ class DecisionRule:
             termination=self.termination_fn,
             log_prob=log_prob,
             conservative_coef=settings.conservative_coef if deterministic and gaussian else 0.0,
-            entropy_coef=float(self.temperature()) if settings.entropy_bonus and gaussian else 0.0,
+            entropy_coef=float(self.temperature()) if settings.entropy_in(deterministic) and gaussian else 0.0,
             uncertainty_coef=settings.uncertainty_coef,
         )
 

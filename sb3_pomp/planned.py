@@ -27,7 +27,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
-from sb3_pomp.decision_rule import AgentParts, DecisionRule, DecisionSettings
+from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, AgentParts, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer, split_model_kwargs
 from sb3_pomp.planning import D3P_PAPER_SETTINGS, BasePlanner, PlanningProblem, PlanResult, make_planner
@@ -167,8 +167,10 @@ class PlannedAgent:
     :param conservative_coef: Weight of the conservative term ``c * log pi(a_0 | x_0)`` at evaluation
         (``deterministic=True``), 0.1 as in the authors' evaluation; 0 (with a log line) for deterministic
         actors (TD3), which have no log-density.
-    :param entropy_bonus: Add ``-alpha log pi`` to every step as in POMP's objective, with the agent's own
-        temperature (agents without a temperature, TD3, get none).
+    :param entropy_bonus: Where the objective adds ``-alpha log pi`` to every step, with the agent's own
+        temperature: ``"collection"`` (``deterministic=False`` only), ``"always"`` (POMP's objective in the
+        authors' code) or ``"never"`` (see :class:`~sb3_pomp.decision_rule.DecisionSettings`; agents without a
+        temperature, TD3, get none).
     :param uncertainty_coef: Penalty on the ensemble's disagreement along the plan (0: off; see
         ``docs/planning.md``).
     :param terminal_action: ``"plan"`` (the paper): the critic scores the plan's own last action,
@@ -196,7 +198,7 @@ class PlannedAgent:
         model_kwargs: dict[str, Any] | None = None,
         horizon: int | None = None,
         conservative_coef: float = 0.1,
-        entropy_bonus: bool = True,
+        entropy_bonus: str | bool = DEFAULT_ENTROPY_BONUS,
         uncertainty_coef: float = 0.0,
         terminal_action: str = "plan",
         env: Any = None,
@@ -222,15 +224,15 @@ class PlannedAgent:
             {k: v for k, v in self.model_kwargs.items() if k not in ("obs_dim", "action_dim")}
         )
         settings = DecisionSettings(
-            float(conservative_coef), bool(entropy_bonus), float(uncertainty_coef), terminal_action, None
+            float(conservative_coef), entropy_bonus, float(uncertainty_coef), terminal_action, None
         )
-        if self.kind == "deterministic" and (settings.conservative_coef or settings.entropy_bonus):
+        if self.kind == "deterministic" and (settings.conservative_coef or settings.entropy_bonus != "never"):
             logger.info(
                 "PlannedAgent: %s has a deterministic actor (no log-density): the conservative term and the entropy "
                 "bonus are off.",
                 type(agent).__name__,
             )
-            settings = dataclasses.replace(settings, conservative_coef=0.0, entropy_bonus=False)
+            settings = dataclasses.replace(settings, conservative_coef=0.0, entropy_bonus="never")
         self.env_id = env if isinstance(env, str) else None
         self.termination_fn = termination_fn if termination_fn is not None else self._lookup_termination(env)
         self.rule = DecisionRule(settings, float(agent.gamma), self.termination_fn, temperature=self._temperature)
@@ -257,7 +259,7 @@ class PlannedAgent:
         return self.settings.conservative_coef
 
     @property
-    def entropy_bonus(self) -> bool:
+    def entropy_bonus(self) -> str:
         return self.settings.entropy_bonus
 
     @property

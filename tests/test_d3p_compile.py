@@ -98,7 +98,7 @@ def test_func_backward_equals_autograd_on_ensemble_and_critic(
     agent: POMP, value_gradient: str, uncertainty_coef: float
 ):
     """POMP's own problem: elite-mean ensemble, min of the twin critic, Hopper's termination, all bonuses on."""
-    agent.set_planner("d3p", uncertainty_coef=uncertainty_coef)
+    agent.set_planner("d3p", uncertainty_coef=uncertainty_coef, entropy_bonus="always")  # every term of the objective
     obs = hopper_obs(32)
     with agent.dynamics.frozen_elites():
         problem = agent.policy.planner.problem(agent.policy, deterministic=True)

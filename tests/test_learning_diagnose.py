@@ -164,23 +164,48 @@ def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, 
     assert kept == [(10_000, seed, 5.0), (10_000, seed + 1, first), (10_000, seed + 5, 7.0), (20_000, seed, first)]
 
 
-def test_entropy_bonus_variant_replans_without_the_bonus(agent, tmp_path):
-    """``--entropy-bonus off`` re-attaches D3P without ``-alpha log pi``: other plans, its own file names."""
+def test_entropy_bonus_variant_replans_with_the_authors_objective(agent, tmp_path):
+    """``--entropy-bonus on`` re-attaches D3P with ``-alpha log pi`` in both modes (the authors' objective), ``off``
+    with none: the evaluation plans move with ``on`` only (the default has no bonus there), files get a suffix."""
     agent.save(tmp_path / "agent.zip")
     variant = POMP.load(tmp_path / "agent.zip", device="cpu")
-    assert variant.policy.planner.rule.settings.entropy_bonus
+    assert variant.policy.planner.rule.settings.entropy_bonus == "collection"
     obs = th.as_tensor(np.stack([s[0] for s in diag.visited_states(agent, ENV, 1, 4, seed=3)]), dtype=th.float32)
     plain = diag.plain_problem(variant)
     before = diag.plans(variant, obs, seed=0, plain=plain)["d3p_eval"][0]
-    diag.PlannerVariant(entropy_bonus="off").apply(variant)
-    assert not variant.policy.planner.rule.settings.entropy_bonus
-    settings = variant.policy.planner.rule.settings
-    assert settings.conservative_coef == agent.policy.planner.rule.settings.conservative_coef
-    after = diag.plans(variant, obs, seed=0, plain=diag.plain_problem(variant))["d3p_eval"][0]
-    assert not th.allclose(before, after)
+    plans = {}
+    for mode, expected in (("on", "always"), ("off", "never")):
+        diag.PlannerVariant(entropy_bonus=mode).apply(variant)
+        settings = variant.policy.planner.rule.settings
+        assert settings.entropy_bonus == expected
+        assert settings.conservative_coef == agent.policy.planner.rule.settings.conservative_coef
+        plans[mode] = diag.plans(variant, obs, seed=0, plain=diag.plain_problem(variant))["d3p_eval"][0]
+    assert not th.allclose(before, plans["on"])
+    th.testing.assert_close(before, plans["off"])
     assert diag.PlannerVariant(entropy_bonus="off").suffix == "_entropy_off"
     assert diag.PlannerVariant("policy", 6, "on").suffix == "_terminal_policy_H6_entropy_on"
     assert diag.PlannerVariant().suffix == ""
+
+
+def test_a_maac_snapshot_gets_the_study_planner_with_the_bonus_mode_it_was_saved_with(agent, tmp_path):
+    maac = POMP.load(_saved(agent, tmp_path / "pomp.zip"), device="cpu")
+    maac.set_planner(None)
+    for saved_kwargs, mode in (({"entropy_bonus": "collection"}, "collection"), ({}, "always")):
+        maac.planner_kwargs = saved_kwargs  # {}: what a MAAC run saved before the modes existed
+        snapshot = POMP.load(_saved(maac, tmp_path / "maac.zip"), device="cpu")
+        assert snapshot.policy.planner is None
+        diag.attach_study_planner(snapshot, ENV)
+        settings = snapshot.policy.planner.rule.settings
+        assert settings.entropy_bonus == mode
+        assert snapshot.policy.planner.planner.n_step_sizes == 64  # pomp.yml's D3P for Hopper (the paper's)
+    own = agent.policy.planner
+    diag.attach_study_planner(agent, ENV)
+    assert agent.policy.planner is own
+
+
+def _saved(model, path):
+    model.save(path)
+    return path
 
 
 def test_machine_file_is_named_after_env_and_run(tmp_path, monkeypatch):

@@ -110,7 +110,7 @@ def test_deterministic_actor_plans_without_conservative_term(caplog):
     agent.learn(300)
     with caplog.at_level(logging.INFO, logger="sb3_pomp.planned"):
         planned = PlannedAgent(agent, **FIT)
-    assert planned.conservative_coef == 0.0 and not planned.entropy_bonus
+    assert planned.conservative_coef == 0.0 and planned.entropy_bonus == "never"
     assert "deterministic actor" in caplog.text
     problem = planned.problem(deterministic=True)
     assert problem.log_prob is None and problem.conservative_coef == 0.0
@@ -287,7 +287,7 @@ def test_compare_returns_pairs_episodes_by_seed(sac_agent):
 
 def test_terminal_action_policy_scores_the_last_state_with_the_policys_action(sac_agent, tmp_path):
     # Without the entropy bonus (its -alpha log pi(a_{H-1} | x_{H-1}) term would move the last action).
-    planned = PlannedAgent(sac_agent, terminal_action="policy", entropy_bonus=False, **FIT)
+    planned = PlannedAgent(sac_agent, terminal_action="policy", entropy_bonus="never", **FIT)
     obs = _states(sac_agent, 8)
     problem = planned.problem(deterministic=True)
     actions = th.rand(8, 3) * 2 - 1

@@ -10,6 +10,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_pomp import POMP
+from sb3_pomp.decision_rule import DecisionSettings
 from sb3_pomp.pomp.decision import PlannedDecision
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
 
@@ -138,7 +139,88 @@ def test_squashed_log_prob_matches_sb3(agent):
     assert th.isfinite(edge).all()
 
 
-def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path):
+def test_entropy_bonus_modes_reach_the_objective(agent):
+    """``entropy_bonus``: ``-alpha log pi`` in data collection only (the default), in both modes, or nowhere."""
+    settings = dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+    alpha = float(agent._ent_coef())
+    assert alpha > 0 and agent.policy.planner.rule.settings.entropy_bonus == "collection"
+    obs = th.as_tensor(_obs(agent))
+    expected = {"collection": (0.0, alpha), "always": (alpha, alpha), "never": (0.0, 0.0)}
+    plans = {}
+    try:
+        for mode, (evaluation, collection) in expected.items():
+            agent.set_planner("d3p", entropy_bonus=mode, **settings)
+            decision = agent.policy.planner
+            assert decision.problem(agent.policy, deterministic=True).entropy_coef == pytest.approx(evaluation)
+            assert decision.problem(agent.policy, deterministic=False).entropy_coef == pytest.approx(collection)
+            plans[mode] = decision.plan(agent.policy, obs, deterministic=True).actions
+    finally:
+        agent.set_planner("d3p", **settings)
+    # The evaluation decision plans without the bonus by default, and the bonus moves the plans.
+    th.testing.assert_close(plans["collection"], plans["never"])
+    assert not th.allclose(plans["collection"], plans["always"], atol=1e-4)
+
+
+def test_the_default_mode_learns_exactly_as_the_authors_objective(tmp_path):
+    """``"collection"`` differs from ``"always"`` in the evaluation decision only: a run with planner evaluations
+    in between (an ``EvalCallback``, as the learning study evaluates) learns the same parameters bit for bit."""
+    from settings import TINY_POMP_KWARGS
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    actors, evaluations = {}, {}
+    for mode in ("always", "collection"):
+        model = POMP(
+            "MlpPolicy",
+            "Hopper-v5",
+            seed=0,
+            planner="d3p",
+            planner_kwargs=dict(n_iterations=2, n_step_sizes=4, entropy_bonus=mode),
+            **TINY_POMP_KWARGS,
+        )
+        eval_env = Monitor(gym.make("Hopper-v5", max_episode_steps=30))
+        callback = EvalCallback(
+            eval_env, eval_freq=110, n_eval_episodes=1, deterministic=True, log_path=str(tmp_path / mode), verbose=0
+        )
+        model.learn(230, callback=callback)
+        actors[mode] = th.nn.utils.parameters_to_vector(model.actor.parameters()).detach()
+        evaluations[mode] = callback.evaluations_results
+    assert len(evaluations["always"]) == 2
+    th.testing.assert_close(actors["always"], actors["collection"], rtol=0, atol=0)
+    assert evaluations["always"] != evaluations["collection"]  # the evaluation decisions did plan differently
+
+
+def test_entropy_bonus_settings_take_modes_and_the_old_bools():
+    assert DecisionSettings().entropy_bonus == "collection"
+    assert DecisionSettings(entropy_bonus=True).entropy_bonus == "always"
+    assert DecisionSettings(entropy_bonus=False).entropy_bonus == "never"
+    assert [
+        DecisionSettings(entropy_bonus=m).entropy_in(d) for m in ("always", "collection") for d in (True, False)
+    ] == [
+        True,
+        True,
+        False,
+        True,
+    ]
+    with pytest.raises(ValueError, match="entropy_bonus must be one of .*'collection'"):
+        DecisionSettings(entropy_bonus="eval")
+
+
+def test_the_entropy_bonus_mode_is_saved_with_the_model(agent, tmp_path, caplog):
+    settings = dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+    try:
+        for mode in ("always", None):
+            agent.set_planner("d3p", **settings, **({"entropy_bonus": mode} if mode else {}))
+            agent.save(tmp_path / "agent.zip")
+            with caplog.at_level("INFO", logger="sb3_pomp.pomp.pomp"):
+                loaded = POMP.load(tmp_path / "agent.zip", device="cpu")
+            assert loaded.policy.planner.rule.settings.entropy_bonus == (mode or "collection")
+            assert loaded.planner_kwargs["entropy_bonus"] == (mode or "collection")
+    finally:
+        agent.set_planner("d3p", **settings)
+    assert "entropy bonus in both modes" not in caplog.text  # that line is for models saved before the modes
+
+
+def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path, caplog):
     """A zip of commit 8b6dc19 (before the decision rule and the trainer left POMP, tests/data/README.md)."""
     from pathlib import Path
 
@@ -147,7 +229,11 @@ def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path):
     data = Path(__file__).parent / "data"
     reference = json.loads((data / "pomp_before_issue14.json").read_text())
     obs = np.asarray(reference["observations"], dtype=np.float32)
-    model = POMP.load(data / "pomp_before_issue14.zip", device="cpu")
+    with caplog.at_level("INFO", logger="sb3_pomp.pomp.pomp"):
+        model = POMP.load(data / "pomp_before_issue14.zip", device="cpu")
+    # Saved when the bonus was in both modes: it keeps that objective, and says so.
+    assert model.policy.planner.rule.settings.entropy_bonus == "always"
+    assert "entropy bonus in both modes" in caplog.text
     assert model.dynamics.n_fits.item() == reference["n_fits"] and model.dynamics.elites.tolist() == reference["elites"]
     assert model.policy.dynamics_trainer.optimizer.state  # its Adam moments, saved as policy.dynamics.optimizer
     decision = model.policy.planner

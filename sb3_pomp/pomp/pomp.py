@@ -17,7 +17,7 @@ from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pomp.buffers import ModelReplayBuffer, TransitionBatch
-from sb3_pomp.decision_rule import DecisionRule, DecisionSettings
+from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.normalization import Normalization, VecNormalizeSupport
 from sb3_pomp.planning import make_planner
@@ -127,7 +127,9 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
     :param planner: Decision-time planner name (``"d3p"``, the default, ``"cem"``, ``"mppi"``, ``"gradient"``,
         ``"random_shooting"``) or ``None`` to act with the policy alone (which makes POMP plain MAAC).
     :param planner_kwargs: Keyword arguments of the planner and of the decision rule (see
-        :class:`sb3_pomp.pomp.decision.PlannedDecision`).
+        :class:`sb3_pomp.pomp.decision.PlannedDecision` and :class:`sb3_pomp.decision_rule.DecisionSettings`;
+        its ``entropy_bonus`` is set to ``"collection"``, the bonus in data collection only, unless given, and
+        saved with the model).
     :param nonfinite_obs: What ``predict`` does with observation rows holding NaN/inf: ``"fallback"`` (act
         with the policy on a sanitised observation, count and warn) or ``"raise"`` (``ValueError``, also
         during ``learn``). See ``docs/reliability.md``.
@@ -275,7 +277,8 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         self.model_buffer_size = model_buffer_size
         self.termination_fn = termination_fn
         self.planner = planner
-        self.planner_kwargs = dict(planner_kwargs or {})
+        # Saved with the model, so that it keeps its objective if the default changes again (see _setup_model).
+        self.planner_kwargs = {"entropy_bonus": DEFAULT_ENTROPY_BONUS, **(planner_kwargs or {})}
         self.nonfinite_obs = nonfinite_obs
         self.max_abs_transition_value = max_abs_transition_value
         # Counters that make a resumed run continue the same schedule (saved with the agent).
@@ -322,9 +325,26 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         self._compiled_update = CompiledUpdate(pomp_update) if scope == "update" else None
         if self._compiled_update is not None:
             self._update_settings()  # refuses optimisers the compiled update cannot step, before any training
+        self._keep_saved_entropy_bonus()
         self.set_planner(self.planner, **self.planner_kwargs)
         self.policy.nonfinite_obs = self.nonfinite_obs
         self.policy.normalization_source = self._normalization
+
+    def _keep_saved_entropy_bonus(self) -> None:
+        """
+        A model saved before ``entropy_bonus`` had modes (its ``planner_kwargs`` lack the key, which
+        ``__init__`` always sets now) planned with the bonus in both modes: it keeps that objective.
+        """
+        if "entropy_bonus" in self.planner_kwargs:
+            return
+        self.planner_kwargs = {**self.planner_kwargs, "entropy_bonus": "always"}
+        if self.planner is not None:
+            logger.info(
+                "POMP: this model was saved when D3P's objective had the entropy bonus in both modes; it keeps it "
+                "(entropy_bonus='always'). For today's default, without the bonus in the evaluation decision, call "
+                "model.set_planner(model.planner, **{**model.planner_kwargs, 'entropy_bonus': %r}).",
+                DEFAULT_ENTROPY_BONUS,
+            )
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -352,7 +372,7 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
             now: call ``set_planner`` again after changing them.
         """
         self.planner = planner
-        self.planner_kwargs = dict(planner_kwargs)
+        self.planner_kwargs = {"entropy_bonus": DEFAULT_ENTROPY_BONUS, **planner_kwargs}  # saved: see __init__
         if planner is None:
             self.policy.planner = None
             return
