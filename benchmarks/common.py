@@ -20,6 +20,28 @@ from typing import Any
 RESULTS = Path(os.environ.get("SB3_POMP_RESULTS", Path(__file__).resolve().parent / "results")).resolve()
 
 
+CHECKOUT = Path(__file__).resolve().parent.parent
+
+
+def checkout_commit(root: Path = CHECKOUT) -> str:
+    """The commit of the checkout at ``root`` (whatever the working directory), ``+uncommitted`` after it when
+    its code (``sb3_pomp``, ``benchmarks/*.py``, ``hyperparams``; results and docs excluded) has changes."""
+    git = dict(text=True, cwd=root, stderr=subprocess.DEVNULL)
+    try:
+        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], **git).strip()
+        changed = subprocess.check_output(
+            ["git", "status", "--porcelain", "--", "sb3_pomp", "benchmarks/*.py", "hyperparams"], **git
+        ).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return commit + ("+uncommitted" if changed else "")
+
+
+#: The commit of the code this process loaded: a result written after the checkout moved on (a long benchmark
+#: beside ongoing work) still names the code that measured it.
+LOADED_COMMIT = checkout_commit()
+
+
 def machine_info() -> dict[str, str]:
     """What the numbers were measured on (written next to every result file)."""
     import torch
@@ -33,22 +55,10 @@ def machine_info() -> dict[str, str]:
                     break
     except OSError:
         pass
-    # The checkout these benchmarks belong to, whatever the working directory (e.g. /tmp, with PYTHONPATH).
-    git = dict(text=True, cwd=Path(__file__).resolve().parent.parent, stderr=subprocess.DEVNULL)
-    try:
-        commit = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], **git).strip()
-        # Uncommitted changes to the code (results and docs excluded) make the commit alone misleading.
-        changed = subprocess.check_output(
-            ["git", "status", "--porcelain", "--", "sb3_pomp", "benchmarks/*.py", "hyperparams"], **git
-        ).strip()
-        if changed:
-            commit += "+uncommitted"
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
     gpu = "none"
     if torch.cuda.is_available():
         gpu = f"{torch.cuda.get_device_name(0)} (CUDA {torch.version.cuda}, {torch.cuda.device_count()} device(s))"
-    return {
+    info = {
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "load_average_1_5_15_min": " ".join(f"{load:.2f}" for load in os.getloadavg()),
         "cpu": cpu,
@@ -57,8 +67,12 @@ def machine_info() -> dict[str, str]:
         "torch_threads": str(torch.get_num_threads()),
         "python": platform.python_version(),
         "torch": torch.__version__,
-        "commit": commit,
+        "commit": LOADED_COMMIT,
     }
+    now = checkout_commit()
+    if now != LOADED_COMMIT:
+        info["checkout_commit_when_written"] = now
+    return info
 
 
 def write_rows(path: Path, rows: list[dict[str, Any]], fieldnames: list[str] | None = None) -> None:

@@ -89,3 +89,33 @@ def test_machine_info_names_this_checkouts_commit_from_any_working_directory(tmp
         pytest.skip("not a git checkout")
     monkeypatch.chdir(tmp_path)  # not a git repository: the benchmarks are run from /tmp with PYTHONPATH too
     assert machine_info()["commit"].split("+")[0] == head
+
+
+def test_machine_info_names_the_commit_the_process_loaded_after_the_checkout_moves(tmp_path):
+    """A benchmark that ran while the checkout moved on records the code it loaded, and the move."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if shutil.which("git") is None:
+        pytest.skip("no git")
+    repo = tmp_path / "checkout"
+    (repo / "benchmarks").mkdir(parents=True)
+    shutil.copy(Path(__file__).resolve().parent.parent / "benchmarks" / "common.py", repo / "benchmarks")
+    (repo / "benchmarks" / "__init__.py").write_text("")
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false"]
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    subprocess.run([*git, "add", "."], cwd=repo, check=True)
+    subprocess.run([*git, "commit", "-qm", "first"], cwd=repo, check=True)
+    first = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=repo, text=True).strip()
+    script = (
+        "import json, subprocess, sys; sys.path.insert(0, sys.argv[1]); import benchmarks.common as c; "
+        f"subprocess.run({git!r} + ['commit', '-q', '--allow-empty', '-m', 'second'], cwd=sys.argv[1], check=True); "
+        "print(json.dumps(c.machine_info()))"
+    )
+    info = json.loads(subprocess.check_output([sys.executable, "-c", script, str(repo)], cwd=tmp_path, text=True))
+    second = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=repo, text=True).strip()
+    assert second != first
+    assert info["commit"] == first and info["checkout_commit_when_written"] == second
