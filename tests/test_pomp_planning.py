@@ -10,9 +10,12 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_pomp import POMP
-from sb3_pomp.decision_rule import DecisionSettings
+from sb3_pomp.decision_rule import ENTROPY_BONUS_MODES, DecisionSettings
 from sb3_pomp.pomp.decision import PlannedDecision
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
+
+#: The module agent's planner (tests that change it restore it).
+PLANNER_KWARGS = dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,7 @@ def agent(tmp_path_factory):
         buffer_size=5000,
         policy_kwargs=dict(net_arch=[64, 64]),
         planner="d3p",
-        planner_kwargs=dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0),
+        planner_kwargs=PLANNER_KWARGS,
     )
     model.learn(300)
     return model
@@ -55,7 +58,7 @@ def test_predict_plans_and_beats_policy_under_model(agent):
     try:
         policy_only, _ = agent.predict(obs, deterministic=True)
     finally:
-        agent.set_planner("d3p", n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+        agent.set_planner("d3p", **PLANNER_KWARGS)
     assert not np.allclose(planned, policy_only, atol=1e-4)
     obs_t = th.as_tensor(obs)
     result = agent.policy.planner.plan(agent.policy, obs_t, deterministic=True)
@@ -123,10 +126,10 @@ def test_every_planner_wires_in(agent):
         agent.set_planner(name, **kwargs)
         actions, _ = agent.predict(obs, deterministic=True)
         assert actions.shape == (2, 3) and np.isfinite(actions).all()
-    agent.set_planner("d3p", n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+    agent.set_planner("d3p", **PLANNER_KWARGS)
     with pytest.raises(ValueError, match="unknown planner"):
         agent.set_planner("mcts")
-    agent.set_planner("d3p", n_iterations=5, n_step_sizes=16, max_improvement=20.0)
+    agent.set_planner("d3p", **PLANNER_KWARGS)
 
 
 def test_squashed_log_prob_matches_sb3(agent):
@@ -141,7 +144,6 @@ def test_squashed_log_prob_matches_sb3(agent):
 
 def test_entropy_bonus_modes_reach_the_objective(agent):
     """``entropy_bonus``: ``-alpha log pi`` in data collection only (the default), in both modes, or nowhere."""
-    settings = dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0)
     alpha = float(agent._ent_coef())
     assert alpha > 0 and agent.policy.planner.rule.settings.entropy_bonus == "collection"
     obs = th.as_tensor(_obs(agent))
@@ -149,13 +151,13 @@ def test_entropy_bonus_modes_reach_the_objective(agent):
     plans = {}
     try:
         for mode, (evaluation, collection) in expected.items():
-            agent.set_planner("d3p", entropy_bonus=mode, **settings)
+            agent.set_planner("d3p", entropy_bonus=mode, **PLANNER_KWARGS)
             decision = agent.policy.planner
             assert decision.problem(agent.policy, deterministic=True).entropy_coef == pytest.approx(evaluation)
             assert decision.problem(agent.policy, deterministic=False).entropy_coef == pytest.approx(collection)
             plans[mode] = decision.plan(agent.policy, obs, deterministic=True).actions
     finally:
-        agent.set_planner("d3p", **settings)
+        agent.set_planner("d3p", **PLANNER_KWARGS)
     # The evaluation decision plans without the bonus by default, and the bonus moves the plans.
     th.testing.assert_close(plans["collection"], plans["never"])
     assert not th.allclose(plans["collection"], plans["always"], atol=1e-4)
@@ -193,30 +195,34 @@ def test_entropy_bonus_settings_take_modes_and_the_old_bools():
     assert DecisionSettings().entropy_bonus == "collection"
     assert DecisionSettings(entropy_bonus=True).entropy_bonus == "always"
     assert DecisionSettings(entropy_bonus=False).entropy_bonus == "never"
-    assert [
-        DecisionSettings(entropy_bonus=m).entropy_in(d) for m in ("always", "collection") for d in (True, False)
-    ] == [
-        True,
-        True,
-        False,
-        True,
-    ]
+    carries = {
+        (mode, deterministic): DecisionSettings(entropy_bonus=mode).entropy_in(deterministic)
+        for mode in ENTROPY_BONUS_MODES
+        for deterministic in (True, False)
+    }
+    assert carries == {
+        ("always", True): True,
+        ("always", False): True,
+        ("collection", True): False,
+        ("collection", False): True,
+        ("never", True): False,
+        ("never", False): False,
+    }
     with pytest.raises(ValueError, match="entropy_bonus must be one of .*'collection'"):
         DecisionSettings(entropy_bonus="eval")
 
 
 def test_the_entropy_bonus_mode_is_saved_with_the_model(agent, tmp_path, caplog):
-    settings = dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0)
     try:
         for mode in ("always", None):
-            agent.set_planner("d3p", **settings, **({"entropy_bonus": mode} if mode else {}))
+            agent.set_planner("d3p", **PLANNER_KWARGS, **({"entropy_bonus": mode} if mode else {}))
             agent.save(tmp_path / "agent.zip")
             with caplog.at_level("INFO", logger="sb3_pomp.pomp.pomp"):
                 loaded = POMP.load(tmp_path / "agent.zip", device="cpu")
             assert loaded.policy.planner.rule.settings.entropy_bonus == (mode or "collection")
             assert loaded.planner_kwargs["entropy_bonus"] == (mode or "collection")
     finally:
-        agent.set_planner("d3p", **settings)
+        agent.set_planner("d3p", **PLANNER_KWARGS)
     assert "entropy bonus in both modes" not in caplog.text  # that line is for models saved before the modes
 
 
@@ -255,15 +261,14 @@ def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path, capl
 def test_uncertainty_penalty_in_pomps_own_decision_rule(agent):
     """planner_kwargs' uncertainty_coef reaches POMP's decision rule: the same plans score lower by the penalty."""
     obs = th.as_tensor(_obs(agent))
-    settings = dict(n_iterations=5, n_step_sizes=16, max_improvement=20.0)
     try:
         scores = {}
         for beta in (0.0, 5.0):
-            agent.set_planner("d3p", uncertainty_coef=beta, **settings)
+            agent.set_planner("d3p", uncertainty_coef=beta, **PLANNER_KWARGS)
             assert agent.policy.planner.rule.settings.uncertainty_coef == beta
             result = agent.policy.planner.plan(agent.policy, obs, deterministic=True)
             scores[beta] = result.initial_objective  # the policy's mean plan, the same in both
         assert agent.predict(obs.numpy(), deterministic=True)[0].shape == (8, 3)
     finally:
-        agent.set_planner("d3p", **settings)
+        agent.set_planner("d3p", **PLANNER_KWARGS)
     assert bool((scores[5.0] < scores[0.0]).all())
