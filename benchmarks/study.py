@@ -11,12 +11,16 @@ commit, checkpointed after every evaluation, resumed with one command, reported 
     python -m benchmarks.study report --study hopper            # PNG, table every 10k steps, wall cost
     python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # one run, foreground
     python -m benchmarks.study fork --study hopper_sac_long --from-study hopper --from-run sac_0   # go on longer
+    python -m benchmarks.study start  --study halfcheetah_nobonus --jobs 1   # the pomp-nobonus arm, seeds 0-2
 
 Arms (all at the same evaluation protocol):
 
 * ``pomp``: POMP as ``hyperparams/pomp.yml`` configures it for the task (what ``rl_zoo3.train --algo pomp``
   trains, D3P in the data-collection loop);
 * ``maac``: the same agent with ``planner=None``;
+* ``pomp-nobonus``: ``pomp`` without the entropy bonus ``-alpha log pi`` in D3P's objective in data collection
+  too (``entropy_bonus="never"``; ``pomp`` has it there, as the authors train, and plans without it at
+  evaluation): whether the exploration the bonus adds helps or hurts learning (its own studies);
 * ``sac``: SB3 SAC with the RL Zoo's hyper-parameters for the task (its ``-v4`` entry);
 * ``crossq``: sb3-contrib CrossQ with the RL Zoo's hyper-parameters.
 
@@ -73,7 +77,11 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = Path(os.environ.get("SB3_POMP_RESULTS", REPO / "benchmarks" / "results")).resolve()
 CSV_COLUMNS = ["algo", "seed", "timestep", "mean_return", "std_return", "wall_s", "decision", "eval_s"]
-ARMS = ("pomp", "maac", "sac", "crossq")
+ARMS = ("pomp", "maac", "sac", "crossq", "pomp-nobonus")
+#: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
+POMP_ARMS: dict[str, dict[str, Any] | None] = {"pomp": {}, "maac": None, "pomp-nobonus": {"entropy_bonus": "never"}}
+#: The arms evaluated with their planner too.
+PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)
 # Every arm's replay buffer holds the paper's whole budget (no run here is longer), so no buffer ever
 # wraps and the pickled checkpoint holds no empty capacity. The zoo's 1M default never wraps either.
 BUFFER_SIZE = 100_000
@@ -126,6 +134,15 @@ STUDIES = {
     # from the learning study's sac_0 (identical up to its 100k: a buffer that never wraps samples the same).
     "hopper_sac_long": Study(
         "hopper_sac_long", "Hopper-v5", (RunSpec("sac", 0, 300_000, tag="long", buffer_size=300_000),)
+    ),
+    # D3P's entropy bonus in data collection (the authors' objective, kept by the ``pomp`` arm) against none,
+    # on the task where POMP's planner helps its policy: compared with the halfcheetah study's pomp and maac runs
+    # (same seeds, protocol and compilation; its CSVs sit beside theirs and enter the same report).
+    "halfcheetah_nobonus": Study(
+        "halfcheetah_nobonus",
+        "HalfCheetah-v5",
+        tuple(RunSpec("pomp-nobonus", seed, 30_000) for seed in (0, 1, 2)),
+        compile_updates="auto",
     ),
 }
 
@@ -182,14 +199,17 @@ def study_env_kwargs(env_id: str) -> dict[str, Any]:
 
 def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BUFFER_SIZE, **overrides: Any) -> Any:
     """A fresh agent of ``arm`` on ``env`` (see the module docstring); ``overrides`` go to POMP (e.g. compile)."""
-    if overrides and arm not in ("pomp", "maac"):
-        raise ValueError(f"overrides {sorted(overrides)} apply to the pomp and maac arms only, not {arm!r}")
-    if arm in ("pomp", "maac"):
+    if overrides and arm not in POMP_ARMS:
+        raise ValueError(f"overrides {sorted(overrides)} apply to the POMP arms {sorted(POMP_ARMS)} only, not {arm!r}")
+    if arm in POMP_ARMS:
         from sb3_pomp import POMP
 
         kwargs = {**pomp_hyperparams(env_id), **overrides}
-        if arm == "maac":
+        planner_change = POMP_ARMS[arm]
+        if planner_change is None:
             kwargs["planner"], kwargs["planner_kwargs"] = None, None
+        else:
+            kwargs["planner_kwargs"] = {**(kwargs.get("planner_kwargs") or {}), **planner_change}
         kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None)
         policy = kwargs.pop("policy", "MlpPolicy")
         return POMP(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
@@ -209,7 +229,7 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BU
 
 
 def _agent_class(arm: str) -> Any:
-    if arm in ("pomp", "maac"):
+    if arm in POMP_ARMS:
         from sb3_pomp import POMP
 
         return POMP
@@ -494,7 +514,7 @@ def run(
     eval_env = make_vec_env(env_id, n_envs=1, seed=spec.seed + 1000, env_kwargs=env_kwargs)
     meta = read_meta(paths)
     overrides: dict[str, Any] = {}
-    if spec.arm in ("pomp", "maac"):
+    if spec.arm in POMP_ARMS:
         mode, message = resolve_compile_updates(compile_updates)
         overrides["compile_updates"] = mode
         print(message, flush=True)
@@ -606,7 +626,7 @@ def packs_dir(results: Path = RESULTS) -> Path:
 
 
 def pack(
-    study: Study, results: Path = RESULTS, checkpoints: Path | None = None, arms: tuple = ("pomp", "maac")
+    study: Study, results: Path = RESULTS, checkpoints: Path | None = None, arms: tuple = tuple(POMP_ARMS)
 ) -> None:
     """
     Copy the latest checkpoint set of every unfinished run of ``arms`` into ``results/resume/<stem>.tar.xz``
@@ -736,7 +756,8 @@ def status(study: Study, results: Path = RESULTS, checkpoints: Path | None = Non
     """Print and return, per run: steps done, last evaluations, s of training per 1k steps, time left."""
     checkpoints = checkpoints or default_checkpoints()
     lines = []
-    header = f"{'run':12s} {'state':8s} {'steps':>13s} {'policy':>8s} {'planner':>8s} {'s/1k':>7s} {'left h':>7s}"
+    width = max([12] + [len(spec.name) for spec in study.runs])
+    header = f"{'run':{width}s} {'state':8s} {'steps':>13s} {'policy':>8s} {'planner':>8s} {'s/1k':>7s} {'left h':>7s}"
     print(f"study {study.name} ({study.env_id})\n{header}")
     for spec in study.runs:
         paths = RunPaths(results, checkpoints, study.env_id, spec)
@@ -751,7 +772,7 @@ def status(study: Study, results: Path = RESULTS, checkpoints: Path | None = Non
         info.update({f"last_{k}": v for k, v in last.items()})
         lines.append(info)
         pol, pla = last.get("policy", float("nan")), last.get("planner", float("nan"))
-        print(f"{spec.name:12s} {state:8s} {t:6d}/{spec.steps:6d} {pol:8.1f} {pla:8.1f} {per_k:7.0f} {left:7.1f}")
+        print(f"{spec.name:{width}s} {state:8s} {t:6d}/{spec.steps:6d} {pol:8.1f} {pla:8.1f} {per_k:7.0f} {left:7.1f}")
     return lines
 
 
@@ -811,7 +832,7 @@ def report(study: Study, results: Path = RESULTS) -> Path:
     table = at_10k.groupby(["timestep", "algo", "decision"])["mean_return"].agg(["mean", "std", "count"])
     table.to_csv(results / f"learning_{study.env_id}_by_10k.csv", float_format="%.1f")
     print(table.to_string(float_format=lambda v: f"{v:.1f}"))
-    until = max(_STEPS["pomp"], _STEPS["maac"])
+    until = max(_STEPS["pomp"], _STEPS["maac"])  # the POMP arms' budget
     (results / f"learning_{study.env_id}_runs.md").write_text(runs_table(df, until))
     comparisons = comparison_table(df)
     comparisons.to_csv(results / f"learning_{study.env_id}_comparisons.csv", index=False, float_format="%.1f")
@@ -832,6 +853,10 @@ COMPARISONS = (
     (("pomp", "planner"), ("maac", "policy"), 20_000),
     (("pomp", "policy"), ("crossq", "policy"), 30_000),
     (("pomp", "planner"), ("crossq", "policy"), 30_000),
+    # The entropy bonus in data collection (the halfcheetah_nobonus study): with it (pomp) against without.
+    (("pomp-nobonus", "policy"), ("pomp", "policy"), 10_000),
+    (("pomp-nobonus", "policy"), ("maac", "policy"), 20_000),
+    (("pomp-nobonus", "planner"), ("maac", "policy"), 20_000),
 )
 
 
@@ -888,7 +913,7 @@ def runs_table(df: Any, until: int) -> str:
     for seed, algo, decision in keys:
         mine = df[(df["seed"] == seed) & (df["algo"] == algo) & (df["decision"] == decision)]
         value = dict(zip(mine["timestep"].astype(int), mine["mean_return"]))
-        label = f"{algo} seed {seed}" + (f", {decision}" if algo == "pomp" else "")
+        label = f"{algo} seed {seed}" + (f", {decision}" if algo in PLANNER_ARMS else "")
         cells = [f"{value[t]:.0f}" if t in value else "" for t in steps]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

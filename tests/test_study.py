@@ -596,6 +596,35 @@ def test_report(tmp_path):
         study.report(study.Study("none", "Swimmer-v5", ()), results)
 
 
+def test_report_takes_in_the_nobonus_arm_beside_pomp_and_maac(tmp_path):
+    """The halfcheetah_nobonus study's CSVs (a hyphenated arm) enter its task's report and its comparisons."""
+    results = tmp_path / "results"
+    results.mkdir()
+    runs = {"pomp": [100.0, 200.0, 300.0, 400.0], "maac": [90.0, 150.0, 350.0, 380.0]}
+    runs["pomp-nobonus"] = [110.0, 190.0, 360.0, 420.0]
+    for algo, returns in runs.items():
+        rows = study_rows(algo, 0, [1, 2, 3, 4], returns, planner=algo != "maac")
+        study.write_csv(results / f"learning_{ENV}_{algo}_0.csv", rows)
+    study.report(study.Study("mini", ENV, ()), results)
+
+    lines = (results / f"learning_{ENV}_runs.md").read_text().splitlines()
+    assert lines[2:] == [
+        "| pomp seed 0, policy | 100 | 200 | 300 | 400 |",
+        "| pomp seed 0, planner |  | 250 |  | 450 |",
+        "| maac seed 0 | 90 | 150 | 350 | 380 |",
+        "| pomp-nobonus seed 0, policy | 110 | 190 | 360 | 420 |",
+        "| pomp-nobonus seed 0, planner |  | 240 |  | 470 |",
+    ]
+    comparisons = pd.read_csv(results / f"learning_{ENV}_comparisons.csv").set_index(["first", "second"])
+    against_pomp = comparisons.loc[("pomp-nobonus policy", "pomp policy")]  # from 10k: 10k, 15k, 20k
+    assert (against_pomp["evaluations"], against_pomp["first_at_least_second"]) == (3, 2)
+    against_maac = comparisons.loc[("pomp-nobonus planner", "maac policy")]  # from 20k: 20k only
+    assert (against_maac["evaluations"], against_maac["first_at_least_second"]) == (1, 1)
+    assert against_maac["first_at_last"] == pytest.approx(470.0)
+    table = pd.read_csv(results / f"learning_{ENV}_by_10k.csv").set_index(["timestep", "algo", "decision"])
+    assert table.loc[(20_000, "pomp-nobonus", "planner"), "mean"] == pytest.approx(470.0)
+
+
 def test_seconds_per_1k_uses_the_last_five_intervals():
     rows = [dict(timestep=t, wall_s=(t / 1000) ** 2) for t in range(1000, 10_001, 1000)]
     rows += [dict(timestep=t, wall_s=(t / 1000) ** 2, decision="planner") for t in (5000, 10_000)]  # same steps
@@ -639,6 +668,17 @@ def test_make_agent_builds_each_arm():
     assert isinstance(maac, POMP) and maac.policy.planner is None and maac.planner is None
     assert hyperparameters(maac) == hyperparameters(pomp)
     assert len(hyperparameters(pomp)) > 30  # the comparison really covers the hyper-parameters
+
+    # pomp-nobonus: pomp without D3P's entropy bonus in data collection; nothing else differs.
+    nobonus = study.make_agent("pomp-nobonus", ENV, env, 0)
+    assert hyperparameters(nobonus) == hyperparameters(pomp) and nobonus.planner == "d3p"
+    assert nobonus.planner_kwargs == {**pomp.planner_kwargs, "entropy_bonus": "never"}
+    assert pomp.planner_kwargs["entropy_bonus"] == "collection"  # the authors' data collection
+    with_bonus, without = (m.policy.planner.rule.settings for m in (pomp, nobonus))
+    assert (with_bonus.entropy_in(False), with_bonus.entropy_in(True)) == (True, False)
+    assert (without.entropy_in(False), without.entropy_in(True)) == (False, False)
+    other = nobonus.policy.planner.planner
+    assert (other.n_iterations, other.n_step_sizes, other.step_clip, other.horizon) == (10, 64, 0.025, 3)
 
     assert type(sac) is SAC and sac.learning_starts == 10_000  # the zoo's Hopper-v4 entry
     assert type(crossq) is CrossQ and crossq.policy_delay == 3 and crossq.learning_starts == 5000
