@@ -141,7 +141,7 @@ STUDIES = {
     "halfcheetah_nobonus": Study(
         "halfcheetah_nobonus",
         "HalfCheetah-v5",
-        tuple(RunSpec("pomp-nobonus", seed, 30_000) for seed in (0, 1, 2)),
+        tuple(RunSpec("pomp-nobonus", seed, _STEPS["pomp"]) for seed in _SEEDS["pomp"]),  # as the pomp arm's
         compile_updates="auto",
     ),
 }
