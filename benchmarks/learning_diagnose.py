@@ -39,11 +39,13 @@ Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per s
 ``..._summary.csv`` (per snapshot and plan), a PNG and ``learning_diagnose_<env>_<run>_machine.json``; with
 ``--buffer``, ``..._termination.csv``: whether the model's next states terminate where the real ones do on
 the run's own transitions (the critic's model data, 95% of its batches, depends on it); ``..._gait.csv``: the
-policy's return, episode length and forward distance in ``--gait-episodes`` episodes per snapshot;
+policy's return, episode length, forward distance and time upside down in ``--gait-episodes`` episodes per
+snapshot (``--gait-only``: just these, for any arm);
 ``..._paired.csv`` (``--paired-episodes N``): whole episodes from the same seeds with the policy alone and
 with the planner, the episode-level effect of planning (``--paired-only``: just these, snapshot by snapshot).
 
     python -m benchmarks.learning_diagnose --run pomp_1 --steps 30000 --paired-episodes 20 --paired-only
+    python -m benchmarks.learning_diagnose --run maac_1 --steps 30000 --gait-episodes 10 --gait-only  # any arm
 """
 
 from __future__ import annotations
@@ -234,10 +236,22 @@ def diagnose_snapshot(
     return rows
 
 
+def upside_down(pitch: np.ndarray) -> tuple[float, int]:
+    """
+    The share of steps with the torso upside down (``cos(pitch) < 0``) and the first such step (-1: never).
+
+    :param pitch: the root's pitch angle (``qpos[2]`` in Hopper, Walker2d and HalfCheetah) before each step
+    """
+    down = np.cos(np.asarray(pitch, dtype=float)) < 0.0
+    return float(down.mean()) if down.size else 0.0, int(np.argmax(down)) if down.any() else -1
+
+
 def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -> list[dict[str, Any]]:
     """
-    What the policy alone does in deterministic episodes: return, length and forward distance (``qpos[0]``):
-    a Hopper return near 1000 over 1000 steps with no distance is the alive bonus of standing still.
+    What the policy alone does in deterministic episodes: return, length, forward distance (``qpos[0]``) and
+    whether the torso turns over (:func:`upside_down` of the pitch ``qpos[2]``): a Hopper return near 1000
+    over 1000 steps with no distance is the alive bonus of standing still; a HalfCheetah on its back can still
+    run, but more slowly than on its feet, and its episodes score far below the upright ones.
     """
     import gymnasium as gym
 
@@ -248,6 +262,7 @@ def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -
             for episode in range(n_episodes):
                 played = record_episode(agent, env, seed + episode)
                 distance = float(played.final_qpos[0]) - float(played.states[0][1][0])
+                down, first_down = upside_down(np.array([qpos[2] for _, qpos, _ in played.states]))
                 rows.append(
                     dict(
                         step=step,
@@ -255,6 +270,8 @@ def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -
                         episode_return=played.total_return,
                         length=len(played.states),
                         distance=distance,
+                        upside_down=down,
+                        first_upside_down=first_down,
                     )
                 )
     finally:
@@ -543,16 +560,40 @@ def write_gaits(stem: Path, gaits: list[dict[str, Any]]) -> None:
         mine = [g for g in gaits if g["step"] == step]
         print(
             f"{step:>6} gait: return {np.mean([g['episode_return'] for g in mine]):.0f}, length "
-            f"{np.mean([g['length'] for g in mine]):.0f}, distance {np.mean([g['distance'] for g in mine]):.2f} m"
+            f"{np.mean([g['length'] for g in mine]):.0f}, distance {np.mean([g['distance'] for g in mine]):.2f} m, "
+            f"upside down in {sum(g['upside_down'] > 0 for g in mine)} of {len(mine)} episodes"
         )
+
+
+def snapshot_class(run: str) -> Any:
+    """The algorithm class a study run's snapshots load with: POMP for the planner arms, else SAC or CrossQ."""
+    arm = run.rsplit("_", 1)[0]
+    if arm == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC
+    if arm == "crossq":
+        from sb3_contrib import CrossQ
+
+        return CrossQ
+    from sb3_pomp import POMP
+
+    return POMP
+
+
+def gait_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
+    """Only :func:`gait_check` per snapshot (seconds per episode, any arm): ``<stem>_gait.csv`` and its machine file."""
+    gaits: list[dict[str, Any]] = []
+    cls = snapshot_class(args.run)
+    for path, step in zip(paths, steps):
+        gaits += gait_check(cls.load(path, device="cpu"), args.env, step, args.gait_episodes, args.seed)
+    write_gaits(RESULTS / f"learning_diagnose_{args.env}_{args.run}", gaits)
+    write_machine_file(args, "_gait")
 
 
 def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
     """A model-free run (SAC, CrossQ): only the critic's bias (:func:`critic_check`), per snapshot."""
-    from sb3_contrib import CrossQ
-    from stable_baselines3 import SAC
-
-    cls = SAC if args.run.startswith("sac") else CrossQ
+    cls = snapshot_class(args.run)
     rows: list[dict[str, Any]] = []
     gaits: list[dict[str, Any]] = []
     for path, step in zip(paths, steps):
@@ -618,9 +659,16 @@ def main() -> None:
         action="store_true",
         help="only the paired episodes (--paired-episodes), added to <stem>_paired.csv; the other outputs are kept",
     )
+    parser.add_argument(
+        "--gait-only",
+        action="store_true",
+        help="only the gait check (--gait-episodes policy episodes per snapshot, any arm), written to <stem>_gait.csv",
+    )
     args = parser.parse_args()
     if args.paired_only and args.paired_episodes < 1:
         parser.error("--paired-only needs --paired-episodes N (N >= 1)")
+    if args.gait_only and (args.gait_episodes < 1 or args.paired_only):
+        parser.error("--gait-only needs --gait-episodes N (N >= 1) and no --paired-only")
     th.set_num_threads(args.threads)
     checkpoints = args.checkpoints or default_checkpoints()
     rows: list[dict[str, Any]] = []
@@ -638,6 +686,9 @@ def main() -> None:
     for path, step in zip(paths, steps):
         if not path.exists():
             raise SystemExit(f"no snapshot {path}: run the study to {step} steps first (benchmarks/study.py)")
+    if args.gait_only:
+        gait_only(args, steps, paths)
+        return
     if args.run.split("_")[0] in ("sac", "crossq"):
         critic_only(args, steps, paths)
         return

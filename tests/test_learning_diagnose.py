@@ -134,6 +134,45 @@ def test_gait_check_measures_the_policy_alone(agent):
     (row,) = diag.gait_check(agent, ENV, step=260, n_episodes=1, seed=6)
     assert row["length"] == len(record) and row["episode_return"] == pytest.approx(sum(r[3] for r in record))
     assert math.isfinite(row["distance"]) and agent.policy.planner is not None
+    # Hopper ends long before it turns over (|pitch| > 0.2 terminates): its pitch qpos[2] never passes pi/2.
+    assert max(abs(r[0][2]) for r in record) < np.pi / 2
+    assert (row["upside_down"], row["first_upside_down"]) == (0.0, -1)
+
+
+def test_upside_down_is_the_share_of_steps_past_a_quarter_turn_either_way():
+    """cos(pitch) < 0: a torso turned by more than pi/2, forwards or backwards, any number of turns."""
+    pitch = np.array([0.0, 1.5, 1.6, np.pi, -1.6, -1.5, 2 * np.pi, 3 * np.pi, -3 * np.pi + 0.1])
+    share, first = diag.upside_down(pitch)
+    assert share == pytest.approx(5 / 9) and first == 2
+    assert diag.upside_down(np.array([0.3, -1.2, 2 * np.pi - 1.0])) == (0.0, -1)
+    assert diag.upside_down(np.array([])) == (0.0, -1)
+
+
+def test_gait_only_plays_the_snapshots_of_any_arm(agent, tmp_path, monkeypatch):
+    """--gait-only: the gait rows of each snapshot, for a POMP and a SAC snapshot, and its own machine file."""
+    import json
+    import sys
+
+    from stable_baselines3 import SAC
+
+    monkeypatch.setattr(diag, "RESULTS", tmp_path)
+    _saved(agent, tmp_path / "Hopper-v5_pomp_0_260_steps.zip")
+    sac = SAC("MlpPolicy", ENV, seed=0, learning_starts=50, policy_kwargs=dict(net_arch=[16]))
+    sac.learn(60)
+    _saved(sac, tmp_path / "Hopper-v5_sac_0_60_steps.zip")
+    for run, step in (("pomp_0", 260), ("sac_0", 60)):
+        argv = ["learning_diagnose", "--run", run, "--steps", str(step), "--checkpoints", str(tmp_path)]
+        monkeypatch.setattr(sys, "argv", [*argv, "--gait-episodes", "2", "--gait-only", "--study", "none"])
+        diag.main()
+        with open(tmp_path / f"learning_diagnose_Hopper-v5_{run}_gait.csv") as f:
+            rows = list(csv.DictReader(f))
+        assert [(int(r["step"]), int(r["episode"])) for r in rows] == [(step, 0), (step, 1)]
+        loaded = (POMP if run.startswith("pomp") else SAC).load(tmp_path / f"Hopper-v5_{run}_{step}_steps.zip")
+        (again,) = diag.gait_check(loaded, ENV, step, n_episodes=1, seed=100)
+        assert float(rows[0]["episode_return"]) == pytest.approx(again["episode_return"])
+        machine = json.loads((tmp_path / f"learning_diagnose_Hopper-v5_{run}_gait_machine.json").read_text())
+        assert machine["run"] == run
+    assert not (tmp_path / "learning_diagnose_Hopper-v5_pomp_0.csv").exists()  # no planner diagnosis ran
 
 
 def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, tmp_path):
