@@ -308,6 +308,8 @@ def paired_returns(agent: Any, env_id: str, step: int, n_episodes: int, seed: in
                     policy_length=len(alone.states),
                     planned_length=len(planned.states),
                     planned_s=time.perf_counter() - start,
+                    policy_upside_down=upside_down(np.array([q[2] for _, q, _ in alone.states]))[0],
+                    planned_upside_down=upside_down(np.array([q[2] for _, q, _ in planned.states]))[0],
                 )
             )
     finally:
@@ -331,7 +333,8 @@ def write_paired(stem: Path, paired: list[dict[str, Any]]) -> None:
         with path.open(newline="") as f:
             kept = [row for row in csv.DictReader(f) if (int(row["step"]), int(row["seed"])) not in played]
     merged = sorted(kept + paired, key=lambda r: (int(r["step"]), int(r["seed"])))
-    write_rows(path, merged)
+    columns = list(dict.fromkeys(key for r in merged for key in r))  # rows of older calls lack newer columns
+    write_rows(path, merged, fieldnames=columns)
     for step in sorted({step for step, _ in played}):
         mine = [r for r in merged if int(r["step"]) == step]
         gains = np.array([float(r["gain"]) for r in mine])
@@ -340,8 +343,18 @@ def write_paired(stem: Path, paired: list[dict[str, Any]]) -> None:
         print(
             f"{step:>6} paired episodes ({len(gains)}): policy {alone:.0f}, planner minus policy {gains.mean():+.1f} "
             f"+- {se:.1f} (SE), median {np.median(gains):+.1f}, planner ahead in {(gains > 0).sum()}, "
-            f"behind in {(gains < 0).sum()}"
+            f"behind in {(gains < 0).sum()}{turned_over(mine)}"
         )
+
+
+def turned_over(rows: list[dict[str, Any]]) -> str:
+    """``; upside down: policy in k, planner in m of n`` over the rows that measured it (older ones did not)."""
+    measured = [r for r in rows if str(r.get("planned_upside_down", "")) != ""]
+    if not measured:
+        return ""
+    policy = sum(float(r["policy_upside_down"]) > 0 for r in measured)
+    planner = sum(float(r["planned_upside_down"]) > 0 for r in measured)
+    return f"; upside down: policy in {policy}, planner in {planner} of {len(measured)}"
 
 
 def critic_check(

@@ -188,6 +188,8 @@ def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, 
     assert row["planned_return"] == pytest.approx(planned.total_return)
     assert row["planned_return"] != pytest.approx(row["policy_return"], abs=1e-9)  # D3P changed the actions
     assert row["gain"] == pytest.approx(row["planned_return"] - row["policy_return"])
+    assert row["planned_upside_down"] == diag.upside_down(np.array([q[2] for _, q, _ in planned.states]))[0]
+    assert row["policy_upside_down"] == diag.upside_down(np.array([r[0][2] for r in record]))[0]
     assert agent.policy.planner is not None
 
     # Snapshots and episodes added a call at a time: a row replaces the one of the same snapshot and seed.
@@ -201,6 +203,19 @@ def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, 
         kept = [(int(r["step"]), int(r["seed"]), float(r["gain"])) for r in csv.DictReader(f)]
     first = pytest.approx(row["gain"])
     assert kept == [(10_000, seed, 5.0), (10_000, seed + 1, first), (10_000, seed + 5, 7.0), (20_000, seed, first)]
+    # A file written before a column existed takes rows that have it: the old rows keep it empty.
+    older = {k: v for k, v in row.items() if not k.endswith("upside_down")}
+    diag.write_paired(tmp_path / "old", [dict(older, step=10_000)])
+    diag.write_paired(tmp_path / "old", [dict(row, step=20_000)])
+    with open(tmp_path / "old_paired.csv") as f:
+        both = list(csv.DictReader(f))
+    assert [(r["step"], r["planned_upside_down"]) for r in both] == [
+        ("10000", ""),
+        ("20000", str(row["planned_upside_down"])),
+    ]
+    assert diag.turned_over(both[:1]) == ""
+    flipped = dict(row, policy_upside_down=0.4, planned_upside_down=0.0)
+    assert diag.turned_over([*both, flipped]) == "; upside down: policy in 1, planner in 0 of 2"
 
 
 def test_entropy_bonus_variant_replans_with_the_authors_objective(agent, tmp_path):
