@@ -40,12 +40,14 @@ Results: ``benchmarks/results/learning_diagnose_<env>_<run>.csv`` (one row per s
 ``--buffer``, ``..._termination.csv``: whether the model's next states terminate where the real ones do on
 the run's own transitions (the critic's model data, 95% of its batches, depends on it); ``..._gait.csv``: the
 policy's return, episode length, forward distance and time upside down in ``--gait-episodes`` episodes per
-snapshot (``--gait-only``: just these, for any arm);
+snapshot (``--gait-only``: just these, for any arm; ``--flip-rescue``: ``..._flip_rescue.csv``, whether the
+planner, or noise of its size, keeps the policy upright from the states before each flip);
 ``..._paired.csv`` (``--paired-episodes N``): whole episodes from the same seeds with the policy alone and
 with the planner, the episode-level effect of planning (``--paired-only``: just these, snapshot by snapshot).
 
     python -m benchmarks.learning_diagnose --run pomp_1 --steps 30000 --paired-episodes 20 --paired-only
     python -m benchmarks.learning_diagnose --run maac_1 --steps 30000 --gait-episodes 10 --gait-only  # any arm
+    python -m benchmarks.learning_diagnose --run maac_1 --steps 30000 --gait-episodes 10 --gait-only --flip-rescue 5,20
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ import csv
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -236,13 +239,14 @@ def diagnose_snapshot(
     return rows
 
 
-def upside_down(pitch: np.ndarray) -> tuple[float, int]:
+def upside_down(pitch: np.ndarray, angle: float = np.pi / 2) -> tuple[float, int]:
     """
     The share of steps with the torso upside down (``cos(pitch) < 0``) and the first such step (-1: never).
 
     :param pitch: the root's pitch angle (``qpos[2]`` in Hopper, Walker2d and HalfCheetah) before each step
+    :param angle: the tilt, either way, that counts (``cos(pitch) < cos(angle)``); a quarter turn by default
     """
-    down = np.cos(np.asarray(pitch, dtype=float)) < 0.0
+    down = np.cos(np.asarray(pitch, dtype=float)) < np.cos(angle)
     return float(down.mean()) if down.size else 0.0, int(np.argmax(down)) if down.any() else -1
 
 
@@ -272,6 +276,130 @@ def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -
                         distance=distance,
                         upside_down=down,
                         first_upside_down=first_down,
+                    )
+                )
+    finally:
+        env.close()
+    return rows
+
+
+def play_from(env: Any, qpos: Any, qvel: Any, obs: np.ndarray, n_steps: int, act: Any) -> tuple[float, np.ndarray]:
+    """
+    Set the MuJoCo state to ``(qpos, qvel)`` (whose observation is ``obs``) and play ``n_steps`` steps (fewer on
+    a termination) with ``act(obs) -> env action``. Returns the undiscounted return and the pitch ``qpos[2]``
+    before each step.
+    """
+    env.reset()
+    env.unwrapped.set_state(qpos, qvel)
+    total, pitch = 0.0, []
+    for _ in range(n_steps):
+        pitch.append(float(env.unwrapped.data.qpos[2]))
+        obs, r, terminated, _, _ = env.unwrapped.step(act(obs))
+        total += float(r)
+        if terminated:
+            break
+    return total, np.array(pitch)
+
+
+def policy_actor(agent: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """``obs -> env action`` of the policy alone (deterministic, the planner detached)."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with policy_alone(agent):
+            return agent.predict(obs, deterministic=True)[0]
+
+    return act
+
+
+def planner_actor(agent: Any, changes: list[np.ndarray]) -> Callable[[np.ndarray], np.ndarray]:
+    """``obs -> env action`` of the agent's decision rule; appends its action minus the policy's (in ``[-1, 1]``)."""
+    policy = policy_actor(agent)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        planned = agent.predict(obs, deterministic=True)[0]
+        changes.append(agent.policy.scale_action(planned) - agent.policy.scale_action(policy(obs)))
+        return planned
+
+    return act
+
+
+def noisy_actor(agent: Any, size: float, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
+    """``obs -> env action``: the policy's action plus Gaussian noise of std ``size`` in ``[-1, 1]`` (clipped)."""
+    policy = policy_actor(agent)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        noisy = agent.policy.scale_action(policy(obs)) + size * rng.standard_normal(agent.action_space.shape)
+        return env_action(agent, noisy)
+
+    return act
+
+
+def flip_rescue(
+    agent: Any,
+    env_id: str,
+    step: int,
+    seed: int,
+    leads: list[int],
+    after: int,
+    n_noise: int,
+    angle: float = np.pi / 2,
+) -> list[dict[str, Any]]:
+    """
+    Does the planner keep a policy upright where it turns over, and more often than a random change of its
+    actions of the same size does? (A flip is a chaotic event: a whole episode from the same reset seed that
+    acts differently from step 1 may miss it by chance alone.)
+
+    The policy alone plays the episode from reset ``seed``. If it turns over (first step ``f`` with
+    ``cos(pitch) < 0``), then for each lead ``k`` in ``leads`` (``k <= f``) the env is set to the episode's
+    state at ``f - k`` and played ``k + after`` steps:
+
+    * ``policy``: the policy alone (it retraces the flip, up to the solver's warm start);
+    * ``planner``: the agent's evaluation decision (D3P) at every step; its ``action_change`` is the RMS, over
+      steps and action dimensions, of its action minus the policy's in ``[-1, 1]``;
+    * ``noise`` (``n_noise`` draws): the policy with Gaussian noise of that RMS added to every action (clipped
+      to ``[-1, 1]``), the control: a perturbation as large as the planner's, in no chosen direction.
+
+    :param angle: the tilt that counts as turned over (:func:`upside_down`)
+    :return: one row per played segment: ``upside_down`` (share of its steps), ``turned_over`` (any step),
+        ``segment_return``; nothing when the policy's episode never turns over
+    """
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    rows: list[dict[str, Any]] = []
+    try:
+        with policy_alone(agent):
+            episode = record_episode(agent, env, seed)
+        _, flip = upside_down(np.array([q[2] for _, q, _ in episode.states]), angle)
+        if flip < 0:
+            return rows
+
+        for lead in [k for k in leads if k <= flip]:
+            obs, qpos, qvel = episode.states[flip - lead]
+            n_steps = lead + after
+            changes: list[np.ndarray] = []
+            segments = [("policy", 0, play_from(env, qpos, qvel, obs, n_steps, policy_actor(agent)))]
+            segments.append(("planner", 0, play_from(env, qpos, qvel, obs, n_steps, planner_actor(agent, changes))))
+            change = float(np.sqrt(np.mean(np.square(changes))))
+            for draw in range(n_noise):
+                actor = noisy_actor(agent, change, np.random.default_rng([seed, lead, draw]))
+                segments.append(("noise", draw, play_from(env, qpos, qvel, obs, n_steps, actor)))
+            for kind, draw, (total, pitch) in segments:
+                share, first = upside_down(pitch, angle)
+                rows.append(
+                    dict(
+                        step=step,
+                        seed=seed,
+                        flip_step=flip,
+                        lead=lead,
+                        kind=kind,
+                        draw=draw,
+                        steps=len(pitch),
+                        upside_down=share,
+                        turned_over=first >= 0,
+                        first_upside_down=first,
+                        segment_return=total,
+                        action_change=change,
                     )
                 )
     finally:
@@ -595,13 +723,49 @@ def snapshot_class(run: str) -> Any:
 
 
 def gait_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
-    """Only :func:`gait_check` per snapshot (seconds per episode, any arm): ``<stem>_gait.csv`` and its machine file."""
+    """
+    Only :func:`gait_check` per snapshot (seconds per episode, any arm): ``<stem>_gait.csv`` and its machine
+    file; with ``--flip-rescue``, also :func:`flip_rescue` on each gait episode that turns over (past
+    ``--flip-angle``; POMP and MAAC snapshots, planning with the study's D3P): ``<stem>_flip_rescue.csv``.
+    """
     gaits: list[dict[str, Any]] = []
+    rescues: list[dict[str, Any]] = []
     cls = snapshot_class(args.run)
+    leads = [int(k) for k in args.flip_rescue.split(",")] if args.flip_rescue else []
     for path, step in zip(paths, steps):
-        gaits += gait_check(cls.load(path, device="cpu"), args.env, step, args.gait_episodes, args.seed)
-    write_gaits(RESULTS / f"learning_diagnose_{args.env}_{args.run}", gaits)
+        agent = cls.load(path, device="cpu")
+        mine = gait_check(agent, args.env, step, args.gait_episodes, args.seed)
+        gaits += mine
+        if leads:
+            attach_study_planner(agent, args.env)
+            for g in mine:  # flip_rescue replays the episode and returns nothing if it does not turn over
+                seed, angle = args.seed + g["episode"], args.flip_angle
+                rescues += flip_rescue(agent, args.env, step, seed, leads, args.flip_after, args.flip_noise, angle)
+    stem = RESULTS / f"learning_diagnose_{args.env}_{args.run}"
+    write_gaits(stem, gaits)
     write_machine_file(args, "_gait")
+    if leads:
+        write_flip_rescues(stem, rescues)
+        write_machine_file(args, "_flip_rescue")
+
+
+def write_flip_rescues(stem: Path, rescues: list[dict[str, Any]]) -> None:
+    """``<stem>_flip_rescue.csv`` and a line per flip and lead: who turned over, policy, planner, noise draws."""
+    if not rescues:
+        print("flip rescue: no gait episode turned over, nothing to rescue")
+        return
+    write_rows(Path(f"{stem}_flip_rescue.csv"), rescues)
+    for key in sorted({(r["step"], r["seed"], r["lead"]) for r in rescues}):
+        mine = [r for r in rescues if (r["step"], r["seed"], r["lead"]) == key]
+        by = {kind: [r for r in mine if r["kind"] == kind] for kind in ("policy", "planner", "noise")}
+        noise = by["noise"]
+        print(
+            f"{key[0]:>6} seed {key[1]} flip at {mine[0]['flip_step']}, from {key[2]} steps before: turned over "
+            f"policy {by['policy'][0]['turned_over']}, planner {by['planner'][0]['turned_over']} (change RMS "
+            f"{mine[0]['action_change']:.3f}), noise {sum(r['turned_over'] for r in noise)} of {len(noise)}; "
+            f"returns {by['policy'][0]['segment_return']:.0f} / {by['planner'][0]['segment_return']:.0f} / "
+            f"{np.mean([r['segment_return'] for r in noise]) if noise else math.nan:.0f}"
+        )
 
 
 def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
@@ -677,7 +841,20 @@ def main() -> None:
         action="store_true",
         help="only the gait check (--gait-episodes policy episodes per snapshot, any arm), written to <stem>_gait.csv",
     )
+    parser.add_argument(
+        "--flip-rescue",
+        default="",
+        help="with --gait-only: for each gait episode that turns over, replay from these many steps before the flip "
+        "(comma-separated) with the policy, the planner and the policy plus noise of the planner's size",
+    )
+    parser.add_argument("--flip-after", type=int, default=100, help="steps played after the flip's step")
+    parser.add_argument("--flip-noise", type=int, default=10, help="noise draws per flip and lead")
+    parser.add_argument(
+        "--flip-angle", type=float, default=math.pi / 2, help="the tilt (rad, either way) that counts as turned over"
+    )
     args = parser.parse_args()
+    if args.flip_rescue and not args.gait_only:
+        parser.error("--flip-rescue goes with --gait-only")
     if args.paired_only and args.paired_episodes < 1:
         parser.error("--paired-only needs --paired-episodes N (N >= 1)")
     if args.gait_only and (args.gait_episodes < 1 or args.paired_only):

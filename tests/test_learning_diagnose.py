@@ -173,6 +173,40 @@ def test_gait_only_plays_the_snapshots_of_any_arm(agent, tmp_path, monkeypatch):
         machine = json.loads((tmp_path / f"learning_diagnose_Hopper-v5_{run}_gait_machine.json").read_text())
         assert machine["run"] == run
     assert not (tmp_path / "learning_diagnose_Hopper-v5_pomp_0.csv").exists()  # no planner diagnosis ran
+    # --flip-rescue: each gait episode that tilts past --flip-angle, replayed from 2 steps before.
+    argv = ["learning_diagnose", "--run", "pomp_0", "--steps", "260", "--checkpoints", str(tmp_path), "--study", "x"]
+    flips = ["--gait-episodes", "2", "--gait-only", "--flip-rescue", "2", "--flip-angle", "0.05", "--flip-noise", "1"]
+    monkeypatch.setattr(sys, "argv", [*argv, *flips, "--flip-after", "3"])
+    diag.main()
+    with open(tmp_path / "learning_diagnose_Hopper-v5_pomp_0_flip_rescue.csv") as f:
+        rescued = list(csv.DictReader(f))
+    assert sorted({int(r["seed"]) for r in rescued}) == [100, 101] and len(rescued) == 2 * 3
+    assert (tmp_path / "learning_diagnose_Hopper-v5_pomp_0_flip_rescue_machine.json").exists()
+
+
+def test_flip_rescue_replays_the_states_before_the_policy_tilts(agent):
+    """
+    From 3 steps before the policy's episode first tilts past the angle (0.05 rad here: Hopper ends long before
+    it turns over), the policy retraces the tilt; the planner plays its own actions, which differ from the
+    policy's by ``action_change``; the noise draws are the policy plus noise of that size, reproducible.
+    """
+    angle = 0.05
+    rows = diag.flip_rescue(agent, ENV, step=260, seed=6, leads=[3, 10_000], after=4, n_noise=2, angle=angle)
+    record = policy_episode(agent, seed=6)
+    flip = diag.upside_down(np.array([r[0][2] for r in record]), angle)[1]
+    assert flip >= 3
+    assert [(r["kind"], r["draw"]) for r in rows] == [("policy", 0), ("planner", 0), ("noise", 0), ("noise", 1)]
+    assert all(r["flip_step"] == flip and r["lead"] == 3 and r["seed"] == 6 for r in rows)  # lead 10000 > flip
+    policy, planner, *noise = rows
+    assert policy["turned_over"] and policy["first_upside_down"] == 3
+    replayed = record[flip - 3 : flip - 3 + policy["steps"]]
+    assert policy["segment_return"] == pytest.approx(sum(r[3] for r in replayed), rel=1e-6)
+    assert policy["steps"] == min(7, len(record) - (flip - 3))
+    assert planner["action_change"] > 0 and planner["segment_return"] != pytest.approx(policy["segment_return"])
+    assert noise[0]["segment_return"] != pytest.approx(noise[1]["segment_return"])
+    again = diag.flip_rescue(agent, ENV, step=260, seed=6, leads=[3], after=4, n_noise=2, angle=angle)
+    assert [r["segment_return"] for r in again] == pytest.approx([r["segment_return"] for r in rows])
+    assert diag.flip_rescue(agent, ENV, step=260, seed=6, leads=[3], after=4, n_noise=2) == []  # never upside down
 
 
 def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, tmp_path):
