@@ -254,8 +254,8 @@ def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -
     """
     What the policy alone does in deterministic episodes: return, length, forward distance (``qpos[0]``) and
     whether the torso turns over (:func:`upside_down` of the pitch ``qpos[2]``): a Hopper return near 1000
-    over 1000 steps with no distance is the alive bonus of standing still; a HalfCheetah on its back can still
-    run, but more slowly than on its feet, and its episodes score far below the upright ones.
+    over 1000 steps with no distance is the alive bonus of standing still; a HalfCheetah that turns over may
+    stay on its back, and its episode then scores far below the upright ones.
     """
     import gymnasium as gym
 
@@ -283,7 +283,9 @@ def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -
     return rows
 
 
-def play_from(env: Any, qpos: Any, qvel: Any, obs: np.ndarray, n_steps: int, act: Any) -> tuple[float, np.ndarray]:
+def play_from(
+    env: Any, qpos: Any, qvel: Any, obs: np.ndarray, n_steps: int, act: Callable[[np.ndarray], np.ndarray]
+) -> tuple[float, np.ndarray]:
     """
     Set the MuJoCo state to ``(qpos, qvel)`` (whose observation is ``obs``) and play ``n_steps`` steps (fewer on
     a termination) with ``act(obs) -> env action``. Returns the undiscounted return and the pitch ``qpos[2]``
