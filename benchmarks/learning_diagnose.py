@@ -751,8 +751,29 @@ def gait_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> 
         write_machine_file(args, "_flip_rescue")
 
 
+def rescue_summary(rescues: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """
+    Per lead, over the flips: how many the policy, the planner and the noise draws turned over, and the mean
+    segment returns; the planner's rate against the noise's is the question :func:`flip_rescue` asks.
+    """
+    rows = []
+    for lead in sorted({int(r["lead"]) for r in rescues}):
+        mine = [r for r in rescues if int(r["lead"]) == lead]
+        row: dict[str, Any] = dict(lead=lead, flips=sum(r["kind"] == "policy" for r in mine))
+        for kind in ("policy", "planner", "noise"):
+            of = [r for r in mine if r["kind"] == kind]
+            row[f"{kind}_played"] = len(of)
+            row[f"{kind}_turned_over"] = sum(str(r["turned_over"]) == "True" for r in of)
+            row[f"{kind}_return"] = float(np.mean([float(r["segment_return"]) for r in of])) if of else math.nan
+        rows.append(row)
+    return rows
+
+
 def write_flip_rescues(stem: Path, rescues: list[dict[str, Any]]) -> None:
-    """``<stem>_flip_rescue.csv`` and a line per flip and lead: who turned over, policy, planner, noise draws."""
+    """
+    ``<stem>_flip_rescue.csv`` and a line per flip and lead (who turned over: policy, planner, noise draws);
+    ``<stem>_flip_rescue_summary.csv`` and a line per lead (:func:`rescue_summary`).
+    """
     if not rescues:
         print("flip rescue: no gait episode turned over, nothing to rescue")
         return
@@ -767,6 +788,15 @@ def write_flip_rescues(stem: Path, rescues: list[dict[str, Any]]) -> None:
             f"{mine[0]['action_change']:.3f}), noise {sum(r['turned_over'] for r in noise)} of {len(noise)}; "
             f"returns {by['policy'][0]['segment_return']:.0f} / {by['planner'][0]['segment_return']:.0f} / "
             f"{np.mean([r['segment_return'] for r in noise]) if noise else math.nan:.0f}"
+        )
+    summary = rescue_summary(rescues)
+    write_rows(Path(f"{stem}_flip_rescue_summary.csv"), summary)
+    for r in summary:
+        print(
+            f"from {r['lead']} steps before {r['flips']} flips: turned over policy {r['policy_turned_over']}, "
+            f"planner {r['planner_turned_over']} of {r['planner_played']}, noise {r['noise_turned_over']} of "
+            f"{r['noise_played']}; mean returns {r['policy_return']:.0f} / {r['planner_return']:.0f} / "
+            f"{r['noise_return']:.0f}"
         )
 
 

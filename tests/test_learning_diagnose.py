@@ -182,6 +182,9 @@ def test_gait_only_plays_the_snapshots_of_any_arm(agent, tmp_path, monkeypatch):
         rescued = list(csv.DictReader(f))
     assert sorted({int(r["seed"]) for r in rescued}) == [100, 101] and len(rescued) == 2 * 3
     assert (tmp_path / "learning_diagnose_Hopper-v5_pomp_0_flip_rescue_machine.json").exists()
+    with open(tmp_path / "learning_diagnose_Hopper-v5_pomp_0_flip_rescue_summary.csv") as f:
+        (per_lead,) = list(csv.DictReader(f))
+    assert (per_lead["lead"], per_lead["flips"], per_lead["noise_played"]) == ("2", "2", "2")
 
 
 def test_flip_rescue_replays_the_states_before_the_policy_tilts(agent):
@@ -207,6 +210,14 @@ def test_flip_rescue_replays_the_states_before_the_policy_tilts(agent):
     again = diag.flip_rescue(agent, ENV, step=260, seed=6, leads=[3], after=4, n_noise=2, angle=angle)
     assert [r["segment_return"] for r in again] == pytest.approx([r["segment_return"] for r in rows])
     assert diag.flip_rescue(agent, ENV, step=260, seed=6, leads=[3], after=4, n_noise=2) == []  # never upside down
+    # The per-lead counts, from the rows as played and as read back from a CSV (strings).
+    (summary,) = diag.rescue_summary(rows + again)
+    assert (summary["lead"], summary["flips"], summary["policy_turned_over"], summary["noise_played"]) == (3, 2, 2, 4)
+    assert summary["planner_turned_over"] == 2 * planner["turned_over"]
+    assert summary["noise_turned_over"] == 2 * sum(r["turned_over"] for r in noise)
+    assert summary["noise_return"] == pytest.approx(np.mean([r["segment_return"] for r in noise]))
+    as_read = [{k: str(v) for k, v in r.items()} for r in rows]
+    assert diag.rescue_summary(as_read)[0]["policy_turned_over"] == 1
 
 
 def test_paired_returns_play_the_same_seeds_with_and_without_the_planner(agent, tmp_path):
