@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS, env_action, machine_info, policy_alone, record_episode, write_rows
+from benchmarks.common import RESULTS, Episode, env_action, machine_info, policy_alone, record_episode, write_rows
 
 PLANS = ("policy", "d3p_eval", "d3p_train")
 TERMINATION_SOURCES = ("real_next_state", "model_elite_mean", "model_random_elite_sample")
@@ -80,18 +80,11 @@ def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed
     ``(obs, qpos, qvel)`` at ``n_states`` evenly spaced steps of each of ``n_episodes`` deterministic episodes
     of the policy alone (the planner detached meanwhile).
     """
-    import gymnasium as gym
-
-    env = gym.make(env_id)
     states: list[tuple] = []
-    try:
-        with policy_alone(agent):
-            for episode in range(n_episodes):
-                visited = record_episode(agent, env, seed + episode).states
-                picks = np.linspace(0, len(visited) - 1, min(n_states, len(visited))).round().astype(int)
-                states += [visited[i] for i in picks]
-    finally:
-        env.close()
+    for played in policy_episodes(agent, env_id, n_episodes, seed):
+        visited = played.states
+        picks = np.linspace(0, len(visited) - 1, min(n_states, len(visited))).round().astype(int)
+        states += [visited[i] for i in picks]
     return states
 
 
@@ -250,37 +243,45 @@ def upside_down(pitch: np.ndarray, angle: float = np.pi / 2) -> tuple[float, int
     return float(down.mean()) if down.size else 0.0, int(np.argmax(down)) if down.any() else -1
 
 
-def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -> list[dict[str, Any]]:
-    """
-    What the policy alone does in deterministic episodes: return, length, forward distance (``qpos[0]``) and
-    whether the torso turns over (:func:`upside_down` of the pitch ``qpos[2]``): a Hopper return near 1000
-    over 1000 steps with no distance is the alive bonus of standing still; a HalfCheetah that turns over may
-    stay on its back, and its episode then scores far below the upright ones.
-    """
+def pitch_of(episode: Episode) -> np.ndarray:
+    """The root's pitch ``qpos[2]`` before each step of a recorded episode (for :func:`upside_down`)."""
+    return np.array([qpos[2] for _, qpos, _ in episode.states])
+
+
+def policy_episodes(agent: Any, env_id: str, n_episodes: int, seed: int) -> list[Episode]:
+    """Deterministic episodes of the policy alone (the planner detached) from reset seeds ``seed + i``."""
     import gymnasium as gym
 
     env = gym.make(env_id)
-    rows = []
     try:
         with policy_alone(agent):
-            for episode in range(n_episodes):
-                played = record_episode(agent, env, seed + episode)
-                distance = float(played.final_qpos[0]) - float(played.states[0][1][0])
-                down, first_down = upside_down(np.array([qpos[2] for _, qpos, _ in played.states]))
-                rows.append(
-                    dict(
-                        step=step,
-                        episode=episode,
-                        episode_return=played.total_return,
-                        length=len(played.states),
-                        distance=distance,
-                        upside_down=down,
-                        first_upside_down=first_down,
-                    )
-                )
+            return [record_episode(agent, env, seed + episode) for episode in range(n_episodes)]
     finally:
         env.close()
-    return rows
+
+
+def gait_row(step: int, episode: int, played: Episode) -> dict[str, Any]:
+    """
+    What the policy alone did in one deterministic episode: return, length, forward distance (``qpos[0]``) and
+    whether the torso turned over (:func:`upside_down` of the pitch ``qpos[2]``): a Hopper return near 1000
+    over 1000 steps with no distance is the alive bonus of standing still; a HalfCheetah that turns over may
+    stay on its back, and its episode then scores far below the upright ones.
+    """
+    down, first_down = upside_down(pitch_of(played))
+    return dict(
+        step=step,
+        episode=episode,
+        episode_return=played.total_return,
+        length=len(played.states),
+        distance=float(played.final_qpos[0]) - float(played.states[0][1][0]),
+        upside_down=down,
+        first_upside_down=first_down,
+    )
+
+
+def gait_check(agent: Any, env_id: str, step: int, n_episodes: int, seed: int) -> list[dict[str, Any]]:
+    """:func:`gait_row` of each of ``n_episodes`` :func:`policy_episodes` from reset seeds ``seed + i``."""
+    return [gait_row(step, i, played) for i, played in enumerate(policy_episodes(agent, env_id, n_episodes, seed))]
 
 
 def play_from(
@@ -345,6 +346,7 @@ def flip_rescue(
     after: int,
     n_noise: int,
     angle: float = np.pi / 2,
+    episode: Episode | None = None,
 ) -> list[dict[str, Any]]:
     """
     Does the planner keep a policy upright where it turns over, and more often than a random change of its
@@ -362,20 +364,20 @@ def flip_rescue(
       to ``[-1, 1]``), the control: a perturbation as large as the planner's, in no chosen direction.
 
     :param angle: the tilt that counts as turned over (:func:`upside_down`)
+    :param episode: the policy's episode from reset ``seed`` if already recorded (:func:`policy_episodes`)
     :return: one row per played segment: ``upside_down`` (share of its steps), ``turned_over`` (any step),
         ``segment_return``; nothing when the policy's episode never turns over
     """
     import gymnasium as gym
 
+    if episode is None:
+        episode = policy_episodes(agent, env_id, 1, seed)[0]
+    _, flip = upside_down(pitch_of(episode), angle)
+    if flip < 0:
+        return []
     env = gym.make(env_id)
     rows: list[dict[str, Any]] = []
     try:
-        with policy_alone(agent):
-            episode = record_episode(agent, env, seed)
-        _, flip = upside_down(np.array([q[2] for _, q, _ in episode.states]), angle)
-        if flip < 0:
-            return rows
-
         for lead in [k for k in leads if k <= flip]:
             obs, qpos, qvel = episode.states[flip - lead]
             n_steps = lead + after
@@ -438,8 +440,8 @@ def paired_returns(agent: Any, env_id: str, step: int, n_episodes: int, seed: in
                     policy_length=len(alone.states),
                     planned_length=len(planned.states),
                     planned_s=time.perf_counter() - start,
-                    policy_upside_down=upside_down(np.array([q[2] for _, q, _ in alone.states]))[0],
-                    planned_upside_down=upside_down(np.array([q[2] for _, q, _ in planned.states]))[0],
+                    policy_upside_down=upside_down(pitch_of(alone))[0],
+                    planned_upside_down=upside_down(pitch_of(planned))[0],
                 )
             )
     finally:
@@ -708,41 +710,30 @@ def write_gaits(stem: Path, gaits: list[dict[str, Any]]) -> None:
         )
 
 
-def snapshot_class(run: str) -> Any:
-    """The algorithm class a study run's snapshots load with: POMP for the planner arms, else SAC or CrossQ."""
-    arm = run.rsplit("_", 1)[0]
-    if arm == "sac":
-        from stable_baselines3 import SAC
-
-        return SAC
-    if arm == "crossq":
-        from sb3_contrib import CrossQ
-
-        return CrossQ
-    from sb3_pomp import POMP
-
-    return POMP
-
-
 def gait_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
     """
-    Only :func:`gait_check` per snapshot (seconds per episode, any arm): ``<stem>_gait.csv`` and its machine
-    file; with ``--flip-rescue``, also :func:`flip_rescue` on each gait episode that turns over (past
-    ``--flip-angle``; POMP and MAAC snapshots, planning with the study's D3P): ``<stem>_flip_rescue.csv``.
+    Only the gait check (:func:`gait_row`) per snapshot (seconds per episode, any arm): ``<stem>_gait.csv`` and
+    its machine file; with ``--flip-rescue``, also :func:`flip_rescue` on each of the same episodes that turns
+    over (past ``--flip-angle``; POMP and MAAC snapshots, planning with the study's D3P):
+    ``<stem>_flip_rescue.csv``.
     """
+    from benchmarks.study import agent_class
+
     gaits: list[dict[str, Any]] = []
     rescues: list[dict[str, Any]] = []
-    cls = snapshot_class(args.run)
+    cls = agent_class(args.run.rsplit("_", 1)[0])
     leads = [int(k) for k in args.flip_rescue.split(",")] if args.flip_rescue else []
     for path, step in zip(paths, steps):
         agent = cls.load(path, device="cpu")
-        mine = gait_check(agent, args.env, step, args.gait_episodes, args.seed)
-        gaits += mine
+        played = policy_episodes(agent, args.env, args.gait_episodes, args.seed)
+        gaits += [gait_row(step, i, episode) for i, episode in enumerate(played)]
         if leads:
             attach_study_planner(agent, args.env)
-            for g in mine:  # flip_rescue replays the episode and returns nothing if it does not turn over
-                seed, angle = args.seed + g["episode"], args.flip_angle
-                rescues += flip_rescue(agent, args.env, step, seed, leads, args.flip_after, args.flip_noise, angle)
+            for i, episode in enumerate(played):  # nothing comes back from an episode that does not turn over
+                seed, angle = args.seed + i, args.flip_angle
+                rescues += flip_rescue(
+                    agent, args.env, step, seed, leads, args.flip_after, args.flip_noise, angle, episode=episode
+                )
     stem = RESULTS / f"learning_diagnose_{args.env}_{args.run}"
     write_gaits(stem, gaits)
     write_machine_file(args, "_gait")
@@ -802,7 +793,9 @@ def write_flip_rescues(stem: Path, rescues: list[dict[str, Any]]) -> None:
 
 def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
     """A model-free run (SAC, CrossQ): only the critic's bias (:func:`critic_check`), per snapshot."""
-    cls = snapshot_class(args.run)
+    from benchmarks.study import agent_class
+
+    cls = agent_class(args.run.rsplit("_", 1)[0])
     rows: list[dict[str, Any]] = []
     gaits: list[dict[str, Any]] = []
     for path, step in zip(paths, steps):

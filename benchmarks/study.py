@@ -228,7 +228,8 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BU
     raise ValueError(f"unknown arm {arm!r}; choose from {ARMS}")
 
 
-def _agent_class(arm: str) -> Any:
+def agent_class(arm: str) -> Any:
+    """The algorithm class an arm's agents (and snapshots) are: POMP for the POMP arms, else SAC or CrossQ."""
     if arm in POMP_ARMS:
         from sb3_pomp import POMP
 
@@ -421,7 +422,7 @@ def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any, overrides:
     from sb3_pomp.pomp.safety import restore_rng_state
 
     t = int(meta["timestep"])
-    cls = _agent_class(paths.run.arm)
+    cls = agent_class(paths.run.arm)
     model = cls.load(paths.at(t, ".zip"), env=env, device="cpu", force_reset=False, custom_objects=overrides or None)
     model.load_replay_buffer(paths.at(t, ".pkl"))
     model.buffer_size = model.replay_buffer.buffer_size  # a forked run may have an enlarged buffer
