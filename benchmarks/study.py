@@ -7,7 +7,7 @@ commit, checkpointed after every evaluation, resumed with one command, reported 
     python -m benchmarks.study resume --study hopper --jobs 1 --runs sac_0   # a lane for some runs only
     python -m benchmarks.study status --study hopper            # steps, last evaluations, s per 1k, time left
     python -m benchmarks.study stop   --study hopper            # stop the lanes (resumable at once)
-    python -m benchmarks.study pack   --study hopper            # unfinished POMP/MAAC checkpoints -> results/resume/
+    python -m benchmarks.study pack   --study hopper            # unfinished POMP/MAAC/CrossQ runs -> results/resume/
     python -m benchmarks.study report --study hopper            # PNG, table every 10k steps, wall cost
     python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # one run, foreground
     python -m benchmarks.study fork --study hopper_sac_long --from-study hopper --from-run sac_0   # go on longer
@@ -82,6 +82,9 @@ ARMS = ("pomp", "maac", "sac", "crossq", "pomp-nobonus")
 POMP_ARMS: dict[str, dict[str, Any] | None] = {"pomp": {}, "maac": None, "pomp-nobonus": {"entropy_bonus": "never"}}
 #: The arms evaluated with their planner too.
 PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)
+#: The arms whose unfinished runs ``pack`` keeps: those too expensive to re-run from their seed (a CrossQ step
+#: costs about 30 SAC steps).
+PACKED_ARMS = (*POMP_ARMS, "crossq")
 # Every arm's replay buffer holds the paper's whole budget (no run here is longer), so no buffer ever
 # wraps and the pickled checkpoint holds no empty capacity. The zoo's 1M default never wraps either.
 BUFFER_SIZE = 100_000
@@ -626,13 +629,12 @@ def packs_dir(results: Path = RESULTS) -> Path:
     return results / "resume"
 
 
-def pack(
-    study: Study, results: Path = RESULTS, checkpoints: Path | None = None, arms: tuple = tuple(POMP_ARMS)
-) -> None:
+def pack(study: Study, results: Path = RESULTS, checkpoints: Path | None = None, arms: tuple = PACKED_ARMS) -> None:
     """
     Copy the latest checkpoint set of every unfinished run of ``arms`` into ``results/resume/<stem>.tar.xz``
     (commit it with the CSVs before a session ends). Finished runs' packs are deleted: their CSV is the result.
-    Only the expensive arms are packed by default; a seeded SAC run is cheap to re-run and reproduces itself.
+    Only the expensive arms (:data:`PACKED_ARMS`) are packed by default; a seeded SAC run is cheap to re-run and
+    reproduces itself.
     """
     import tarfile
 

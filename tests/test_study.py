@@ -437,6 +437,36 @@ def test_pack_and_unpack_carry_an_unfinished_run_to_a_new_machine(runs, tmp_path
     assert not any(study.packs_dir(results).iterdir())
 
 
+def tiny_crossq(arm: str, env_id: str, env: Any, seed: int) -> Any:
+    from sb3_contrib import CrossQ
+
+    assert arm == "crossq"
+    kwargs = dict(learning_starts=100, batch_size=32, buffer_size=1000, policy_delay=3)
+    return CrossQ("MlpPolicy", env, seed=seed, device="cpu", policy_kwargs=dict(net_arch=[32, 32]), **kwargs)
+
+
+def test_pack_carries_a_crossq_run_to_a_new_machine(tmp_path):
+    """CrossQ (about 30 SAC steps per step) is packed too, and its packed run resumes to the uninterrupted one."""
+    protocol = dict(eval_freq=100, planner_eval_freq=200, snapshot_freq=0, n_eval=1, make=tiny_crossq)
+    straight, interrupted = (dirs(tmp_path / name) for name in ("straight", "interrupted"))
+    study.run(ENV, study.RunSpec("crossq", 0, 300), *straight, **protocol)
+    study.run(ENV, study.RunSpec("crossq", 0, 200), *interrupted, **protocol)
+    mini = study.Study("mini", ENV, (study.RunSpec("crossq", 0, 300),))
+    study.pack(mini, *interrupted)
+    assert [p.name for p in study.packs_dir(interrupted[0]).iterdir()] == [f"{ENV}_crossq_0.tar.xz"]
+    shutil.rmtree(interrupted[1])  # a new machine: only the tracked files
+    study.unpack(mini, *interrupted)
+    study.run(ENV, mini.runs[0], *interrupted, **dict(protocol, make=None))  # make=None: it must resume
+    a_rows, b_rows = (read_rows(study.RunPaths(*d, ENV, mini.runs[0]).csv) for d in (straight, interrupted))
+    assert [int(r["timestep"]) for r in b_rows] == [100, 200, 300]
+    assert deterministic(b_rows) == deterministic(a_rows)
+    a, b = (
+        study.agent_class("crossq").load(study.RunPaths(*d, ENV, mini.runs[0]).at(300, ".zip"))
+        for d in (straight, interrupted)
+    )
+    nested_equal(b.get_parameters(), a.get_parameters(), "parameters")  # networks, batch-renorm statistics, Adam
+
+
 def test_run_gives_the_pomp_arm_the_env_pomp_yml_configures(tmp_path):
     """Runs of the pomp arm train on the env ``hyperparams/pomp.yml`` configures for the task (or refuse)."""
     seen = {}
