@@ -66,6 +66,7 @@ import fcntl
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -720,7 +721,7 @@ def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] |
     if not todo:
         print(f"study {study.name}: every selected run is done (see `status`); no lane started")
         return
-    first = len(list(checkpoints.glob(f"lane_{study.name}_*.pid")))
+    first = len(lane_pid_files(study, checkpoints))
     for i in range(first, first + jobs):
         command = ["nice", "-n", "10", sys.executable, "-m", "benchmarks.study", "lane", "--study", study.name]
         command += ["--threads", str(threads), "--results", str(RESULTS), "--checkpoints", str(checkpoints)]
@@ -731,9 +732,15 @@ def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] |
         print(f"lane {i}: pid {proc.pid}, code at {tree} ({commit[:10]}), log {log.name}")
 
 
+def lane_pid_files(study: Study, checkpoints: Path) -> list[Path]:
+    """The pid files of ``study``'s lanes, ``lane_<study>_<i>.pid`` (not those of a study whose name extends it)."""
+    pattern = re.compile(rf"lane_{re.escape(study.name)}_[0-9]+\.pid")
+    return sorted(p for p in checkpoints.glob("lane_*.pid") if pattern.fullmatch(p.name))
+
+
 def stop(study: Study) -> None:
     """Stop the study's lanes and their runs (they resume from their last checkpoint)."""
-    for pid_file in default_checkpoints().glob(f"lane_{study.name}_*.pid"):
+    for pid_file in lane_pid_files(study, default_checkpoints()):
         pid = int(pid_file.read_text())
         try:
             os.killpg(pid, signal.SIGTERM)

@@ -533,6 +533,16 @@ def test_status(runs, tmp_path, capsys):
     assert from_csv["pomp_0"] == pomp
 
 
+def test_lane_pid_files_are_the_studys_own(tmp_path):
+    """``stop --study halfcheetah`` stops halfcheetah's lanes, not those of halfcheetah_nobonus beside them."""
+    for name in ("lane_halfcheetah_0.pid", "lane_halfcheetah_1.pid", "lane_halfcheetah_nobonus_0.pid", "x.pid"):
+        (tmp_path / name).write_text("1\n")
+    names = {key: [p.name for p in study.lane_pid_files(study.STUDIES[key], tmp_path)] for key in study.STUDIES}
+    assert names["halfcheetah"] == ["lane_halfcheetah_0.pid", "lane_halfcheetah_1.pid"]
+    assert names["halfcheetah_nobonus"] == ["lane_halfcheetah_nobonus_0.pid"]
+    assert names["hopper"] == []
+
+
 def test_lane_skips_done_held_and_unselected_runs(runs, tmp_path):
     """A lane starts no run that is done, held by another lane or not selected (it would write its log first)."""
     results, checkpoints = copy_of(runs["A"], tmp_path)
