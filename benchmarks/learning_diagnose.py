@@ -717,11 +717,11 @@ def gait_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> 
     over (past ``--flip-angle``; POMP and MAAC snapshots, planning with the study's D3P):
     ``<stem>_flip_rescue.csv``.
     """
-    from benchmarks.study import agent_class
+    from benchmarks.study import agent_class, arm_of
 
     gaits: list[dict[str, Any]] = []
     rescues: list[dict[str, Any]] = []
-    cls = agent_class(args.run.rsplit("_", 1)[0])
+    cls = agent_class(arm_of(args.run))
     leads = [int(k) for k in args.flip_rescue.split(",")] if args.flip_rescue else []
     for path, step in zip(paths, steps):
         agent = cls.load(path, device="cpu")
@@ -793,9 +793,9 @@ def write_flip_rescues(stem: Path, rescues: list[dict[str, Any]]) -> None:
 
 def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
     """A model-free run (SAC, CrossQ): only the critic's bias (:func:`critic_check`), per snapshot."""
-    from benchmarks.study import agent_class
+    from benchmarks.study import agent_class, arm_of
 
-    cls = agent_class(args.run.rsplit("_", 1)[0])
+    cls = agent_class(arm_of(args.run))
     rows: list[dict[str, Any]] = []
     gaits: list[dict[str, Any]] = []
     for path, step in zip(paths, steps):
@@ -904,7 +904,9 @@ def main() -> None:
     if args.gait_only:
         gait_only(args, steps, paths)
         return
-    if args.run.split("_")[0] in ("sac", "crossq"):
+    from benchmarks.study import arm_of
+
+    if arm_of(args.run) in ("sac", "crossq"):
         critic_only(args, steps, paths)
         return
     variant = PlannerVariant(args.terminal_action, args.horizon, args.entropy_bonus)

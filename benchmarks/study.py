@@ -107,6 +107,11 @@ class RunSpec:
         return f"{self.arm}_{self.tag}_{self.seed}" if self.tag else f"{self.arm}_{self.seed}"
 
 
+def arm_of(run: str) -> str:
+    """The arm of a run's :attr:`RunSpec.name` (``arm[_tag]_seed``; arm names have no underscore)."""
+    return run.split("_", 1)[0]
+
+
 @dataclass(frozen=True)
 class Study:
     """A task and its runs, in the order the lanes take them up."""

@@ -533,6 +533,13 @@ def test_status(runs, tmp_path, capsys):
     assert from_csv["pomp_0"] == pomp
 
 
+def test_arm_of_inverts_run_names():
+    """``arm_of`` reads the arm back from any run name, tagged and hyphenated arms included."""
+    specs = [spec for s in study.STUDIES.values() for spec in s.runs]
+    assert {spec.tag for spec in specs} >= {"", "long"} and "pomp-nobonus" in {spec.arm for spec in specs}
+    assert all(study.arm_of(spec.name) == spec.arm for spec in specs)
+
+
 def test_lane_pid_files_are_the_studys_own(tmp_path):
     """``stop --study halfcheetah`` stops halfcheetah's lanes, not those of halfcheetah_nobonus beside them."""
     for name in ("lane_halfcheetah_0.pid", "lane_halfcheetah_1.pid", "lane_halfcheetah_nobonus_0.pid", "x.pid"):
