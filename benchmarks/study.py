@@ -45,8 +45,11 @@ printed to the run's log and kept in its checkpoint meta (``compile_updates``: `
 Exact resume: training advances in ``learn()`` calls of ``eval_freq`` steps; between two calls the agent,
 its replay buffer, the RNG states and the training env's simulator state (:mod:`sb3_pomp.envstate`) are
 saved, so a run killed at any moment loses at most one evaluation interval and continues in a new process
-as if it had never stopped (POMP's model buffer is regenerated at the next refit, which is the step after
-every checkpoint with the default schedule: ``docs/reliability.md``).
+as if it had never stopped (POMP's model buffer, the last 4 refits' rollouts, is saved beside the checkpoint
+with ``save_model_buffer``). A packed checkpoint leaves the model buffer out (43 MB per run on Hopper at
+rollout length 1, too large to commit at every session's end): a run resumed from a pack regenerates it at its
+next refit and holds 1, 2, then 3 refits' rollouts instead of 4 for the 750 steps after that refit, so it is not
+bit for bit the uninterrupted run there (it is the same algorithm; each such resume is logged in the run's log).
 
 A study runs from the commit it was started on (a ``git worktree`` outside the repository, recreated from
 the recorded commit when missing), so code changed meanwhile does not change it. CSVs and the study's
@@ -78,9 +81,25 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = Path(os.environ.get("SB3_POMP_RESULTS", REPO / "benchmarks" / "results")).resolve()
 CSV_COLUMNS = ["algo", "seed", "timestep", "mean_return", "std_return", "wall_s", "decision", "eval_s"]
-ARMS = ("pomp", "maac", "sac", "crossq", "pomp-nobonus")
+ARMS = ("pomp", "maac", "sac", "crossq", "pomp-nobonus", "maac-mbpo", "maac-mbpo-ent1", "maac-mbpo-np20")
 #: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
-POMP_ARMS: dict[str, dict[str, Any] | None] = {"pomp": {}, "maac": None, "pomp-nobonus": {"entropy_bonus": "never"}}
+POMP_ARMS: dict[str, dict[str, Any] | None] = {
+    "pomp": {},
+    "maac": None,
+    "pomp-nobonus": {"entropy_bonus": "never"},
+    # Issue 31's A/B on the learner (MAAC: the planner off). The ``-mbpo`` arms run code with MBPO's model data
+    # (a refit keeps its first epoch on the new data; the model buffer is FIFO over 4 refits), which the plain
+    # ``pomp``/``maac`` runs of the first studies predate; their names keep those runs' files apart.
+    "maac-mbpo": None,
+    "maac-mbpo-ent1": None,
+    "maac-mbpo-np20": None,
+}
+#: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's target entropy (-1 on Hopper) and MBPO's
+#: 20 policy updates per env step.
+ARM_KWARGS: dict[str, dict[str, Any]] = {
+    "maac-mbpo-ent1": {"target_entropy": -1.0},
+    "maac-mbpo-np20": {"target_entropy": -1.0, "n_policy_updates": 20},
+}
 #: The arms evaluated with their planner too.
 PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)
 #: The arms whose unfinished runs ``pack`` keeps: those too expensive to re-run from their seed (a CrossQ step
@@ -153,6 +172,15 @@ STUDIES = {
         tuple(RunSpec("pomp-nobonus", seed, _STEPS["pomp"]) for seed in _SEEDS["pomp"]),  # as the pomp arm's
         compile_updates="auto",
     ),
+    # Issue 31's A/B on the shared learner, on Hopper with the planner off: MBPO's model data (maac-mbpo), plus
+    # MBPO's target entropy -1 (maac-mbpo-ent1); the hopper study's maac seeds 0-1 are the control. Seed 0 of both
+    # arms first, side by side, then seed 1.
+    "hopper_ab": Study(
+        "hopper_ab",
+        "Hopper-v5",
+        tuple(RunSpec(arm, seed, 20_000) for seed in (0, 1) for arm in ("maac-mbpo", "maac-mbpo-ent1")),
+        compile_updates="auto",
+    ),
 }
 
 
@@ -213,7 +241,7 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BU
     if arm in POMP_ARMS:
         from sb3_pomp import POMP
 
-        kwargs = {**pomp_hyperparams(env_id), **overrides}
+        kwargs = {**pomp_hyperparams(env_id), **ARM_KWARGS.get(arm, {}), **overrides}
         planner_change = POMP_ARMS[arm]
         if planner_change is None:
             kwargs["planner"], kwargs["planner_kwargs"] = None, None
@@ -416,12 +444,14 @@ def _save_checkpoint(model: Any, env: Any, paths: RunPaths, meta: dict[str, Any]
     t = int(meta["timestep"])
     model.save(paths.at(t, ".zip"))
     model.save_replay_buffer(paths.at(t, ".pkl"))
+    if hasattr(model, "save_model_buffer"):  # POMP's model rollouts: an exact resume between refits
+        model.save_model_buffer(paths.at(t, MODEL_BUFFER_SUFFIX))
     extra = {"rng": rng, "env": capture_env_state(env)}
     _atomic_write_bytes(paths.at(t, ".state.pkl"), pickle.dumps(extra))
     previous = read_meta(paths)
     _atomic_write_bytes(paths.meta, (json.dumps(meta, indent=1) + "\n").encode())
     if previous is not None and int(previous["timestep"]) != t:
-        for suffix in (".zip", ".pkl", ".state.pkl"):
+        for suffix in (".zip", ".pkl", ".state.pkl", MODEL_BUFFER_SUFFIX):
             paths.at(int(previous["timestep"]), suffix).unlink(missing_ok=True)
 
 
@@ -435,10 +465,25 @@ def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any, overrides:
     model = cls.load(paths.at(t, ".zip"), env=env, device="cpu", force_reset=False, custom_objects=overrides or None)
     model.load_replay_buffer(paths.at(t, ".pkl"))
     model.buffer_size = model.replay_buffer.buffer_size  # a forked run may have an enlarged buffer
+    model_buffer = paths.at(t, MODEL_BUFFER_SUFFIX)
+    if model_buffer.exists():
+        model.load_model_buffer(model_buffer)
+    elif hasattr(model, "load_model_buffer"):
+        print(
+            f"note: {model_buffer.name} is missing (a packed checkpoint, or one older than the file): the model "
+            "buffer is regenerated at the next training step and holds fewer refits' rollouts than an "
+            "uninterrupted run's until model_buffer_retain refits have refilled it",
+            flush=True,
+        )
     extra = pickle.loads(paths.at(t, ".state.pkl").read_bytes())
     restore_env_state(model.get_env(), extra["env"])
     restore_rng_state(extra["rng"], model.action_space)
     return model
+
+
+#: A POMP checkpoint's model buffer (``save_model_buffer``): in the local checkpoints, not in the packs (it is
+#: ``retain`` refits x ``rollout_batch_size`` x length transitions, 43 MB on Hopper at length 1).
+MODEL_BUFFER_SUFFIX = ".model_buffer.pt"
 
 
 def _agent_args(spec: RunSpec, env_id: str, env: Any) -> dict[str, Any]:

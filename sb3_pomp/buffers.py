@@ -57,27 +57,46 @@ class TransitionBatch(NamedTuple):
 
 class ModelReplayBuffer:
     """
-    FIFO ring buffer of model-generated transitions, stored as torch tensors on ``device``.
+    First-in first-out buffer of model-generated transitions (POMP's ``D_model``), stored as torch tensors on
+    ``device`` in a ring of ``capacity`` transitions.
+
+    With ``retain``, the buffer keeps the rollouts of the last ``retain`` refits, as MBPO's model pool keeps one
+    epoch of rollouts (four refits at 250 steps): :meth:`begin_refit` opens a new refit's block and drops the oldest
+    block once ``retain`` are held. Without it the buffer keeps the last ``capacity`` transitions. Either way a
+    block larger than the ring loses its oldest transitions first.
 
     Storage is allocated on the first :meth:`add`, so loading an agent for inference never allocates it.
-    It is not saved by ``save``/``save_replay_buffer``: a loaded or resumed agent regenerates it from the
-    restored dynamics model at its next training step (see ``docs/reliability.md``).
+    It is not saved by ``save``/``save_replay_buffer``: a loaded agent regenerates it from the restored dynamics
+    model at its next training step, unless :meth:`state_dict` was saved and is loaded back (an exact resume,
+    see ``docs/reliability.md``).
 
     :param capacity: Maximum number of transitions kept.
     :param obs_dim: Observation size.
     :param action_dim: Action size.
     :param device: Where the tensors live.
+    :param retain: How many refits' blocks are kept (``None``: only ``capacity`` bounds the buffer).
     """
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, device: th.device | str = "cpu") -> None:
+    def __init__(
+        self,
+        capacity: int,
+        obs_dim: int,
+        action_dim: int,
+        device: th.device | str = "cpu",
+        retain: int | None = None,
+    ) -> None:
         if capacity <= 0:
             raise ValueError(f"Model buffer capacity must be positive, got {capacity}.")
+        if retain is not None and int(retain) < 1:
+            raise ValueError(f"Model buffer retain must be >= 1 refit or None, got {retain}.")
         self.capacity = int(capacity)
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.device = th.device(device)
+        self.retain = None if retain is None else int(retain)
         self.pos = 0
-        self.full = False
+        #: Transitions held per block, oldest first (the valid window ends at ``pos``).
+        self.blocks: list[int] = []
         self._storage: TransitionBatch | None = None
 
     def _allocate(self) -> TransitionBatch:
@@ -92,16 +111,29 @@ class ModelReplayBuffer:
 
     def size(self) -> int:
         """Number of transitions currently stored."""
-        return self.capacity if self.full else self.pos
+        return sum(self.blocks)
+
+    @property
+    def n_blocks(self) -> int:
+        """Number of refits' blocks held (``begin_refit`` calls since the oldest kept one)."""
+        return len(self.blocks)
 
     def reset(self) -> None:
         """Forget every transition (storage is kept)."""
-        self.pos, self.full = 0, False
+        self.pos, self.blocks = 0, []
+
+    def begin_refit(self) -> None:
+        """Open the block of a new refit's rollouts; with ``retain``, the oldest block goes once ``retain`` are held."""
+        if self.retain is not None:
+            del self.blocks[: max(0, len(self.blocks) - self.retain + 1)]
+        self.blocks.append(0)
 
     def add(self, batch: TransitionBatch) -> None:
-        """Append a batch of transitions, overwriting the oldest ones when full."""
+        """Append a batch of transitions to the newest block, overwriting the oldest ones when the ring is full."""
         if self._storage is None:
             self._storage = self._allocate()
+        if not self.blocks:
+            self.blocks.append(0)
         n = batch.observations.shape[0]
         if n == 0:
             return
@@ -111,16 +143,49 @@ class ModelReplayBuffer:
         idx = (th.arange(n, device=self.device) + self.pos) % self.capacity
         for store, values in zip(self._storage, batch):
             store[idx] = values.to(self.device, store.dtype)
-        if self.pos + n >= self.capacity:
-            self.full = True
         self.pos = (self.pos + n) % self.capacity
+        self.blocks[-1] += n
+        excess = self.size() - self.capacity  # the ring overwrote the oldest transitions
+        while excess > 0:
+            dropped = min(excess, self.blocks[0])
+            self.blocks[0] -= dropped
+            excess -= dropped
+            if self.blocks[0] == 0 and len(self.blocks) > 1:
+                self.blocks.pop(0)
+
+    def _window(self, offsets: th.Tensor) -> th.Tensor:
+        """Ring indices of positions ``offsets`` (0 = oldest) in the valid window."""
+        return (offsets + (self.pos - self.size())) % self.capacity
 
     def sample(self, n: int) -> TransitionBatch:
         """Uniformly sample ``n`` transitions with replacement (torch's global RNG, so seeding reproduces it)."""
         if self._storage is None or self.size() == 0:
             raise RuntimeError("The model buffer is empty: generate model rollouts before sampling from it.")
-        idx = th.randint(0, self.size(), (n,), device=self.device)
+        idx = self._window(th.randint(0, self.size(), (n,), device=self.device))
         return TransitionBatch(*(t[idx] for t in self._storage))
+
+    def state_dict(self) -> dict:
+        """The held transitions (oldest first, on the CPU) and their blocks: what :meth:`load_state_dict` restores."""
+        size = self.size()
+        held = None
+        if self._storage is not None and size:
+            idx = self._window(th.arange(size, device=self.device))
+            held = TransitionBatch(*(t[idx].cpu() for t in self._storage))._asdict()
+        return {"capacity": self.capacity, "retain": self.retain, "blocks": list(self.blocks), "transitions": held}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`'s contents (the capacity and retain must match this buffer's)."""
+        if (int(state["capacity"]), state["retain"]) != (self.capacity, self.retain):
+            raise ValueError(
+                f"This model buffer state was saved with capacity {state['capacity']} and retain {state['retain']}, "
+                f"but the buffer has {self.capacity} and {self.retain}: build the agent with the same "
+                "model_buffer_retain / model_buffer_size / rollout settings, or skip loading the model buffer "
+                "(it is regenerated at the next training step)."
+            )
+        self.reset()
+        if state["transitions"] is not None:
+            self.add(TransitionBatch(**state["transitions"]))
+        self.blocks = [int(b) for b in state["blocks"]]
 
 
 class RealBufferView:

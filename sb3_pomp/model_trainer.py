@@ -5,10 +5,11 @@ split of mbrl-lib): the model predicts, the :class:`EnsembleTrainer` owns the op
 Paper / authors' code facts matched here (see ``docs/design.md``): Gaussian NLL with a penalty on the learned
 log-variance bounds, per-layer weight decay (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4), Adam with lr 1e-3, batch
 256, inputs and targets standardised with statistics refit at each retrain, 20% holdout capped at 5000, MBPO
-early stopping (stop after 5 epochs without a >1% relative holdout improvement of any member, restore each
-member's best snapshot) and elites chosen by holdout MSE. Optionally (``steps_per_fit``, our departure, see
-``docs/design.md``) a refit of a fitted model takes a fixed number of gradient steps on minibatches drawn from the
-whole buffer, so that its cost does not grow with the buffer.
+early stopping (every member's best starts at infinity at each refit, so the first epoch on new data is always
+kept; a snapshot is replaced on a >1% relative holdout-MSE improvement; stop after more than 5 epochs without one
+in any member; restore each member's best snapshot) and elites chosen by holdout MSE. Optionally
+(``steps_per_fit``, our departure, see ``docs/design.md``) a refit of a fitted model takes a fixed number of
+gradient steps on minibatches drawn from the whole buffer, so that its cost does not grow with the buffer.
 """
 
 from __future__ import annotations
@@ -114,8 +115,9 @@ class EnsembleTrainer:
     :param batch_size: Minibatch size.
     :param holdout_ratio: Fraction of the data kept out for early stopping and elite selection.
     :param max_holdout: Cap on the holdout size (MBPO: 5000).
-    :param max_epochs_since_update: Early stopping patience in epochs (MBPO: 5).
-    :param improvement_threshold: Relative holdout improvement that counts as progress (MBPO: 1%).
+    :param max_epochs_since_update: Early stopping patience: MBPO's rule stops after more than this many epochs in
+        a row without progress (MBPO: 5), the flat rule after this many holdout checks.
+    :param improvement_threshold: Relative holdout-MSE improvement that counts as progress (MBPO: 1%).
     :param max_epochs: Hard cap on epochs per fit (``None``: no cap).
     :param steps_per_fit: A fixed budget of gradient steps for every fit of an already fitted model, instead of
         MBPO's epochs over the whole data: each step trains every member on its own minibatch drawn uniformly
@@ -419,15 +421,28 @@ class EnsembleTrainer:
         flat: bool = False,
     ) -> tuple[int, int, th.Tensor]:
         """
-        Train until MBPO's rule stops it (``max_epochs_since_update`` holdout checks without a relative
-        improvement of any member), or ``max_epochs`` / ``steps_per_fit`` run out, then restore each member's
-        best snapshot. The holdout is checked after every epoch, or every ``holdout_every`` steps (``flat``).
+        Train until the stopping rule fires or ``max_epochs`` / ``steps_per_fit`` run out, then restore each
+        member's best snapshot. The holdout is checked after every epoch, or every ``holdout_every`` steps
+        (``flat``).
+
+        MBPO's rule (epochs, ``bnn.py``'s ``train``): every member's best starts at infinity, so the first epoch on
+        the new data is always kept and a refit never returns to its pre-refit weights; a member's snapshot is
+        replaced when its holdout MSE improves by more than ``improvement_threshold`` relative to its snapshot;
+        the fit stops when more than ``max_epochs_since_update`` epochs in a row improved no member.
+
+        The flat rule (``steps_per_fit``): a member's best starts at its holdout NLL before the refit and every
+        improvement is kept (a small budget's gains, each below the threshold, would otherwise be lost), so a
+        member whose budget brought nothing keeps its weights; ``max_epochs_since_update`` checks without a
+        threshold improvement stop it.
 
         :return: The number of rounds (epochs, or holdout checks when ``flat``), of gradient steps and the last
             round's training loss (with the weight decay term).
         """
-        best_loss, _ = self.holdout_errors(split.hold_in, split.hold_tg)
-        best_loss = th.where(th.isfinite(best_loss), best_loss, th.full_like(best_loss, float("inf")))
+        if flat:
+            best_loss, _ = self.holdout_errors(split.hold_in, split.hold_tg)
+            best_loss = th.where(th.isfinite(best_loss), best_loss, th.full_like(best_loss, float("inf")))
+        else:
+            best_loss = th.full((self.ensemble.n_members,), float("inf"), device=split.train_in.device)
         best = self._snapshot()
         epochs_since_update, n_rounds, n_steps, any_improved = 0, 0, 0, False
         train_loss = th.full((), float("nan"), device=split.train_in.device)
@@ -435,17 +450,17 @@ class EnsembleTrainer:
             train_loss = round_.loss + self.weight_decay_loss()
             n_rounds += 1
             n_steps += round_.n_steps
-            hold_loss, hold_round_mse = self.holdout_errors(split.hold_in, split.hold_tg)
+            hold_nll, hold_round_mse = self.holdout_errors(split.hold_in, split.hold_tg)
             if epoch_callback is not None:
                 epoch_callback(n_rounds, float(hold_round_mse.mean()))
-            if not bool(th.isfinite(hold_loss).all()):
+            if not bool(th.isfinite(hold_nll).all() and th.isfinite(hold_round_mse).all()):
                 self._recover_from_nonfinite(n_rounds, any_improved, best, optimizer_before, info)
                 break
+            hold_loss = hold_nll if flat else hold_round_mse
             gain = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8)
-            progress = gain > self.improvement_threshold  # MBPO's test, for the patience
-            # MBPO keeps a snapshot only on progress; a flat refit keeps every improvement, or a small budget's gains
-            # (each below the threshold) would be rolled back at every refit and the model would never learn on.
-            keep = gain > 0 if flat else progress
+            # MBPO's test, for the patience; against a best of infinity (MBPO's 1e10) every finite loss is progress.
+            progress = (gain > self.improvement_threshold) | th.isinf(best_loss)
+            keep = (gain > 0) | th.isinf(best_loss) if flat else progress
             if bool(keep.any()):
                 any_improved = True
                 best_loss = th.where(keep, hold_loss, best_loss)
@@ -454,7 +469,8 @@ class EnsembleTrainer:
                 epochs_since_update = 0
             else:
                 epochs_since_update += 1
-            if epochs_since_update >= self.max_epochs_since_update:
+            # MBPO stops after more than max_epochs_since_update epochs without progress; the flat rule at as many.
+            if epochs_since_update > self.max_epochs_since_update - int(flat):
                 break
         self._restore_per_member(best)
         return n_rounds, n_steps, train_loss

@@ -252,17 +252,15 @@ def test_flat_refit_arguments_are_checked():
 
 
 def test_flat_refit_keeps_improvements_below_mbpos_threshold():
-    """MBPO keeps a snapshot only on a >threshold gain, so a short fit of a converged model changes nothing; a
-    flat refit keeps every gain, so many small refits add up."""
+    """A flat refit starts from the pre-refit holdout loss and keeps every gain, even those below MBPO's
+    threshold, so many small refits add up (MBPO's rule instead always keeps a refit's first epoch:
+    tests/test_model_data.py)."""
     th.manual_seed(0)
     model = ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(16,))
     obs, act, rew, next_obs, _ = _toy_data(800, noise=0.05)
     EnsembleTrainer(model, max_epochs=3).fit(obs, act, rew, next_obs)
     before = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("hidden")}
     strict = dict(improvement_threshold=10.0, max_epochs_since_update=99)  # no gain is ever "progress"
-    EnsembleTrainer(model, max_epochs=2, **strict).fit(obs, act, rew, next_obs)
-    for k, v in before.items():
-        th.testing.assert_close(model.state_dict()[k], v, rtol=0, atol=0)  # MBPO's rule rolled back to the start
     flat = EnsembleTrainer(model, steps_per_fit=40, holdout_every=20, **strict)
     first = flat.fit(obs, act, rew, next_obs, generator=th.Generator().manual_seed(1))
     for _ in range(3):

@@ -96,6 +96,7 @@ def _uninterrupted_and_checkpointed(tmp_path, kwargs, n_first, n_second):
     first.learn(n_first)
     first.save(tmp_path / "agent.zip")
     first.save_replay_buffer(tmp_path / "replay.pkl")
+    first.save_model_buffer(tmp_path / "model_buffer.pt")
     return single, first.get_env()
 
 
@@ -109,7 +110,9 @@ def test_resume_is_exact_at_a_model_refit(tmp_path):
     loaded.save(tmp_path / "again.zip")  # nor does saving again before training
     resumed = POMP.load(tmp_path / "again.zip", env=env, force_reset=False, device="cpu")
     resumed.load_replay_buffer(tmp_path / "replay.pkl")
-    assert resumed.model_buffer.size() == 0  # not saved: regenerated at the next train()
+    assert resumed.model_buffer.size() == 0  # not in the zip: the earlier refits' rollouts are in their own file
+    resumed.load_model_buffer(tmp_path / "model_buffer.pt")
+    assert resumed.model_buffer.n_blocks == 1  # the rollouts of the refit at step 101, kept beside 151's
     resumed.learn(n_second, reset_num_timesteps=False)
 
     assert counters(resumed) == counters(single)
@@ -120,11 +123,12 @@ def test_resume_is_exact_at_a_model_refit(tmp_path):
 
 def test_resume_between_refits_diverges_within_the_adam_bound(tmp_path):
     """
-    Resuming between refits cannot be exact: the single run's model buffer holds the rollouts generated at the
-    last refit (step 151, with the actor of that time), the resumed run regenerates it at step 171 with the
-    current actor, so critic batches differ from there on. What stays identical is the schedule and the
-    ensemble (not refit before 201); actor, critic, target and temperature can differ by at most what two
-    runs of K Adam steps each can move a weight apart: 2 K lr (1 - b1) / sqrt((1 - b2)(1 - b1^2 / b2)).
+    Resuming between refits without the model buffer's file cannot be exact: the single run's model buffer holds
+    the rollouts generated at the last refits (steps 101 and 151, with the actors of that time), the resumed run
+    regenerates it at step 171 with the current actor, so critic batches differ from there on. What stays
+    identical is the schedule and the ensemble (not refit before 201); actor, critic, target and temperature can
+    differ by at most what two runs of K Adam steps each can move a weight apart:
+    2 K lr (1 - b1) / sqrt((1 - b2)(1 - b1^2 / b2)).
     """
     n_first, n_second = 170, 30
     kwargs = dict(TINY, planner=None, device="cpu")
@@ -146,6 +150,20 @@ def test_resume_between_refits_diverges_within_the_adam_bound(tmp_path):
     bound = 2 * n_steps * single.learning_rate * step_bound
     moved = [(a[k] - b[k]).abs().max().item() for k in a if k.startswith(("policy.actor", "policy.critic", "log_ent"))]
     assert 0 < max(moved) <= bound
+
+
+def test_resume_between_refits_is_exact_with_the_model_buffer(tmp_path):
+    """With ``save_model_buffer``/``load_model_buffer`` a resume between refits is exact too, bit for bit."""
+    n_first, n_second = 170, 60  # refits at 101 and 151 before, 201 after
+    kwargs = dict(TINY, planner=None, device="cpu")
+    single, env = _uninterrupted_and_checkpointed(tmp_path, kwargs, n_first, n_second)
+    resumed = POMP.load(tmp_path / "agent.zip", env=env, force_reset=False, device="cpu")
+    resumed.load_replay_buffer(tmp_path / "replay.pkl")
+    resumed.load_model_buffer(tmp_path / "model_buffer.pt")
+    resumed.learn(n_second, reset_num_timesteps=False)
+    assert counters(resumed) == counters(single)
+    assert_same(agent_state(resumed), agent_state(single))
+    assert resumed.model_buffer.state_dict()["blocks"] == single.model_buffer.state_dict()["blocks"] == [200] * 3
 
 
 class RecordingCheckpoint(CheckpointCallback):

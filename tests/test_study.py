@@ -377,16 +377,15 @@ def test_run_files(runs, arm):
             compiled = meta["compile_updates"]
             assert compiled[0] == [0, "eager"] and len(compiled) == (1 if root == runs["A"] else 2)
         assert [{k: str(v) for k, v in row.items()} for row in meta["rows"]] == rows  # the CSV matches the checkpoint
+        files = (".zip", ".pkl", ".state.pkl") + ((study.MODEL_BUFFER_SUFFIX,) if arm == "pomp" else ())
         assert checkpoint_files(paths.checkpoints, arm) == sorted(
-            [paths.meta.name] + [paths.at(steps, s).name for s in (".zip", ".pkl", ".state.pkl")]
+            [paths.meta.name] + [paths.at(steps, s).name for s in files]
         )  # older checkpoints deleted
         snapshots = sorted(int(p.name.split("_")[-2]) for p in paths.checkpoints.glob(f"{paths.stem}_*_steps.zip"))
         assert snapshots == [t for t in evals if t % snapshot_freq == 0]
         assert not list(paths.checkpoints.glob("*.tmp")) and not list(paths.results.glob("*.tmp"))
     b = paths_of(runs["B"], arm)
-    assert runs["stopped"][arm] == sorted(
-        [b.meta.name] + [b.at(stop_at, s).name for s in (".zip", ".pkl", ".state.pkl")]
-    )
+    assert runs["stopped"][arm] == sorted([b.meta.name] + [b.at(stop_at, s).name for s in files])
     snapshot = (SAC if arm == "sac" else POMP).load(b.snapshot(snapshots[0]), device="cpu")
     assert snapshot.num_timesteps == snapshots[0]
 
@@ -428,7 +427,10 @@ def test_pack_and_unpack_carry_an_unfinished_run_to_a_new_machine(runs, tmp_path
     assert packed == [f"{ENV}_pomp_0.tar.xz"]  # the cheap SAC arm is not packed
     shutil.rmtree(checkpoints)
     study.unpack(mini, results, checkpoints)
-    assert checkpoint_files(checkpoints, "pomp") == checkpoint_files(dirs(runs["A"])[1], "pomp")
+    local = checkpoint_files(dirs(runs["A"])[1], "pomp")
+    # Every checkpoint file but the model buffer (43 MB per run on Hopper), which a resumed run regenerates.
+    assert [f for f in local if f.endswith(study.MODEL_BUFFER_SUFFIX)] == [f"{ENV}_pomp_0_resume_300.model_buffer.pt"]
+    assert checkpoint_files(checkpoints, "pomp") == [f for f in local if not f.endswith(study.MODEL_BUFFER_SUFFIX)]
     study.unpack(mini, results, checkpoints)  # the local checkpoint is as new: nothing to do
     protocol = dict(CASES["pomp"][3], n_eval=1, n_planner_eval=1, make=no_new_agent)
     study.run(ENV, mini.runs[0], results, checkpoints, **protocol)

@@ -204,7 +204,8 @@ class ModelData(OffPolicyAlgorithm):
     @th.no_grad()
     def generate_model_rollouts(self) -> int:
         """
-        Branched rollouts from real states into the model buffer (Algorithm 2, line 10).
+        Branched rollouts from real states into the model buffer (Algorithm 2, line 10), as one new refit's
+        block of it (the oldest block goes once ``model_buffer_retain`` are held, as in MBPO's model pool).
 
         ``rollout_batch_size`` real start states, each rolled for the scheduled length through a random elite
         (sampled from its Gaussian) with actions from the current stochastic policy. Rollouts that terminate
@@ -216,6 +217,7 @@ class ModelData(OffPolicyAlgorithm):
         length = rollout_length_at(self.rollout_length, self._agent_timesteps)
         starts = self._real_view().sample(int(self.rollout_batch_size)).observations
         normalization = self._normalization()
+        self.model_buffer.begin_refit()
 
         def policy(obs: th.Tensor) -> th.Tensor:
             return self.actor.action_log_prob(normalize_obs(normalization, obs))[0]

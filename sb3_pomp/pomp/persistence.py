@@ -33,6 +33,7 @@ class POMPPersistence(OffPolicyAlgorithm):
     * ``get_parameters`` holds floating-point tensors only; the integer state (the ensemble's elites, batch-norm
       counters) travels in the zip's data.
     * ``save_replay_buffer``/``load_replay_buffer``: atomic, and checked against the agent's spaces.
+    * ``save_model_buffer``/``load_model_buffer``: the model rollouts, for an exact resume between refits.
     """
 
     def _excluded_save_params(self) -> list[str]:
@@ -167,6 +168,25 @@ class POMPPersistence(OffPolicyAlgorithm):
             buffer.timeouts = np.zeros_like(buffer.dones)
         buffer.device = self.device
         self.replay_buffer = buffer
+
+    def save_model_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """
+        Save the model buffer (the retained refits' model rollouts, ``D_model``) atomically, so that a resumed
+        run samples the same critic batches as an uninterrupted one (``load_model_buffer``). Optional: without it
+        a loaded agent regenerates the buffer from its restored model at its next training step, holding one
+        refit's rollouts until ``model_buffer_retain`` refits have refilled it (docs/reliability.md).
+        """
+        atomic_write(path, "pt", lambda file: th.save(self.model_buffer.state_dict(), file))
+
+    def load_model_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Restore a model buffer written by ``save_model_buffer`` (a ``ValueError`` for one of other settings)."""
+        try:
+            state = th.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise
+        except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError) as e:
+            raise ValueError(f"POMP.load_model_buffer: could not read {path} (truncated or corrupted?): {e!r}") from e
+        self.model_buffer.load_state_dict(state)
 
     @classmethod
     def load(  # type: ignore[override]

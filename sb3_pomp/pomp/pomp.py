@@ -119,9 +119,10 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         :class:`~sb3_pomp.model_trainer.EnsembleTrainer` (split by name).
     :param rollout_batch_size: Number of branched model rollouts started at each refit (100k).
     :param rollout_length: Constant rollout length or ``(start_timestep, end_timestep, min_len, max_len)``.
-    :param model_buffer_retain: How many refits' worth of rollouts the model buffer keeps (4 = one MBPO
-        epoch of 1000 steps at ``model_train_freq=250``).
-    :param model_buffer_size: Explicit model buffer capacity (overrides ``model_buffer_retain``).
+    :param model_buffer_retain: How many refits' rollouts the model buffer keeps, first in first out (4 = MBPO's
+        one epoch of 1000 steps at ``model_train_freq=250``).
+    :param model_buffer_size: Explicit model buffer capacity in transitions (overrides ``model_buffer_retain``:
+        the buffer then keeps the last ``model_buffer_size`` transitions).
     :param termination_fn: ``(obs, act, next_obs) -> bool`` tensor function for model rollouts; ``None``
         looks one up for known envs and warns (assuming no termination) for unknown ones.
     :param planner: Decision-time planner name (``"d3p"``, the default, ``"cem"``, ``"mppi"``, ``"gradient"``,
@@ -317,7 +318,9 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         capacity = model_buffer_capacity(
             self.rollout_batch_size, self.rollout_length, self.model_buffer_retain, self.model_buffer_size
         )
-        self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device)
+        # FIFO over the last model_buffer_retain refits (MBPO's model pool); an explicit size bounds transitions only.
+        retain = None if self.model_buffer_size is not None else int(self.model_buffer_retain)
+        self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device, retain=retain)
         if self.termination_fn is None and self.env is not None:
             self.termination_fn = termination_fn_for_agent(self.env)
         scope = compile_scope(self.compile_updates)
@@ -434,10 +437,9 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         normalization = self._normalization()  # fixed during one call: the env does not step meanwhile
         if self._model_fit_due():
             self.train_dynamics()
-            self.model_buffer.reset()
-            self.generate_model_rollouts()
+            self.generate_model_rollouts()  # a new refit's block; the oldest goes beyond model_buffer_retain
         elif self.model_buffer.size() == 0:
-            # E.g. right after load(): the model buffer is not saved, regenerate it from the restored model.
+            # E.g. right after load() without load_model_buffer(): regenerate it from the restored model.
             self.generate_model_rollouts()
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
