@@ -898,6 +898,14 @@ def report(study: Study, results: Path = RESULTS) -> Path:
     comparisons.to_csv(results / f"learning_{study.env_id}_comparisons.csv", index=False, float_format="%.1f")
     print("\nissue 11's comparisons (means over seeds at each evaluation both arms have)")
     print(comparisons.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+    windows = window_table(df)
+    windows.to_csv(results / f"learning_{study.env_id}_windows.csv", index=False, float_format="%.1f")
+    print("\nmeans over windows of evaluations: each seed's mean over the window, then mean and spread over seeds")
+    print(windows.drop(columns="per_seed").to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+    paired = paired_table(df)
+    paired.to_csv(results / f"learning_{study.env_id}_paired.csv", index=False, float_format="%.1f")
+    print("\npaired window means: the seeds both arms have, over the evaluations both have")
+    print(paired.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
     cost = _cost_table(df)
     cost.to_csv(results / f"learning_{study.env_id}_cost.csv", float_format="%.1f")
     print("\ntraining seconds per 1000 env steps (all-in: refits, rollouts, in-loop planning), per 10k segment")
@@ -954,6 +962,115 @@ def comparison_table(df: Any) -> Any:
                 seeds_at_last=f"{int(a.loc[last, 'count'])}/{int(b.loc[last, 'count'])}",
             )
         )
+    return pd.DataFrame(rows)
+
+
+#: Windows of evaluations ``(first, last)`` env steps whose means the report gives (issue 34): single evaluations
+#: swing by 300-1000 on Hopper, so arms are compared on the last 10 evaluations of a 20k and of a 30k budget.
+WINDOWS = ((11_000, 20_000), (21_000, 30_000))
+
+#: The paired window comparisons of the report: (arm, decision) against (arm, decision), seed by seed.
+PAIRS = (
+    (("pomp", "policy"), ("maac", "policy")),
+    (("pomp", "planner"), ("maac", "policy")),
+    (("pomp", "policy"), ("sac", "policy")),
+    (("pomp", "policy"), ("crossq", "policy")),
+    (("maac", "policy"), ("crossq", "policy")),
+    (("pomp-nobonus", "policy"), ("pomp", "policy")),
+    (("pomp-nobonus", "planner"), ("pomp", "planner")),
+    # Issue 31's A/B on the learner: against today's MAAC (the control) and against each other.
+    (("maac-mbpo", "policy"), ("maac", "policy")),
+    (("maac-mbpo-ent1", "policy"), ("maac", "policy")),
+    (("maac-mbpo-ent1", "policy"), ("maac-mbpo", "policy")),
+    (("maac-mbpo-np20", "policy"), ("maac-mbpo-ent1", "policy")),
+)
+
+
+def _window_label(window: tuple[int, int]) -> str:
+    return f"{window[0] // 1000}k-{window[1] // 1000}k"
+
+
+def _seed_windows(df: Any, arm: tuple[str, str], window: tuple[int, int]) -> dict[int, Any]:
+    """Per seed of ``arm``, its evaluations (timestep -> mean return) inside ``window``, for the seeds that have
+    every evaluation step any seed of the arm has there (a run that has not reached the window's end is left out)."""
+    algo, decision = arm
+    inside = df[(df["algo"] == algo) & (df["decision"] == decision)]
+    inside = inside[(inside["timestep"] >= window[0]) & (inside["timestep"] <= window[1])]
+    if inside.empty:
+        return {}
+    steps = set(inside["timestep"].astype(int))
+    series = {int(seed): group.set_index("timestep")["mean_return"] for seed, group in inside.groupby("seed")}
+    return {seed: values for seed, values in series.items() if set(values.index.astype(int)) == steps}
+
+
+def window_table(df: Any, windows: tuple[tuple[int, int], ...] = WINDOWS) -> Any:
+    """
+    For every arm, decision and window: each complete seed's mean over the window's evaluations, then their mean,
+    standard deviation (over seeds, ddof 1), minimum and maximum; ``per_seed`` lists the seeds' means.
+    """
+    import pandas as pd
+
+    rows = []
+    arms = sorted({(str(a), str(d)) for a, d in zip(df["algo"], df["decision"])})
+    for window in windows:
+        for arm in arms:
+            seeds = _seed_windows(df, arm, window)
+            if not seeds:
+                continue
+            means = pd.Series({seed: float(values.mean()) for seed, values in sorted(seeds.items())})
+            rows.append(
+                dict(
+                    algo=arm[0],
+                    decision=arm[1],
+                    window=_window_label(window),
+                    evaluations=len(next(iter(seeds.values()))),
+                    seeds=len(means),
+                    mean=float(means.mean()),
+                    std=float(means.std(ddof=1)) if len(means) > 1 else float("nan"),
+                    min=float(means.min()),
+                    max=float(means.max()),
+                    per_seed="; ".join(f"{seed}: {value:.0f}" for seed, value in means.items()),
+                )
+            )
+    return pd.DataFrame(rows)
+
+
+def paired_table(df: Any, pairs: tuple = PAIRS, windows: tuple[tuple[int, int], ...] = WINDOWS) -> Any:
+    """
+    For each of :data:`PAIRS` and window: on the seeds both arms completed, each seed's window mean over the
+    evaluation steps both have, the mean over those seeds of either and of their difference (first - second),
+    the difference's standard deviation over seeds and on how many seeds the first is at least the second.
+    """
+    import numpy as np
+    import pandas as pd
+
+    rows = []
+    for first, second in pairs:
+        for window in windows:
+            a, b = _seed_windows(df, first, window), _seed_windows(df, second, window)
+            seeds = sorted(set(a) & set(b))
+            if not seeds:
+                continue
+            steps = sorted(set(a[seeds[0]].index) & set(b[seeds[0]].index))
+            if not steps:
+                continue
+            first_means = np.array([float(a[s].loc[steps].mean()) for s in seeds])
+            second_means = np.array([float(b[s].loc[steps].mean()) for s in seeds])
+            diff = first_means - second_means
+            rows.append(
+                dict(
+                    first=" ".join(first),
+                    second=" ".join(second),
+                    window=_window_label(window),
+                    seeds=",".join(str(s) for s in seeds),
+                    evaluations=len(steps),
+                    first_mean=float(first_means.mean()),
+                    second_mean=float(second_means.mean()),
+                    mean_difference=float(diff.mean()),
+                    difference_std=float(diff.std(ddof=1)) if len(seeds) > 1 else float("nan"),
+                    first_at_least_second=int((diff >= 0).sum()),
+                )
+            )
     return pd.DataFrame(rows)
 
 

@@ -156,7 +156,8 @@ class PlannedAgent:
         ``max_improvement``, ``budget``, ``compile``); ``horizon`` defaults to ``horizon``. For D3P the keys it
         does not set take the paper's settings (:data:`PLANNED_D3P_DEFAULTS`: 10 iterations x 64 step sizes x
         0.025 clip), not the constructor's faster default: on a fixed agent whose model may be off the policy's
-        data they are much safer (``docs/results.md``). A POMP agent's own planner settings come first (the
+        data the fast default lowered a strong policy's return, the paper's settings did not beyond noise
+        (``docs/results.md``). A POMP agent's own planner settings come first (the
         wrapper plans as its ``predict``). Pass ``dict(n_iterations=3, n_step_sizes=4,
         step_clip=0.25 / 3)`` for the fast settings, ``compile=True`` for 1.7-2.4x faster decisions.
     :param model_kwargs: :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` arguments for a fitted model

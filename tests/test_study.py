@@ -674,6 +674,52 @@ def test_report_takes_in_the_nobonus_arm_beside_pomp_and_maac(tmp_path):
     assert table.loc[(20_000, "pomp-nobonus", "planner"), "mean"] == pytest.approx(470.0)
 
 
+def test_report_window_means_and_paired_seeds(tmp_path):
+    """Known numbers: each seed's mean over a window of evaluations, the spread over seeds, and paired differences
+    on the seeds and evaluations both arms have (a run short of the window's end is left out of it)."""
+    results = tmp_path / "results"
+    results.mkdir()
+
+    def write(algo: str, seed: int, last: int, value: Any, planner: bool = False) -> None:
+        rows = []
+        for t in range(1000, last + 1, 1000):
+            row = dict(algo=algo, seed=seed, timestep=t, mean_return=value(t), std_return=1.0, wall_s=t / 100)
+            rows.append(dict(row, decision="policy", eval_s=0.5))
+            if planner and t % 5000 == 0:
+                rows.append(dict(row, mean_return=value(t) + 100, decision="planner", eval_s=3.0))
+        study.write_csv(results / f"learning_{ENV}_{algo}_{seed}.csv", rows)
+
+    for seed in (0, 1, 2):  # pomp: t / 10 + 100 * seed
+        write("pomp", seed, 30_000, lambda t, seed=seed: t / 10 + 100 * seed, planner=True)
+    write("maac", 0, 30_000, lambda t: t / 10 - 50)
+    write("maac", 1, 25_000, lambda t: t / 10 + 400)  # stopped at 25k: complete in 11k-20k only
+    study.report(study.Study("mini", ENV, ()), results)
+
+    windows = pd.read_csv(results / f"learning_{ENV}_windows.csv").set_index(["algo", "decision", "window"])
+    # pomp policy, 21k-30k: per seed mean of t/10 over 21k..30k = 2550, plus 0 / 100 / 200.
+    row = windows.loc[("pomp", "policy", "21k-30k")]
+    assert (row["evaluations"], row["seeds"]) == (10, 3)
+    assert (row["mean"], row["min"], row["max"]) == pytest.approx((2650.0, 2550.0, 2750.0))
+    assert row["std"] == pytest.approx(100.0) and row["per_seed"] == "0: 2550; 1: 2650; 2: 2750"
+    planner = windows.loc[("pomp", "planner", "11k-20k")]  # evaluations at 15k and 20k: 1750 + 100 + 100 * seed
+    assert (planner["evaluations"], planner["mean"]) == (2, pytest.approx(1950.0))
+    assert windows.loc[("maac", "policy", "21k-30k")]["seeds"] == 1  # seed 1 has no evaluation past 25k
+    assert windows.loc[("maac", "policy", "11k-20k")]["per_seed"] == "0: 1500; 1: 1950"
+
+    paired = pd.read_csv(results / f"learning_{ENV}_paired.csv").set_index(["first", "second", "window"])
+    early = paired.loc[("pomp policy", "maac policy", "11k-20k")]  # seeds 0 and 1: (1550 - 1500), (1650 - 1950)
+    assert (early["seeds"], early["evaluations"]) == ("0,1", 10)
+    assert (early["first_mean"], early["second_mean"]) == pytest.approx((1600.0, 1725.0))
+    assert early["mean_difference"] == pytest.approx(-125.0)
+    assert early["difference_std"] == pytest.approx(np.std([50.0, -300.0], ddof=1), abs=0.05)
+    assert early["first_at_least_second"] == 1
+    late = paired.loc[("pomp policy", "maac policy", "21k-30k")]  # seed 0 only
+    assert (str(late["seeds"]), late["mean_difference"], late["first_at_least_second"]) == ("0", 50.0, 1)
+    assert np.isnan(late["difference_std"])
+    vs_planner = paired.loc[("pomp planner", "maac policy", "21k-30k")]  # the planner's steps: 25k and 30k
+    assert (vs_planner["evaluations"], vs_planner["mean_difference"]) == (2, pytest.approx(2750 + 100 - 2700))
+
+
 def test_seconds_per_1k_uses_the_last_five_intervals():
     rows = [dict(timestep=t, wall_s=(t / 1000) ** 2) for t in range(1000, 10_001, 1000)]
     rows += [dict(timestep=t, wall_s=(t / 1000) ** 2, decision="planner") for t in (5000, 10_000)]  # same steps
@@ -738,6 +784,27 @@ def test_make_agent_builds_each_arm():
     assert study.make_agent("sac", ENV, env, 0, buffer_size=1234).replay_buffer.buffer_size == 1234  # tagged runs
     with pytest.raises(ValueError, match="unknown arm"):
         study.make_agent("ppo", ENV, env, 0)
+
+
+def test_the_learner_ab_arms_change_only_what_they_name():
+    """Issue 31's arms: maac-mbpo is maac (on code with MBPO's model data), -ent1 adds MBPO's target entropy -1,
+    -np20 also MBPO's 20 updates per env step."""
+    env = make_vec_env(ENV, n_envs=1, seed=0)
+    maac, mbpo, ent1, np20 = (
+        study.make_agent(arm, ENV, env, 0) for arm in ("maac", "maac-mbpo", "maac-mbpo-ent1", "maac-mbpo-np20")
+    )
+    assert all(m.planner is None and m.policy.planner is None for m in (mbpo, ent1, np20))
+    assert hyperparameters(mbpo) == hyperparameters(maac) and maac.target_entropy == -3.0
+    changed = {k: v for k, v in hyperparameters(ent1).items() if hyperparameters(maac).get(k) != v}
+    assert changed == {"target_entropy": -1.0}
+    changed = {k: v for k, v in hyperparameters(np20).items() if hyperparameters(maac).get(k) != v}
+    assert changed == {"target_entropy": -1.0, "n_policy_updates": 20}
+    assert [s.name for s in study.STUDIES["hopper_ab"].runs] == [
+        "maac-mbpo_0",
+        "maac-mbpo-ent1_0",
+        "maac-mbpo_1",
+        "maac-mbpo-ent1_1",
+    ]
 
 
 def test_sac_arm_does_not_import_rl_zoo3():
