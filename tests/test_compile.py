@@ -13,13 +13,26 @@ from settings import agent_state, assert_close_states, updates_from_one_state
 from sb3_pomp import POMP
 from sb3_pomp.pomp.compilation import CompiledLoss, CompiledUpdate
 from sb3_pomp.pomp.losses import maac_actor_loss, sac_critic_loss
+from sb3_pomp.termination import never_terminates
 
 
-def _tiny_run(tiny_pomp_config, compile_updates: bool | str) -> POMP:
+def _tiny_run(tiny_pomp_config, compile_updates: bool | str, **kwargs) -> POMP:
     """The seeded tiny Hopper run of this module (80 updates, a model fit at step 101)."""
-    model = POMP("MlpPolicy", "Hopper-v5", seed=4, compile_updates=compile_updates, **tiny_pomp_config())
+    model = POMP("MlpPolicy", "Hopper-v5", seed=4, compile_updates=compile_updates, **tiny_pomp_config(), **kwargs)
     model.learn(140)
     return model
+
+
+@pytest.fixture(scope="module")
+def no_termination_runs(tiny_pomp_config) -> tuple[POMP, POMP]:
+    """
+    The tiny run eager and with compile_updates="update", both without terminations. Over 80 updates a
+    model-predicted state that lies on Hopper's healthy-range boundary within float rounding terminates in one
+    run and not in the other (seen with this seed after issue 31's refit rule: 1.6e-4 apart in an Adam moment,
+    4.8e-7 without terminations), a discrete event, not rounding; one update with Hopper's rule is compared in
+    test_whole_update_is_one_graph_and_equals_the_eager_update.
+    """
+    return tuple(_tiny_run(tiny_pomp_config, mode, termination_fn=never_terminates) for mode in (False, "update"))
 
 
 @pytest.fixture(scope="module")
@@ -137,11 +150,12 @@ def test_whole_update_is_one_graph_and_equals_the_eager_update(whole_update_run)
     assert losses.actor_loss.item() != 0.0 and not th.equal(state["policy.actor.mu.weight"], model.actor.mu.weight)
 
 
-def test_whole_update_training_equals_eager_training(whole_update_run, eager_run):
+def test_whole_update_training_equals_eager_training(no_termination_runs):
     """80 updates and a model fit: every weight, target weight, temperature and optimiser moment as in eager mode."""
-    model, _, _ = whole_update_run
-    assert model._n_updates == eager_run._n_updates > 0
-    assert_close_states(agent_state(model), agent_state(eager_run), rtol=1e-4, atol=1e-6)
+    eager, model = no_termination_runs
+    assert isinstance(model._compiled_update, CompiledUpdate) and eager._compiled_update is None
+    assert model._n_updates == eager._n_updates > 0
+    assert_close_states(agent_state(model), agent_state(eager), rtol=1e-4, atol=1e-6)
 
 
 def test_whole_update_survives_save_load(whole_update_run, reloaded_whole_update):
