@@ -29,10 +29,12 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, AgentParts, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import ProbabilisticEnsemble
+from sb3_pomp.learned_termination import LearnedTermination, TerminationFitInfo, TerminationTrainer
 from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer, split_model_kwargs
 from sb3_pomp.planning import D3P_PAPER_SETTINGS, BasePlanner, PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.losses import min_q
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
+from sb3_pomp.termination import check_termination_fn
 
 logger = logging.getLogger(__name__)
 
@@ -180,9 +182,13 @@ class PlannedAgent:
         last action toward where the critic extrapolates off the policy's actions (it still sees ``dV/dx``).
     :param env: The env (or its id) the agent acts in: gives the termination function of the model
         rollouts. ``None``: the agent's env.
-    :param termination_fn: Explicit ``(obs, act, next_obs) -> bool`` function (overrides the lookup).
+    :param termination_fn: Explicit ``(obs, act, next_obs) -> bool`` function (overrides the lookup; checked on a
+        small batch); ``"learned"``: a :class:`~sb3_pomp.learned_termination.LearnedTermination` fitted with the
+        model on the transitions' terminations. ``None``: a POMP agent's own rule (written or learned), else the
+        env's written rule, else ``"learned"`` (logged).
     :param transitions: What to fit the model on when ``dynamics`` is ``None``: an SB3 ``ReplayBuffer`` or
-        ``(obs, actions, rewards, next_obs)`` arrays with actions in the agent's ``[-1, 1]`` space.
+        ``(obs, actions, rewards, next_obs)`` arrays with actions in the agent's ``[-1, 1]`` space
+        (``(obs, actions, rewards, next_obs, terminated)`` for a learned termination rule).
     :param n_transitions: Fit on the first ``n_transitions`` only.
     :param min_transitions: Refuse to fit on fewer valid transitions than this.
     :param progress_bar: Show the model fit's epochs with a progress bar.
@@ -203,8 +209,8 @@ class PlannedAgent:
         uncertainty_coef: float = 0.0,
         terminal_action: str = "plan",
         env: Any = None,
-        termination_fn: Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor] | None = None,
-        transitions: ReplayBuffer | tuple[Any, Any, Any, Any] | None = None,
+        termination_fn: Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor] | str | None = None,
+        transitions: ReplayBuffer | tuple[Any, ...] | None = None,
         n_transitions: int | None = None,
         min_transitions: int = MIN_TRANSITIONS,
         progress_bar: bool = True,
@@ -235,7 +241,9 @@ class PlannedAgent:
             )
             settings = dataclasses.replace(settings, conservative_coef=0.0, entropy_bonus="never")
         self.env_id = env if isinstance(env, str) else None
-        self.termination_fn = termination_fn if termination_fn is not None else self._lookup_termination(env)
+        #: The learned termination rule, when the rule is learned (fitted with the model by :meth:`fit_dynamics`).
+        self.termination_model: LearnedTermination | None = None
+        self.termination_fn = self._termination(termination_fn, env)
         self.rule = DecisionRule(settings, float(agent.gamma), self.termination_fn, temperature=self._temperature)
         self.planner: BasePlanner = make_planner(planner, **{"horizon": self.horizon, **self.planner_kwargs})
         self.fit_info: EnsembleFitInfo | None = None
@@ -249,6 +257,8 @@ class PlannedAgent:
             self.fit_dynamics(transitions, n_transitions, min_transitions, progress_bar, seed)
         else:
             self._set_dynamics(dynamics)
+            if self.termination_model is not None and not bool(self.termination_model.active):
+                self.fit_termination(self._transitions(transitions, n_transitions))
 
     @property
     def settings(self) -> DecisionSettings:
@@ -272,6 +282,37 @@ class PlannedAgent:
         return self.settings.terminal_action
 
     # ------------------------------------------------------------------ set-up
+    def _termination(self, choice: Any, env: Any) -> Callable:
+        """The termination rule: the given one (checked), a learned one, a POMP agent's own, or the env's."""
+        if isinstance(choice, LearnedTermination):  # a saved learned rule (load)
+            self.termination_model = choice.to(self.device)
+            return self.termination_model
+        if isinstance(choice, str):
+            if choice != "learned":
+                raise ValueError(f"termination_fn must be a function, 'learned' or None, got {choice!r}.")
+            return self._new_termination_model()
+        if choice is not None:
+            check_termination_fn(choice, self.obs_dim, self.action_dim)
+            return choice
+        own = getattr(self.agent, "termination_fn", None)
+        if own is not None and hasattr(self.agent.policy, "dynamics"):  # a POMP agent plans with its own rule
+            source = env if env is not None else self.agent.get_env()
+            self.env_id = source if isinstance(source, str) else (_env_id_of(source) if source is not None else None)
+            return own
+        rule = self._lookup_termination(env)
+        if rule is not None:
+            return rule
+        logger.warning(
+            "PlannedAgent: no termination rule is known for %s: learning one from the transitions' terminations "
+            "(termination_fn='learned'; pass termination_fn=fn to use your own).",
+            self.env_id,
+        )
+        return self._new_termination_model()
+
+    def _new_termination_model(self) -> LearnedTermination:
+        self.termination_model = LearnedTermination(self.obs_dim, self.action_dim).to(self.device)
+        return self.termination_model
+
     def _lookup_termination(self, env: Any) -> Callable | None:
         import gymnasium as gym
 
@@ -294,12 +335,6 @@ class PlannedAgent:
         finally:
             if made:
                 source.close()
-        if fn is None:
-            raise ValueError(
-                f"PlannedAgent: no termination function is known for {self.env_id or source}; pass "
-                "termination_fn=fn with fn(obs, action, next_obs) -> bool tensor (never_terminates from "
-                "sb3_pomp.termination if the env cannot terminate)."
-            )
         return fn
 
     def _new_ensemble(self) -> ProbabilisticEnsemble:
@@ -368,6 +403,8 @@ class PlannedAgent:
         self.fit_info = info
         self._set_dynamics(ensemble)
         self.dynamics_trainer = trainer
+        if self.termination_model is not None:
+            self.fit_termination(data, generator)
         logger.info(
             "PlannedAgent: model fitted on %d transitions in %d epochs (%.1f s), holdout MSE %.4g",
             n,
@@ -375,6 +412,15 @@ class PlannedAgent:
             info.seconds,
             info.holdout_mse,
         )
+        return info
+
+    def fit_termination(self, data: TransitionBatch, generator: th.Generator | None = None) -> TerminationFitInfo:
+        """Fit the learned termination rule on ``data``'s true terminations (a warning when there are too few)."""
+        assert self.termination_model is not None
+        info = TerminationTrainer(self.termination_model).fit(data.next_observations, data.dones > 0.5, generator)
+        if not info.trained:
+            logger.warning("PlannedAgent: learned termination: %s.", info.message)
+        self.termination_fit_info = info
         return info
 
     def _transitions(self, transitions: Any, n_transitions: int | None) -> TransitionBatch:
@@ -387,13 +433,24 @@ class PlannedAgent:
                 )
         if isinstance(transitions, ReplayBuffer):
             return transitions_from_buffer(transitions, self.device, n_transitions)
-        obs, actions, rewards, next_obs = (th.as_tensor(np.asarray(x), dtype=th.float32) for x in transitions)
+        if len(transitions) == 4 and self.termination_model is not None:
+            raise ValueError(
+                "PlannedAgent: a learned termination rule needs the terminations: pass transitions=(obs, actions, "
+                "rewards, next_obs, terminated) (true terminations, not time-limit truncations), a ReplayBuffer, "
+                "or termination_fn=fn."
+            )
+        obs, actions, rewards, next_obs = (th.as_tensor(np.asarray(x), dtype=th.float32) for x in transitions[:4])
+        terminated = (
+            th.as_tensor(np.asarray(transitions[4]), dtype=th.float32).reshape(-1)
+            if len(transitions) > 4
+            else th.zeros(obs.shape[0])
+        )
         if obs.shape[-1] != self.obs_dim or actions.shape[-1] != self.action_dim:
             raise ValueError(
                 f"PlannedAgent: transitions hold {obs.shape[-1]}-dim observations and {actions.shape[-1]}-dim "
                 f"actions, the agent has {self.obs_dim} and {self.action_dim}."
             )
-        batch = TransitionBatch(obs, actions, rewards.reshape(-1), next_obs, th.zeros(obs.shape[0]))
+        batch = TransitionBatch(obs, actions, rewards.reshape(-1), next_obs, terminated)
         if n_transitions is not None:
             batch = TransitionBatch(*(t[:n_transitions] for t in batch))
         return TransitionBatch(*(t.to(self.device) for t in batch))
@@ -500,6 +557,7 @@ class PlannedAgent:
             "terminal_action": self.terminal_action,
             "env_id": self.env_id,
             "ensemble": _ensemble_config(self.dynamics),
+            "learned_termination": None if self.termination_model is None else self.termination_model.config(),
             "trainer": self._trainer_for(self.dynamics).config(),
         }
 
@@ -508,8 +566,8 @@ class PlannedAgent:
         Save the fitted model and the planning settings in one zip.
 
         The agent is referenced by the path of its zip (``agent_path``, or the one it was loaded from by
-        :meth:`load`); without one, the agent itself is stored inside the file. A custom ``termination_fn``
-        is not saved (pass it again to :meth:`load`).
+        :meth:`load`); without one, the agent itself is stored inside the file. A learned termination rule is
+        saved with the model; a custom ``termination_fn`` is not (pass it again to :meth:`load`).
 
         :param path: Target file (``.zip`` is appended when missing).
         :param agent_path: The agent's own zip, to reference instead of embedding the agent.
@@ -526,6 +584,10 @@ class PlannedAgent:
         with zipfile.ZipFile(tmp, "w") as archive:
             archive.writestr("planned_agent.json", json.dumps(settings, indent=1))
             archive.writestr("dynamics.pth", model.getvalue())
+            if self.termination_model is not None:
+                learned = io.BytesIO()
+                th.save({k: v.cpu() for k, v in self.termination_model.state_dict().items()}, learned)
+                archive.writestr("termination.pth", learned.getvalue())
             if self.agent_path is None:
                 agent_zip = io.BytesIO()
                 self.agent.save(agent_zip)
@@ -551,6 +613,11 @@ class PlannedAgent:
         with zipfile.ZipFile(path) as archive:
             settings = json.loads(archive.read("planned_agent.json"))
             state = th.load(io.BytesIO(archive.read("dynamics.pth")), weights_only=True)
+            learned_state = (
+                th.load(io.BytesIO(archive.read("termination.pth")), weights_only=True)
+                if "termination.pth" in archive.namelist()
+                else None
+            )
             embedded = archive.read("agent.zip") if "agent.zip" in archive.namelist() else None
         if settings.get("format") != SAVE_FORMAT:
             raise ValueError(f"PlannedAgent.load: {path} has format {settings.get('format')}, expected {SAVE_FORMAT}.")
@@ -583,6 +650,10 @@ class PlannedAgent:
             if key in settings
         }
         options["env"] = settings["env_id"]
+        if settings.get("learned_termination") is not None and learned_state is not None:
+            learned = LearnedTermination(**settings["learned_termination"])
+            learned.load_state_dict(learned_state)
+            options["termination_fn"] = learned
         if options.get("planner", "d3p") == "d3p" and "planner_defaults" not in settings:
             # Saved before PLANNED_D3P_DEFAULTS: D3P as it ran then.
             options["planner_kwargs"] = {**PLANNED_D3P_DEFAULTS_BEFORE, **options.get("planner_kwargs", {})}

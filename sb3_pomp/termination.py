@@ -79,6 +79,7 @@ __all__ = [
     "TerminationFn",
     "TerminationFunction",
     "Walker2dTermination",
+    "check_termination_fn",
     "finite_rows",
     "never_terminates",
 ]
@@ -94,6 +95,33 @@ def never_terminates(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tenso
     :return: All-``False`` bool tensor of shape ``[...]`` on the device of ``next_obs``
     """
     return torch.zeros(next_obs.shape[:-1], dtype=torch.bool, device=next_obs.device)
+
+
+def check_termination_fn(fn: Any, obs_dim: int, action_dim: int) -> None:
+    """
+    Call a user's termination function once on a batch of 3 transitions and refuse it with a ``ValueError``
+    unless it returns a bool tensor of shape ``[3]`` (what model rollouts, the MAAC loss and the planner need).
+
+    :param fn: ``(obs, act, next_obs) -> bool`` tensor function.
+    :param obs_dim: Observation size.
+    :param action_dim: Action size.
+    """
+    if not callable(fn):
+        raise ValueError(f"termination_fn must be callable (obs, act, next_obs) -> bool tensor, got {fn!r}.")
+    obs, act = torch.zeros(3, int(obs_dim)), torch.zeros(3, int(action_dim))
+    try:
+        done = fn(obs, act, obs.clone())
+    except Exception as e:
+        raise ValueError(
+            f"termination_fn {fn!r} failed on a batch of 3 zero transitions (obs {tuple(obs.shape)}, actions "
+            f"{tuple(act.shape)}): {e!r}. It must take batched tensors (obs, act, next_obs)."
+        ) from e
+    if not isinstance(done, torch.Tensor) or done.dtype != torch.bool or tuple(done.shape) != (3,):
+        got = f"a {type(done).__name__}" if not isinstance(done, torch.Tensor) else f"{done.dtype} {tuple(done.shape)}"
+        raise ValueError(
+            f"termination_fn must return a bool tensor of the batch's shape ([3] for 3 transitions), got {got}. "
+            "Return e.g. `next_obs[..., 0] > 0.45`, not a float, an array or a [B, 1] column."
+        )
 
 
 def _as_range(value: Any, name: str) -> tuple[float, float]:

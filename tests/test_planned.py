@@ -231,10 +231,17 @@ def test_errors_users_can_act_on(sac_agent, tmp_path):
     loaded = SAC.load(tmp_path / "sac.zip", env=make_vec_env(ENV, n_envs=1))
     with pytest.raises(ValueError, match="replay buffer is empty"):
         PlannedAgent(loaded, **FIT)
-    car = SAC("MlpPolicy", "MountainCarContinuous-v0", **small())  # can terminate, no known rule
+    car = SAC("MlpPolicy", "MountainCarContinuous-v0", **small())  # can terminate, no known rule: learned
     car.learn(250)
-    with pytest.raises(ValueError, match="no termination function is known"):
-        PlannedAgent(car, **FIT)
+    learned = PlannedAgent(car, **FIT)
+    assert learned.termination_fn is learned.termination_model is not None
+    assert learned.termination_fit_info.n_terminations == 0 and not learned.termination_fit_info.trained
+    data = car.replay_buffer
+    four = (data.observations[:250, 0], data.actions[:250, 0], data.rewards[:250, 0], data.next_observations[:250, 0])
+    with pytest.raises(ValueError, match=r"needs the terminations: pass transitions=\(obs, actions, rewards"):
+        PlannedAgent(car, transitions=four, termination_fn="learned", **{**FIT, "min_transitions": 100})
+    with pytest.raises(ValueError, match="must return a bool tensor"):
+        PlannedAgent(car, termination_fn=lambda o, a, n: n[:, 0], **FIT)
     planned = PlannedAgent(car, termination_fn=never_terminates, **FIT)
     assert planned.predict(np.zeros(2, dtype=np.float32), deterministic=True)[0].shape == (1,)
     no_env = SAC.load(tmp_path / "sac.zip")

@@ -275,10 +275,9 @@ def test_bad_hyperparameters(kwargs, match):
         POMP("MlpPolicy", "InvertedPendulum-v5", **kwargs)
 
 
-def test_unknown_env_warns_and_custom_termination_fn(tiny_pomp_kwargs):
-    with pytest.warns(UserWarning, match="termination_fn"):
-        model = POMP("MlpPolicy", "MountainCarContinuous-v0", **tiny_pomp_kwargs)
-    assert model.termination_fn is None
+def test_unknown_env_learns_its_rule_and_custom_termination_fn(tiny_pomp_kwargs):
+    model = POMP("MlpPolicy", "MountainCarContinuous-v0", **tiny_pomp_kwargs)  # no rule: learned (issue 33)
+    assert model._learned_termination and model.termination_fn is model.policy.termination_model
 
     def custom(obs, act, next_obs):
         return next_obs[:, 0] > 0.45

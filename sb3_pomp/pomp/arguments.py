@@ -212,3 +212,14 @@ def termination_fn_for_agent(env: VecEnv) -> TerminationFn | None:
         warnings.warn(message, stacklevel=3)
         logger.warning(message)
     return fn
+
+
+def env_id_of(env: VecEnv | None) -> str | None:
+    """The gymnasium id of a (vectorised) env, ``None`` when it has no spec."""
+    if env is None:
+        return None
+    try:
+        spec = env.get_attr("spec")[0]
+    except AttributeError:
+        return None
+    return getattr(spec, "id", None)

@@ -21,6 +21,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
+from sb3_pomp.learned_termination import TerminationFitInfo
 from sb3_pomp.normalization import Normalization, normalize_batch, normalize_obs
 from sb3_pomp.rollout import rollout
 from sb3_pomp.termination import TerminationFn
@@ -192,6 +193,8 @@ class ModelData(OffPolicyAlgorithm):
             logger.warning(message)
             warnings.warn(message, RuntimeWarning, stacklevel=3)
             self.logger.record("reliability/n_failed_model_fits", self._n_failed_model_fits)
+        if self.policy.termination_trainer is not None:
+            self.train_termination(data)
         self.logger.record("model/holdout_loss", info.holdout_loss)
         self.logger.record("model/holdout_mse", info.holdout_mse)
         self.logger.record("model/train_loss", info.train_loss)
@@ -199,6 +202,28 @@ class ModelData(OffPolicyAlgorithm):
         self.logger.record("model/fit_seconds", info.seconds)
         self.logger.record("model/n_fits", self._n_model_fits)
         self.logger.record("model/elites", ",".join(str(e) for e in info.elites), exclude=("tensorboard",))
+        return info
+
+    def train_termination(self, data: TransitionBatch) -> TerminationFitInfo:
+        """Refit the learned termination rule on the real transitions' true terminations (truncations excluded),
+        with the dynamics model, and log what happened (a warning while too few terminations were seen)."""
+        trainer = self.policy.termination_trainer
+        info = trainer.fit(data.next_observations, data.dones > 0.5)
+        if not info.trained and info.n_terminations > 0:
+            message = f"POMP: learned termination at step {self._agent_timesteps}: {info.message}."
+            logger.warning(message)
+            if not self.__dict__.get("_warned_few_terminations"):  # once per agent; the log has every refit
+                warnings.warn(message, RuntimeWarning, stacklevel=3)
+                self._warned_few_terminations = True
+        elif not info.trained and self._n_model_fits <= 1:
+            logger.info("POMP: learned termination: no termination in the real buffer yet; it predicts none.")
+        self.logger.record("model/termination_n_terminations", info.n_terminations)
+        self.logger.record("model/termination_trained", int(info.trained))
+        if info.trained:
+            self.logger.record("model/termination_holdout_recall", info.holdout_recall)
+            self.logger.record("model/termination_holdout_agreement", info.holdout_agreement)
+            self.logger.record("model/termination_holdout_brier", info.holdout_brier)
+        self._last_termination_fit_info = info
         return info
 
     @th.no_grad()

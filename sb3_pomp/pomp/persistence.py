@@ -50,6 +50,8 @@ class POMPPersistence(OffPolicyAlgorithm):
             "_compiled_update",
             "batch_norm_stats",
             "batch_norm_stats_target",
+            # A learned termination rule is the policy's module (saved in policy.pth): rebuilt by _setup_model.
+            *(["termination_fn"] if self.__dict__.get("_learned_termination") else []),
         ]
 
     def save(
@@ -231,6 +233,8 @@ class POMPPersistence(OffPolicyAlgorithm):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics_trainer.optimizer"]
+        if getattr(self.policy, "termination_trainer", None) is not None:
+            state_dicts.append("policy.termination_trainer.optimizer")
         if self.ent_coef_optimizer is not None:
             state_dicts.append("ent_coef_optimizer")
             return state_dicts, ["log_ent_coef"]

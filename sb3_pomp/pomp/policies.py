@@ -21,6 +21,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACP
 from torch import nn
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
+from sb3_pomp.learned_termination import LearnedTermination, TerminationTrainer
 from sb3_pomp.model_trainer import EnsembleTrainer, split_model_kwargs
 from sb3_pomp.normalization import Normalization, normalize_obs
 
@@ -204,6 +205,9 @@ class POMPPolicy(SACPolicy):
     :param lr_schedule: Learning rate schedule for actor and critic.
     :param dynamics_kwargs: Keyword arguments of :class:`sb3_pomp.dynamics.ProbabilisticEnsemble` and of its
         :class:`sb3_pomp.model_trainer.EnsembleTrainer` (``policy.dynamics_trainer``), mixed (split by name).
+    :param termination_kwargs: Keyword arguments of a :class:`sb3_pomp.learned_termination.LearnedTermination`
+        (``policy.termination_model``, trained by ``policy.termination_trainer``) when the termination rule is
+        learned; ``None``: no termination model (a written rule is used).
     :param kwargs: Everything :class:`stable_baselines3.sac.policies.SACPolicy` accepts.
     """
 
@@ -213,6 +217,7 @@ class POMPPolicy(SACPolicy):
         action_space: spaces.Box,
         lr_schedule: Schedule,
         dynamics_kwargs: dict[str, Any] | None = None,
+        termination_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> None:
         if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
@@ -221,6 +226,7 @@ class POMPPolicy(SACPolicy):
                 "Flatten Dict observations (gymnasium.wrappers.FlattenObservation) and use state, not image, inputs."
             )
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
+        self.termination_kwargs = None if termination_kwargs is None else dict(termination_kwargs)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
         self.planner: Any | None = None
         #: ``"fallback"`` or ``"raise"``: what :meth:`predict` does with NaN/inf observation rows.
@@ -240,6 +246,11 @@ class POMPPolicy(SACPolicy):
         model_kwargs, training_kwargs = split_model_kwargs(self.dynamics_kwargs)
         self.dynamics = ProbabilisticEnsemble(obs_dim, action_dim, **model_kwargs).to(self.device)
         self.dynamics_trainer = EnsembleTrainer(self.dynamics, **training_kwargs)
+        self.termination_model: LearnedTermination | None = None
+        self.termination_trainer: TerminationTrainer | None = None
+        if self.termination_kwargs is not None:
+            self.termination_model = LearnedTermination(obs_dim, action_dim, **self.termination_kwargs).to(self.device)
+            self.termination_trainer = TerminationTrainer(self.termination_model)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> SquashedGaussianActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
@@ -252,11 +263,14 @@ class POMPPolicy(SACPolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["dynamics_kwargs"] = self.dynamics_kwargs
+        data["termination_kwargs"] = self.termination_kwargs
         return data
 
     def set_training_mode(self, mode: bool) -> None:
         super().set_training_mode(mode)
         self.dynamics.train(mode)
+        if self.termination_model is not None:
+            self.termination_model.train(mode)
 
     def _warn(self, message: str, detail: str, stacklevel: int) -> None:
         logger.warning("%s %s", message, detail)

@@ -26,6 +26,7 @@ from sb3_pomp.pomp.arguments import (
     check_hyperparameters,
     check_observation_space,
     dynamics_kwargs,
+    env_id_of,
     refuse_unsupported_sac_arguments,
     resolve_update_rate,
     termination_fn_for_agent,
@@ -52,7 +53,8 @@ from sb3_pomp.pomp.update import (
     pomp_update,
     soft_update,
 )
-from sb3_pomp.termination import TerminationFn
+from sb3_pomp.termination import TerminationFn, check_termination_fn
+from sb3_pomp.termination_lookup import termination_fn_for_env
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
 logger = logging.getLogger(__name__)
@@ -123,8 +125,12 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         one epoch of 1000 steps at ``model_train_freq=250``).
     :param model_buffer_size: Explicit model buffer capacity in transitions (overrides ``model_buffer_retain``:
         the buffer then keeps the last ``model_buffer_size`` transitions).
-    :param termination_fn: ``(obs, act, next_obs) -> bool`` tensor function for model rollouts; ``None``
-        looks one up for known envs and warns (assuming no termination) for unknown ones.
+    :param termination_fn: ``(obs, act, next_obs) -> bool`` tensor function for model rollouts, the MAAC loss
+        and the planner; ``"learned"``: a classifier of the state after a step
+        (:class:`~sb3_pomp.learned_termination.LearnedTermination`) trained with the dynamics model on the real
+        buffer's terminations (truncations excluded), saved with the agent; ``None`` (default): the env's written
+        rule where one is known (:mod:`sb3_pomp.termination_lookup`), else ``"learned"`` (logged). A function is
+        called once at construction and refused unless it returns a bool tensor of the batch's shape.
     :param planner: Decision-time planner name (``"d3p"``, the default, ``"cem"``, ``"mppi"``, ``"gradient"``,
         ``"random_shooting"``) or ``None`` to act with the policy alone (which makes POMP plain MAAC).
     :param planner_kwargs: Keyword arguments of the planner and of the decision rule (see
@@ -197,7 +203,7 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         rollout_length: RolloutLength = 1,
         model_buffer_retain: int = 4,
         model_buffer_size: int | None = None,
-        termination_fn: TerminationFn | None = None,
+        termination_fn: TerminationFn | str | None = None,
         planner: str | None = "d3p",
         planner_kwargs: dict[str, Any] | None = None,
         nonfinite_obs: str = "fallback",
@@ -293,7 +299,10 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         self._n_failed_model_fits = 0
         self._n_skipped_train_calls = 0
         self._n_invalid_transitions = 0
+        # Whether the termination rule is learned (saved; zips from before it existed load with their rule).
+        self._learned_termination = False
         if _init_setup_model:
+            self._learned_termination = self._resolve_termination()
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
@@ -303,12 +312,35 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         check_observation_space(vec_env.observation_space)
         return vec_env
 
+    def _resolve_termination(self) -> bool:
+        """At construction: the written rule of the env, the user's function (checked), or a learned rule."""
+        choice = self.termination_fn
+        if isinstance(choice, str):
+            if choice != "learned":
+                raise ValueError(f"termination_fn must be a function, 'learned' or None, got {choice!r}.")
+            self.termination_fn = None
+            return True
+        if choice is not None:
+            check_termination_fn(choice, self._obs_dim, self._action_dim)
+            return False
+        rule = termination_fn_for_env(self.env, allow_vec_normalize=True) if self.env is not None else None
+        if rule is not None:
+            self.termination_fn = rule
+            return False
+        logger.warning(
+            "POMP: no termination rule is known for env %r: learning one from the real buffer's terminations "
+            "(termination_fn='learned'; pass termination_fn=fn to use your own).",
+            env_id_of(self.env),
+        )
+        return True
+
     def _setup_model(self) -> None:
         check_hyperparameters(self)
         self.rollout_length = validate_rollout_length(self.rollout_length)
         # Fused Adam (one kernel per step instead of one per parameter) unless the user chose otherwise.
         self.policy_kwargs = {"optimizer_kwargs": {"fused": True}, **self.policy_kwargs}
         self.policy_kwargs["dynamics_kwargs"] = dynamics_kwargs(self)
+        self.policy_kwargs["termination_kwargs"] = {} if self._learned_termination else None
         super()._setup_model()
         self._create_aliases()
         # Batch-norm running statistics, copied to the target at every target update as in SAC (empty for MLPs).
@@ -321,7 +353,9 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         # FIFO over the last model_buffer_retain refits (MBPO's model pool); an explicit size bounds transitions only.
         retain = None if self.model_buffer_size is not None else int(self.model_buffer_retain)
         self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device, retain=retain)
-        if self.termination_fn is None and self.env is not None:
+        if self._learned_termination:
+            self.termination_fn = self.policy.termination_model
+        elif self.termination_fn is None and self.env is not None:  # a zip saved without a rule (before issue 33)
             self.termination_fn = termination_fn_for_agent(self.env)
         scope = compile_scope(self.compile_updates)
         self._critic_loss, self._actor_loss = update_losses(sac_critic_loss, maac_actor_loss, scope == "losses")
