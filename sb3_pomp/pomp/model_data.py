@@ -20,6 +20,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
+from sb3_pomp.diagnose import episodes_from_buffer, open_loop_errors
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.learned_termination import TerminationFitInfo
 from sb3_pomp.normalization import Normalization, normalize_batch, normalize_obs
@@ -177,6 +178,8 @@ class ModelData(OffPolicyAlgorithm):
     def train_dynamics(self) -> EnsembleFitInfo:
         """Refit the ensemble on the whole real buffer (Algorithm 2, lines 5-9) and log what happened."""
         data = self._real_view().all()
+        if self.dynamics.is_fitted:
+            self._log_heldout_errors()
         trainer = self.policy.dynamics_trainer
         info = trainer.fit(data.observations, data.actions, data.rewards, data.next_observations)
         self._last_model_fit_timestep = self._agent_timesteps
@@ -203,6 +206,23 @@ class ModelData(OffPolicyAlgorithm):
         self.logger.record("model/n_fits", self._n_model_fits)
         self.logger.record("model/elites", ",".join(str(e) for e in info.elites), exclude=("tensorboard",))
         return info
+
+    def _log_heldout_errors(self) -> None:
+        """The model about to be refit, on the real steps since its fit (which it never saw): its open-loop state
+        error (std units) 1 and ``horizon`` steps ahead, under ``model/heldout_state_error_<k>``."""
+        assert isinstance(self.replay_buffer, ReplayBuffer)
+        since = self._agent_timesteps - int(self._last_model_fit_timestep or 0)
+        episodes = episodes_from_buffer(
+            self.replay_buffer, last_transitions=max(1, min(since, self.replay_buffer.size()))
+        )
+        episodes = [e for e in episodes if len(e.actions) and np.isfinite(e.observations).all()]
+        if not episodes:
+            return
+        errors = open_loop_errors(self.dynamics, episodes, int(self.horizon), self.termination_fn)
+        for k in sorted({1, int(self.horizon)}):
+            if errors.n_starts[k - 1]:
+                self.logger.record(f"model/heldout_state_error_{k}", float(errors.state[k - 1].mean()))
+                self.logger.record(f"model/heldout_reward_error_{k}", float(errors.reward[k - 1]))
 
     def train_termination(self, data: TransitionBatch) -> TerminationFitInfo:
         """Refit the learned termination rule on the real transitions' true terminations (truncations excluded),
