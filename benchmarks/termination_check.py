@@ -10,6 +10,7 @@ policies of the offline planning study with Gaussian action noise (0.3), the sta
 
     python -m benchmarks.termination_check                 # every env, 30k train / 20k test transitions each
     python -m benchmarks.termination_check --envs Hopper-v5 --n-train 10000 --n-test 5000
+    python -m benchmarks.termination_check --envs Ant-v5 --pomp-obs --n-train 100000 --tag _ant_pomp_obs
 
 Results: ``benchmarks/results/termination_check.csv`` (one row per env and data), ``..._calibration.csv``
 (per probability bin), ``termination_check.png`` (reliability diagrams) and ``termination_check_machine.json``.
@@ -33,11 +34,13 @@ SAC_POLICIES = ("Hopper-v5_sac_long_0_130000_steps.zip", "Hopper-v5_sac_long_0_1
 SAC_POLICIES += ("Hopper-v5_sac_long_0_150000_steps.zip",)
 
 
-def collect(env_id: str, n: int, seed: int, policies: list[Any], noise: float = 0.3) -> tuple[np.ndarray, ...]:
+def collect(
+    env_id: str, n: int, seed: int, policies: list[Any], noise: float = 0.3, env_kwargs: dict | None = None
+) -> tuple[np.ndarray, ...]:
     """``n`` transitions; each episode acts with the next of ``policies`` (``None``: uniformly random), plus noise."""
     import gymnasium as gym
 
-    env = gym.make(env_id)
+    env = gym.make(env_id, **(env_kwargs or {}))
     env.action_space.seed(seed)
     rng = np.random.default_rng(seed)
     episode = 0
@@ -108,8 +111,11 @@ def score(model: Any, data: tuple[np.ndarray, ...]) -> tuple[dict[str, float], l
     )
 
 
-def check(env_id: str, data: str, n_train: int, n_test: int, n_steps: int, seed: int) -> tuple[dict, list[dict]]:
-    """Fit on ``n_train`` transitions of ``data`` ("random" or "sac") and score on ``n_test`` others."""
+def check(
+    env_id: str, data: str, n_train: int, n_test: int, n_steps: int, seed: int, pomp_obs: bool = False
+) -> tuple[dict, list[dict]]:
+    """Fit on ``n_train`` transitions of ``data`` ("random" or "sac") and score on ``n_test`` others; ``pomp_obs``:
+    with ``hyperparams/pomp.yml``'s env options for the task (Ant: MBPO's 27-dim observation)."""
     import gymnasium as gym
     import torch as th
 
@@ -122,9 +128,12 @@ def check(env_id: str, data: str, n_train: int, n_test: int, n_steps: int, seed:
         from stable_baselines3 import SAC
 
         policies = [SAC.load(SNAPSHOTS / name, device="cpu") for name in SAC_POLICIES]
-    train = collect(env_id, n_train, seed, policies)
-    test = collect(env_id, n_test, seed + 1, policies)
-    rule = termination_fn_for_env(gym.make(env_id))
+    from benchmarks.study import study_env_kwargs
+
+    env_kwargs = study_env_kwargs(env_id) if pomp_obs else {}
+    train = collect(env_id, n_train, seed, policies, env_kwargs=env_kwargs)
+    test = collect(env_id, n_test, seed + 1, policies, env_kwargs=env_kwargs)
+    rule = termination_fn_for_env(gym.make(env_id, **env_kwargs))
     for obs, actions, next_obs, terminated in (train, test):
         tensors = (th.as_tensor(x, dtype=th.float32) for x in (obs, actions, next_obs))
         assert np.array_equal(rule(*tensors).numpy(), terminated), f"{env_id}: the written rule disagrees with the env"
@@ -138,6 +147,7 @@ def check(env_id: str, data: str, n_train: int, n_test: int, n_steps: int, seed:
     scores, bins = score(model, test)
     row = dict(
         env=env_id,
+        obs_dim=train[0].shape[1],
         data=data,
         n_train=n_train,
         train_terminations=info.n_terminations,
@@ -185,6 +195,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fit-steps", type=int, default=3000, help="gradient steps of the fit (POMP: 1000 per refit)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--pomp-obs", action="store_true", help="pomp.yml's env options (Ant: 27-dim observation)")
+    parser.add_argument("--tag", default="", help="suffix of the output files")
     args = parser.parse_args(argv)
     import torch as th
 
@@ -192,16 +204,17 @@ def main(argv: list[str] | None = None) -> None:
     rows, bins = [], []
     for env_id in args.envs.split(","):
         for data in ("random", "sac") if env_id == "Hopper-v5" else ("random",):
-            row, env_bins = check(env_id, data, args.n_train, args.n_test, args.fit_steps, args.seed)
+            row, env_bins = check(env_id, data, args.n_train, args.n_test, args.fit_steps, args.seed, args.pomp_obs)
             print(json.dumps(row), flush=True)
             rows.append(row)
             bins += env_bins
-    write_csv(RESULTS / "termination_check.csv", rows)
-    write_csv(RESULTS / "termination_check_calibration.csv", bins)
-    plot(bins, RESULTS / "termination_check.png")
+    stem = f"termination_check{args.tag}"
+    write_csv(RESULTS / f"{stem}.csv", rows)
+    write_csv(RESULTS / f"{stem}_calibration.csv", bins)
+    plot(bins, RESULTS / f"{stem}.png")
     info = machine_info()
     info["arguments"] = str(vars(args))
-    (RESULTS / "termination_check_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    (RESULTS / f"{stem}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
 if __name__ == "__main__":
