@@ -1,12 +1,12 @@
 """The main job: a short POMP training with a progress bar, then a planner-vs-policy evaluation.
 
-python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2000 steps (minutes on a CPU, see README.md)
+python -m sb3_pomp.demo                       # InvertedPendulum-v5, 2000 steps (minutes on a CPU, see docs/usage.md)
 python -m sb3_pomp.demo --env Hopper-v5 --steps 20000 --net 256 256 --model-net 200 200 200 200 --save pomp_hopper.zip
 
 The demo trains POMP as the paper does (N_p = 10 updates per step, H = 4, a 7/5 ensemble refit every 250
 steps, D3P in the loop) with networks sized for a 4-dimensional task: 64 x 64 actor and critic, 4 x 64 ensemble
 members (``--net`` / ``--model-net``; the paper's 256 x 256 and 4 x 200 are ``hyperparams/pomp.yml``'s), which
-makes it several times faster than with the full-size networks (README.md has the timing). Each update is one
+makes it several times faster than with the full-size networks (docs/usage.md has the timing). Each update is one
 ``torch.compile`` graph (``compile_updates="update"``, about twice as fast as eager on these sizes) when a C++
 compiler is found (``--compile auto``, the default; ``on`` / ``off`` force it); the choice is printed.
 """
