@@ -232,8 +232,9 @@ class TerminationTrainer:
 
     @th.no_grad()
     def _fill_holdout(self, info: TerminationFitInfo, x: th.Tensor, y: th.Tensor) -> None:
-        decided = self.model.balanced_logit(x) > 0
-        p = th.sigmoid(self.model.balanced_logit(x) + self.model.log_class_odds)
+        logit = self.model.balanced_logit(x)
+        decided = logit > 0
+        p = th.sigmoid(logit + self.model.log_class_odds)
         truth = y > 0.5
         info.holdout_terminations = int(truth.sum())
         info.holdout_recall = float((decided & truth).sum() / truth.sum().clamp_min(1))

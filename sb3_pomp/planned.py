@@ -34,7 +34,7 @@ from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer, split_model
 from sb3_pomp.planning import D3P_PAPER_SETTINGS, BasePlanner, PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.losses import min_q
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
-from sb3_pomp.termination import check_termination_fn
+from sb3_pomp.termination import is_learned_termination
 
 logger = logging.getLogger(__name__)
 
@@ -287,12 +287,9 @@ class PlannedAgent:
         if isinstance(choice, LearnedTermination):  # a saved learned rule (load)
             self.termination_model = choice.to(self.device)
             return self.termination_model
-        if isinstance(choice, str):
-            if choice != "learned":
-                raise ValueError(f"termination_fn must be a function, 'learned' or None, got {choice!r}.")
+        if is_learned_termination(choice, self.obs_dim, self.action_dim):
             return self._new_termination_model()
         if choice is not None:
-            check_termination_fn(choice, self.obs_dim, self.action_dim)
             return choice
         own = getattr(self.agent, "termination_fn", None)
         if own is not None and hasattr(self.agent.policy, "dynamics"):  # a POMP agent plans with its own rule

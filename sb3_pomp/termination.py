@@ -81,6 +81,7 @@ __all__ = [
     "Walker2dTermination",
     "check_termination_fn",
     "finite_rows",
+    "is_learned_termination",
     "never_terminates",
 ]
 
@@ -122,6 +123,22 @@ def check_termination_fn(fn: Any, obs_dim: int, action_dim: int) -> None:
             f"termination_fn must return a bool tensor of the batch's shape ([3] for 3 transitions), got {got}. "
             "Return e.g. `next_obs[..., 0] > 0.45`, not a float, an array or a [B, 1] column."
         )
+
+
+def is_learned_termination(choice: Any, obs_dim: int, action_dim: int) -> bool:
+    """
+    Read a ``termination_fn`` argument (POMP's and ``PlannedAgent``'s): ``True`` for ``"learned"``; ``False`` for
+    ``None`` (the caller looks the rule up) and for a function, which is checked (:func:`check_termination_fn`).
+
+    :raises ValueError: For any other string, or a function that does not return a bool tensor of the batch's shape.
+    """
+    if isinstance(choice, str):
+        if choice != "learned":
+            raise ValueError(f"termination_fn must be a function, 'learned' or None, got {choice!r}.")
+        return True
+    if choice is not None:
+        check_termination_fn(choice, obs_dim, action_dim)
+    return False
 
 
 def _as_range(value: Any, name: str) -> tuple[float, float]:

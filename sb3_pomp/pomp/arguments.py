@@ -200,12 +200,8 @@ def termination_fn_for_agent(env: VecEnv) -> TerminationFn | None:
     """
     fn = termination_fn_for_env(env, allow_vec_normalize=True)
     if fn is None:
-        try:
-            spec = env.get_attr("spec")[0]
-        except AttributeError:
-            spec = None
         message = (
-            f"POMP: no termination function is known for env {getattr(spec, 'id', None)!r}; model rollouts, the "
+            f"POMP: no termination function is known for env {env_id_of(env)!r}; model rollouts, the "
             "MAAC loss and the planner will assume episodes never terminate. If this env can terminate, pass "
             "`termination_fn=fn` with fn(obs, action, next_obs) -> bool tensor."
         )

@@ -53,7 +53,7 @@ from sb3_pomp.pomp.update import (
     pomp_update,
     soft_update,
 )
-from sb3_pomp.termination import TerminationFn, check_termination_fn
+from sb3_pomp.termination import TerminationFn, is_learned_termination
 from sb3_pomp.termination_lookup import termination_fn_for_env
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
@@ -314,14 +314,10 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
 
     def _resolve_termination(self) -> bool:
         """At construction: the written rule of the env, the user's function (checked), or a learned rule."""
-        choice = self.termination_fn
-        if isinstance(choice, str):
-            if choice != "learned":
-                raise ValueError(f"termination_fn must be a function, 'learned' or None, got {choice!r}.")
+        if is_learned_termination(self.termination_fn, self._obs_dim, self._action_dim):
             self.termination_fn = None
             return True
-        if choice is not None:
-            check_termination_fn(choice, self._obs_dim, self._action_dim)
+        if self.termination_fn is not None:
             return False
         rule = termination_fn_for_env(self.env, allow_vec_normalize=True) if self.env is not None else None
         if rule is not None:
