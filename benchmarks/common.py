@@ -23,6 +23,24 @@ RESULTS = Path(os.environ.get("SB3_POMP_RESULTS", Path(__file__).resolve().paren
 CHECKOUT = Path(__file__).resolve().parent.parent
 
 
+#: Small but real POMP settings for smoke runs and behaviour checks (the values of the tests' ``TINY_POMP_KWARGS``
+#: in ``tests/settings.py``, written out here: the experiments import nothing from tests/).
+TINY_POMP_SETTINGS: dict[str, Any] = dict(
+    learning_starts=100,
+    batch_size=32,
+    n_policy_updates=2,
+    horizon=3,
+    model_train_freq=50,
+    n_ensemble=3,
+    n_elites=2,
+    model_hidden_sizes=(32, 32),
+    model_max_epochs=3,
+    rollout_batch_size=200,
+    buffer_size=5000,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
+
+
 def checkout_commit(root: Path = CHECKOUT) -> str:
     """The commit of the checkout at ``root`` (whatever the working directory), ``+uncommitted`` after it when
     its code (``sb3_pomp``, ``benchmarks/*.py``, ``hyperparams``; results and docs excluded) has changes."""

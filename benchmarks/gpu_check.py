@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import TINY_POMP_SETTINGS
+
 ENV = "Hopper-v5"
 EPISODE_FIELDS = ["timestep", "episode", "return", "length", "wall_s"]
 SUMMARY_FIELDS = [
@@ -52,7 +54,7 @@ SUMMARY_FIELDS = [
     "stopped_early",
 ]
 #: POMP's settings for the run: Hopper's (H = 3, N_p = 10, the default 7/5 ensemble of 4 x 200, D3P); ``--tiny``
-#: takes the test suite's tiny ones instead (``tests/settings.py``), for a CPU smoke run. The run's
+#: takes the tiny ones instead (:data:`benchmarks.common.TINY_POMP_SETTINGS`), for a CPU smoke run. The run's
 #: ``learning_starts`` comes from ``--learning-starts`` in both.
 HOPPER_SETTINGS: dict[str, Any] = dict(horizon=3, n_policy_updates=10, model_train_freq=250)
 
@@ -61,9 +63,7 @@ def pomp_settings(tiny: bool) -> dict[str, Any]:
     """A fresh copy of the run's POMP settings (see :data:`HOPPER_SETTINGS`)."""
     if not tiny:
         return copy.deepcopy(HOPPER_SETTINGS)
-    from tests.settings import TINY_POMP_KWARGS  # the repository root is on sys.path (gpu_check.sh sets it)
-
-    return copy.deepcopy(TINY_POMP_KWARGS)
+    return copy.deepcopy(TINY_POMP_SETTINGS)
 
 
 def device_name() -> str:
@@ -169,7 +169,7 @@ def train(args: argparse.Namespace) -> int:
         wall_s=round(time.perf_counter() - start, 1),
         ms_per_step_after_warmup=round(ms_per_step, 2),
         n_updates=int(model._n_updates),
-        n_model_fits=int(model._n_model_fits),
+        n_model_fits=int(model.model_pipeline.n_fits),
         train_episodes=len(progress.returns),
         train_return_last5=round(statistics.mean(last), 1) if last else "",
         eval_episodes=len(eval_returns),

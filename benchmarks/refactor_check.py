@@ -1,9 +1,13 @@
 """
 Behaviour check for a refactor: run the same probe with the code before and after, and compare.
 
-    PYTHONPATH=<old tree>:<old tree>/tests python benchmarks/refactor_check.py probe --agent A.zip --out old.json
-    PYTHONPATH=.:tests python benchmarks/refactor_check.py probe --agent A.zip --out new.json
+    PYTHONPATH=<old tree> python benchmarks/refactor_check.py probe --agent A.zip --out old.json
+    PYTHONPATH=. python benchmarks/refactor_check.py probe --agent A.zip --out new.json
     python benchmarks/refactor_check.py compare old.json new.json
+
+    PYTHONPATH=<old tree> python benchmarks/refactor_check.py train --out old_train.json   # [case ...]
+    PYTHONPATH=. python benchmarks/refactor_check.py train --out new_train.json
+    python benchmarks/refactor_check.py compare-train old_train.json new_train.json
 
 The probe (seeded, one thread) records, for a trained POMP agent on Hopper-v5:
 
@@ -13,8 +17,12 @@ The probe (seeded, one thread) records, for a trained POMP agent on Hopper-v5:
 * a short seeded training run (the tests' tiny settings, 400 steps, D3P in the loop): the hash of every tensor
   of the policy's state dict, the model buffer's size, the number of fits and the planned actions after it.
 
+``train`` runs six seeded training configurations (:func:`train_probes`), each saved, loaded and trained on,
+and records hashes of the policy's and the optimisers' states and the actions; ``compare-train`` says, per
+case, whether they are identical (issue 32's redesign was checked this way: docs/results.md).
+
 It imports only public or long-standing names (``POMP``, ``maac_actor_loss``, ``set_planner``,
-``policy.planner.plan``), so the same file runs against older code.
+``policy.planner.plan``, ``model_buffer``, ``_n_updates``), so the same file runs against older code.
 """
 
 from __future__ import annotations
@@ -23,16 +31,36 @@ import argparse
 import hashlib
 import json
 import sys
+import tempfile
+import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
+import torch as th
+
+from sb3_pomp import POMP
+
+#: The tiny POMP settings of ``benchmarks.common.TINY_POMP_SETTINGS``, written out here because this file runs
+#: against older trees too (whose ``benchmarks/common.py`` may lack them).
+TINY_POMP_SETTINGS = dict(
+    learning_starts=100,
+    batch_size=32,
+    n_policy_updates=2,
+    horizon=3,
+    model_train_freq=50,
+    n_ensemble=3,
+    n_elites=2,
+    model_hidden_sizes=(32, 32),
+    model_max_epochs=3,
+    rollout_batch_size=200,
+    buffer_size=5000,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
 
 
 def _hopper_states(agent, n: int = 64, seed: int = 0) -> np.ndarray:
     """``n`` states of Hopper-v5 visited by the agent's deterministic policy (each kept with probability 0.3)."""
-    import gymnasium as gym
-    import torch as th
-
     env = gym.make("Hopper-v5")
     rng = np.random.default_rng(seed)
     states: list[np.ndarray] = []
@@ -50,9 +78,6 @@ def _hopper_states(agent, n: int = 64, seed: int = 0) -> np.ndarray:
 
 def probe(agent_path: str) -> dict:
     """Run every probe (see the module docstring) and return its results as plain lists."""
-    import torch as th
-
-    from sb3_pomp import POMP
     from sb3_pomp.pomp.losses import maac_actor_loss
 
     th.set_num_threads(1)
@@ -87,18 +112,141 @@ def probe(agent_path: str) -> dict:
         "grad_sha256": hashlib.sha256(b"".join(g.numpy().tobytes() for g in grads)).hexdigest(),
         "grad_sums": [float(g.double().sum()) for g in grads],
     }
-    from settings import TINY_POMP_KWARGS  # the tests' tiny settings (tests/ on PYTHONPATH)
-
-    model = POMP("MlpPolicy", "Hopper-v5", seed=3, device="cpu", **TINY_POMP_KWARGS)
+    model = POMP("MlpPolicy", "Hopper-v5", seed=3, device="cpu", **TINY_POMP_SETTINGS)
     model.learn(400)
     tensors = model.policy.state_dict().values()
     out["train"] = {
         "state_dict_sha256": hashlib.sha256(b"".join(t.detach().numpy().tobytes() for t in tensors)).hexdigest(),
         "model_buffer_size": int(model.model_buffer.size()),
-        "n_model_fits": int(model._n_model_fits),
+        "n_model_fits": _n_model_fits(model),
         "actions": model.predict(obs.numpy()[:8], deterministic=True)[0].flatten().tolist(),
     }
     return out
+
+
+def sha(tensors) -> str:
+    return hashlib.sha256(b"".join(t.detach().cpu().contiguous().numpy().tobytes() for t in tensors)).hexdigest()[:16]
+
+
+def optim_sha(opt) -> str:
+    if opt is None:
+        return "none"
+    state = opt.state_dict()["state"]
+    return sha([v for k in sorted(state) for v in state[k].values() if isinstance(v, th.Tensor)])
+
+
+def _record(model, obs: np.ndarray) -> dict:
+    opts = {
+        "actor": model.actor.optimizer,
+        "critic": model.critic.optimizer,
+        "ent": getattr(model, "ent_coef_optimizer", None),
+    }
+    log_ent = getattr(model, "log_ent_coef", None)
+    return {
+        "policy": sha(model.policy.state_dict().values()),
+        **{f"opt_{k}": optim_sha(v) for k, v in opts.items()},
+        "log_ent_coef": None if log_ent is None else float(log_ent.detach()),
+        "model_buffer": int(model.model_buffer.size()),
+        "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(model._n_updates),
+        "actions": model.predict(obs, deterministic=True)[0].round(6).flatten().tolist(),
+    }
+
+
+def _train_case(name: str, make, steps: int, more: int, obs_env: str) -> dict:
+    th.manual_seed(0)
+    start = time.time()
+    model = make()
+    obs = np.stack([gym.make(obs_env).reset(seed=i)[0] for i in range(4)]).astype(np.float32)
+    model.learn(steps)
+    out = {"after": _record(model, obs)}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "agent.zip"
+        model.save(path)
+        model.save_replay_buffer(Path(tmp) / "rb.pkl")
+        env = model.get_env()
+        loaded = POMP.load(path, env=env, device="cpu")
+        loaded.load_replay_buffer(Path(tmp) / "rb.pkl")
+        loaded.learn(more, reset_num_timesteps=False)
+        out["resumed"] = _record(loaded, obs)
+    out["seconds"] = round(time.time() - start, 1)
+    print(name, out["seconds"], "s", file=sys.stderr)
+    return out
+
+
+def train_probes(names: list[str]) -> dict:
+    """Seeded training runs in several configurations (eager, compiled losses, compiled whole update, fixed
+    temperature with SB3's ``gradient_steps``, a learned termination rule, ``VecNormalize`` with CEM), each then
+    saved, loaded and trained on: hashes of the policy and the optimiser states, and the actions after each."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    th.set_num_threads(1)
+    cases = {
+        "hopper_eager": (
+            lambda: POMP("MlpPolicy", "Hopper-v5", seed=3, device="cpu", **TINY_POMP_SETTINGS),
+            300,
+            60,
+            "Hopper-v5",
+        ),
+        "hopper_update": (
+            lambda: POMP(
+                "MlpPolicy", "Hopper-v5", seed=4, device="cpu", compile_updates="update", **TINY_POMP_SETTINGS
+            ),
+            200,
+            60,
+            "Hopper-v5",
+        ),
+        "hopper_losses": (
+            lambda: POMP("MlpPolicy", "Hopper-v5", seed=5, device="cpu", compile_updates=True, **TINY_POMP_SETTINGS),
+            160,
+            0,
+            "Hopper-v5",
+        ),
+        "pendulum_fixed": (
+            lambda: POMP(
+                "MlpPolicy",
+                "Pendulum-v1",
+                seed=6,
+                device="cpu",
+                planner=None,
+                ent_coef=0.1,
+                target_update_interval=2,
+                actor_max_grad_norm=1.0,
+                gradient_steps=3,
+                train_freq=(2, "step"),
+                **{k: v for k, v in TINY_POMP_SETTINGS.items() if k != "n_policy_updates"},
+            ),
+            260,
+            60,
+            "Pendulum-v1",
+        ),
+        "mountaincar_learned": (
+            lambda: POMP("MlpPolicy", "MountainCarContinuous-v0", seed=7, device="cpu", **TINY_POMP_SETTINGS),
+            260,
+            60,
+            "MountainCarContinuous-v0",
+        ),
+        "pendulum_vecnorm": (
+            lambda: POMP(
+                "MlpPolicy",
+                VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")])),
+                seed=8,
+                device="cpu",
+                planner="cem",
+                **TINY_POMP_SETTINGS,
+            ),
+            260,
+            60,
+            "Pendulum-v1",
+        ),
+    }
+    return {name: _train_case(name, *cases[name]) for name in (names or list(cases))}
+
+
+def _n_model_fits(model) -> int:
+    """Refits that improved the model, under the name of the code at hand (issue 32 moved it)."""
+    pipeline = getattr(model, "model_pipeline", None)
+    return int(model._n_model_fits if pipeline is None else pipeline.n_fits)
 
 
 def compare(old: dict, new: dict) -> list[str]:
@@ -127,6 +275,17 @@ def compare(old: dict, new: dict) -> list[str]:
     return lines
 
 
+def compare_train(old: dict, new: dict) -> list[str]:
+    """One line per training case and phase: identical, or the fields that differ."""
+    lines = []
+    for name in new:
+        for phase in ("after", "resumed"):
+            before, after = old[name][phase], new[name][phase]
+            differ = [key for key in before if before[key] != after.get(key)]
+            lines.append(f"{name} ({phase}): " + ("identical" if not differ else f"DIFFERENT in {differ}"))
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -136,10 +295,22 @@ def main() -> None:
     cmp = sub.add_parser("compare")
     cmp.add_argument("old")
     cmp.add_argument("new")
+    train = sub.add_parser("train")
+    train.add_argument("--out", required=True)
+    train.add_argument("cases", nargs="*", help="training cases (default: all)")
+    cmp_train = sub.add_parser("compare-train")
+    cmp_train.add_argument("old")
+    cmp_train.add_argument("new")
     args = parser.parse_args()
     if args.command == "probe":
         Path(args.out).write_text(json.dumps(probe(args.agent)) + "\n")
         print(f"wrote {args.out}")
+    elif args.command == "train":
+        Path(args.out).write_text(json.dumps(train_probes(args.cases), indent=1) + "\n")
+        print(f"wrote {args.out}")
+    elif args.command == "compare-train":
+        lines = compare_train(json.loads(Path(args.old).read_text()), json.loads(Path(args.new).read_text()))
+        print("\n".join(lines))
     else:
         lines = compare(json.loads(Path(args.old).read_text()), json.loads(Path(args.new).read_text()))
         print("\n".join(lines))

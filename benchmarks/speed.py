@@ -41,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarks.common import RESULTS, median_ms, synchronize, write_machine_info, write_rows
 from sb3_pomp import POMP
+from sb3_pomp.pomp.update import OptimizerStepper, clip_gradients_, gradients
 
 
 class StepTimer(BaseCallback):
@@ -63,18 +64,22 @@ class StepTimer(BaseCallback):
 def pomp_breakdown(model: POMP, n: int, with_model_work: bool = True) -> dict[str, float]:
     """Per-env-step cost of each part of POMP training (ms), through the model's own (eager or compiled) losses."""
     n_p = model.n_policy_updates
-    batch = model._sample_critic_batches(1)[0]
+    batch = model.model_pipeline.critic_batches(model._real_view(), model._rollout_settings(), 1)[0]
     starts = model._real_view().sample(model.batch_size).observations
 
+    actor_step = OptimizerStepper(model.actor.optimizer)
+
     def critic_update() -> None:
-        loss = model._critic_loss(batch, model.actor, model.critic, model.critic_target, model._ent_coef(), model.gamma)
+        loss = model.learner.objectives.critic_loss(
+            batch, model.actor, model.critic, model.critic_target, model.learner.temperature.value(), model.gamma
+        )
         model.critic.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         model.critic.optimizer.step()
 
     def actor_update() -> None:
         with model.dynamics.frozen_elites():
-            loss, _ = model._actor_loss(
+            loss, _ = model.learner.objectives.actor_loss(
                 starts,
                 model.actor,
                 model.critic,
@@ -82,9 +87,11 @@ def pomp_breakdown(model: POMP, n: int, with_model_work: bool = True) -> dict[st
                 model.termination_fn,
                 model.horizon,
                 model.gamma,
-                model._ent_coef(),
+                model.learner.temperature.value(),
             )
-            model._actor_step(loss)
+            grads = gradients(loss, actor_step.params)
+            clip_gradients_(grads, model.actor_grad_clip_value, model.actor_max_grad_norm)
+            actor_step(grads)
 
     obs = model._last_obs
     out = {
@@ -137,7 +144,7 @@ def update_times(contenders: dict[str, POMP], calls: int, window: int) -> dict[s
     """
     first = next(iter(contenders.values()))
     n_updates = int(first.n_policy_updates or 1)
-    batches = first._sample_critic_batches(n_updates)
+    batches = first.model_pipeline.critic_batches(first._real_view(), first._rollout_settings(), n_updates)
     starts = first._real_view().sample(first.batch_size * n_updates).observations.split(first.batch_size)
     row: dict[str, float] = {"window": window, "load_1min": os.getloadavg()[0]}
     for name, model in contenders.items():
@@ -209,9 +216,10 @@ def main() -> None:
     start = time.perf_counter()
     pomp.learn(n_real + 1)  # random warm-up, then the first fit from scratch on n_real transitions
     first_fit = time.perf_counter() - start
+    fit_info = pomp.model_pipeline.last_fit_info
     print(
         f"first ensemble fit on {n_real} transitions (incl. {n_real} random env steps): {first_fit:.1f} s, "
-        f"{pomp._last_fit_info.epochs} epochs, fit alone {pomp._last_fit_info.seconds:.1f} s"
+        f"{fit_info.epochs} epochs, fit alone {fit_info.seconds:.1f} s"
     )
     if args.updates_only:
         updates_only(pomp, args)

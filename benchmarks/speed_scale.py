@@ -116,7 +116,9 @@ def measure(agents: dict[str, POMP], sac: SAC, window: int, repeats: int) -> dic
     for r in range(repeats):
         for name in names[r % len(names) :] + names[: r % len(names)]:
             pomp = agents[name]
-            pomp._last_model_fit_timestep = pomp._agent_timesteps  # the next refit is model_train_freq steps away
+            pomp.model_pipeline.last_fit_timestep = (
+                pomp._agent_timesteps
+            )  # the next refit is model_train_freq steps away
             sac_ms = window_ms(sac, window)
             pairs[name].append((window_ms(pomp, window), sac_ms))
     return pairs

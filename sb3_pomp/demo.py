@@ -116,7 +116,7 @@ def main() -> None:
     print(f"Training POMP (D3P planner) on {args.env} for {args.steps} steps on {model.device}: {compile_message} ...")
     start = time.perf_counter()
     model.learn(args.steps, progress_bar=True)
-    print(f"trained in {time.perf_counter() - start:.0f} s; dynamics model refit {model._n_model_fits} times")
+    print(f"trained in {time.perf_counter() - start:.0f} s; dynamics model refit {model.model_pipeline.n_fits} times")
     if args.save:
         model.save(args.save)
         print(f"saved to {args.save}")

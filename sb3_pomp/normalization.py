@@ -27,8 +27,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_pomp.buffers import TransitionBatch
 
@@ -150,71 +149,75 @@ def normalize_batch(norm: Normalization | None, batch: TransitionBatch) -> Trans
     )
 
 
-class VecNormalizeSupport(OffPolicyAlgorithm):
+def agent_normalization(
+    venv: VecNormalize | None, env: VecEnv | None, saved: dict[str, Any] | None, device: th.device
+) -> Normalization | None:
     """
-    The ``VecNormalize`` half of :class:`sb3_pomp.POMP` (a base class of it, never used alone): which statistics
-    map the agent's observations and rewards, saved with the agent for a load without an env.
+    The ``VecNormalize`` statistics an agent uses now: its env's (current at the time of the call), else, for an
+    agent loaded without an env, the copy saved with it (``None``: nothing is normalised).
+
+    The dynamics model, the model buffer and the termination function work in raw units; the actor and the
+    critic see normalised observations and rewards, as in SB3. Observations are normalised as the env
+    normalises them now; rewards as during training (the critic's units), also when an evaluation env has
+    ``norm_reward=False``.
+
+    :param venv: The agent's ``VecNormalize`` wrapper (``None``: none).
+    :param env: The agent's env (``None``: loaded without one).
+    :param saved: The statistics saved with the agent (:meth:`VecNormalizeStats.to_dict`), or ``None``.
+    :param device: Where the statistics' tensors go.
     """
-
-    #: ``VecNormalize`` statistics saved with the agent (:class:`VecNormalizeStats` as a dict), used when it is
-    #: loaded without an env; ``None`` for agents trained without normalisation (and zips saved before).
-    _vec_normalize_stats: dict[str, Any] | None = None
-
-    def _normalization(self) -> Normalization | None:
-        """
-        The ``VecNormalize`` statistics to use now: the attached env's (current at the time of the call), else,
-        for an agent loaded without an env, the copy saved with it (``None``: nothing is normalised).
-
-        The dynamics model, the model buffer and the termination function work in raw units; the actor and the
-        critic see normalised observations and rewards, as in SB3 (see :mod:`sb3_pomp.normalization`).
-        Observations are normalised as the env normalises them now; rewards as during training (the critic's
-        units), also when an evaluation env has ``norm_reward=False``.
-        """
-        venv = self._vec_normalize_env
-        saved = None if self._vec_normalize_stats is None else VecNormalizeStats.from_dict(self._vec_normalize_stats)
-        if venv is not None:
-            stats = VecNormalizeStats.from_vec_normalize(venv)
-            if saved is not None:
-                stats.norm_reward = saved.norm_reward
-            return stats.normalization(self.device)
-        if self.env is None and saved is not None:
-            return saved.normalization(self.device)
-        return None
-
-    def _refresh_vec_normalize_stats(self, training: bool) -> None:
-        """
-        Copy the env's ``VecNormalize`` statistics into the agent (saved with it, for :meth:`_normalization`).
-
-        :param training: Called by ``train()``: the env's ``norm_reward`` becomes the agent's reward units.
-            Otherwise (``save``) the agent keeps the reward units it was trained in.
-        """
-        venv = self._vec_normalize_env
-        if venv is None:
-            if self.env is not None and self._vec_normalize_stats is not None:
-                self._vec_normalize_stats = None  # trained on without VecNormalize: nothing to map back
-            return
+    saved_stats = None if saved is None else VecNormalizeStats.from_dict(saved)
+    if venv is not None:
         stats = VecNormalizeStats.from_vec_normalize(venv)
-        if not training and self._vec_normalize_stats is not None:
-            stats.norm_reward = bool(self._vec_normalize_stats["norm_reward"])
-        self._vec_normalize_stats = stats.to_dict()
+        if saved_stats is not None:
+            stats.norm_reward = saved_stats.norm_reward
+        return stats.normalization(device)
+    if env is None and saved_stats is not None:
+        return saved_stats.normalization(device)
+    return None
 
-    def _check_vec_normalize(self) -> None:
-        """Check that a ``VecNormalize`` env's statistics map this agent's observations (called by ``learn``)."""
-        venv = self._vec_normalize_env
-        if venv is None:
-            saved = self._vec_normalize_stats
-            if saved is not None and VecNormalizeStats.from_dict(saved).norm_obs:
-                message = (
-                    "POMP: this agent was trained on VecNormalize(norm_obs=True) observations, but its env has no "
-                    "VecNormalize: wrap the env with VecNormalize.load('vecnormalize.pkl', env) to continue as before."
-                )
-                warnings.warn(message, stacklevel=3)
-                logger.warning(message)
-            return
-        stats = VecNormalizeStats.from_vec_normalize(venv)
-        if stats.norm_obs and (len(stats.obs_mean),) != tuple(self.observation_space.shape):  # type: ignore[arg-type]
-            raise ValueError(
-                f"POMP: the VecNormalize statistics have {len(stats.obs_mean)} observation entries, the agent's "
-                f"observations {self.observation_space.shape}: VecNormalize must be the last wrapper that changes "
-                "observations (wrap e.g. VecFrameStack inside it), so that POMP can map them back to raw ones."
+
+def refreshed_stats(
+    venv: VecNormalize | None, env: VecEnv | None, saved: dict[str, Any] | None, training: bool
+) -> dict[str, Any] | None:
+    """
+    The statistics to save with an agent: its env's ``VecNormalize`` statistics now.
+
+    :param venv: The agent's ``VecNormalize`` wrapper (``None``: none).
+    :param env: The agent's env.
+    :param saved: The statistics saved with the agent so far.
+    :param training: Called by ``train()``: the env's ``norm_reward`` becomes the agent's reward units. Otherwise
+        (``save``) the agent keeps the reward units it was trained in.
+    :return: The new statistics (``None`` once the agent trains on without ``VecNormalize``).
+    """
+    if venv is None:
+        return None if env is not None else saved
+    stats = VecNormalizeStats.from_vec_normalize(venv)
+    if not training and saved is not None:
+        stats.norm_reward = bool(saved["norm_reward"])
+    return stats.to_dict()
+
+
+def check_vec_normalize(venv: VecNormalize | None, saved: dict[str, Any] | None, obs_shape: tuple[int, ...]) -> None:
+    """
+    Check that a ``VecNormalize`` env's statistics map an agent's observations (called by ``learn``); warn when an
+    agent trained on normalised observations has no ``VecNormalize`` now.
+
+    :raises ValueError: When the statistics do not match the observation shape.
+    """
+    if venv is None:
+        if saved is not None and VecNormalizeStats.from_dict(saved).norm_obs:
+            message = (
+                "POMP: this agent was trained on VecNormalize(norm_obs=True) observations, but its env has no "
+                "VecNormalize: wrap the env with VecNormalize.load('vecnormalize.pkl', env) to continue as before."
             )
+            warnings.warn(message, stacklevel=4)
+            logger.warning(message)
+        return
+    stats = VecNormalizeStats.from_vec_normalize(venv)
+    if stats.norm_obs and (len(stats.obs_mean),) != tuple(obs_shape):  # type: ignore[arg-type]
+        raise ValueError(
+            f"POMP: the VecNormalize statistics have {len(stats.obs_mean)} observation entries, the agent's "
+            f"observations {tuple(obs_shape)}: VecNormalize must be the last wrapper that changes observations "
+            "(wrap e.g. VecFrameStack inside it), so that POMP can map them back to raw ones."
+        )

@@ -6,7 +6,10 @@ import torch as th
 from torch import nn
 
 from sb3_pomp import POMP
+from sb3_pomp.buffers import TransitionBatch
 from sb3_pomp.dynamics import ProbabilisticEnsemble
+from sb3_pomp.normalization import Normalization
+from sb3_pomp.pomp.learner import UpdateFn
 from sb3_pomp.pomp.safety import TensorSnapshot
 from sb3_pomp.pomp.update import UpdateLosses
 
@@ -104,7 +107,7 @@ def updates_from_one_state(
     """
     results = []
     for update in updates:
-        snapshot = TensorSnapshot(*model._policy_tensors())
+        snapshot = TensorSnapshot(model.learner.tensors(), model.learner.optimizers())
         th.manual_seed(seed)
         losses = update()
         results.append((losses, agent_state(model)))
@@ -117,3 +120,21 @@ def assert_close_states(actual: dict[str, th.Tensor], expected: dict[str, th.Ten
     assert actual.keys() == expected.keys()
     for key, value in expected.items():
         th.testing.assert_close(actual[key], value, msg=lambda m, key=key: f"{key}: {m}", **tolerance)
+
+
+def critic_batches(model: POMP, n_updates: int, normalization: Normalization | None = None) -> list[TransitionBatch]:
+    """``n_updates`` critic batches of the agent, as one of its ``train()`` calls samples them."""
+    return model.model_pipeline.critic_batches(model._real_view(), model._rollout_settings(), n_updates, normalization)
+
+
+def update_fn(model: POMP, eager: bool = False, normalization: Normalization | None = None) -> UpdateFn:
+    """The agent's update, ``update(step, critic_batch, actor_starts)``, as its ``train()`` runs it (``eager``:
+    :func:`~sb3_pomp.pomp.update.pomp_update` with the optimisers' own steps even when it is compiled)."""
+    return model.learner.update_function(
+        model.dynamics,
+        model.termination_fn,
+        normalization,
+        model._update_settings(),
+        model.target_update_interval,
+        eager=eager,
+    )

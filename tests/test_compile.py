@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 import torch._dynamo.utils
-from settings import agent_state, assert_close_states, updates_from_one_state
+from settings import agent_state, assert_close_states, critic_batches, update_fn, updates_from_one_state
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.compilation import CompiledLoss, CompiledUpdate
@@ -75,17 +75,24 @@ def reloaded_whole_update(whole_update_run, tmp_path_factory) -> POMP:
 
 def test_compiled_losses_equal_eager_values_and_gradients(compiled_and_eager):
     model, _ = compiled_and_eager
-    assert isinstance(model._actor_loss, CompiledLoss) and isinstance(model._critic_loss, CompiledLoss)
+    assert isinstance(model.learner.objectives.actor_loss, CompiledLoss) and isinstance(
+        model.learner.objectives.critic_loss, CompiledLoss
+    )
     starts = model._real_view().sample(model.batch_size).observations
-    batch = model._sample_critic_batches(1)[0]
+    batch = critic_batches(model, 1)[0]
     args = (model.actor, model.critic, model.dynamics, model.termination_fn, model.horizon, model.gamma)
     results = []
     with model.dynamics.frozen_elites():
-        for actor_loss, critic_loss in ((model._actor_loss, model._critic_loss), (maac_actor_loss, sac_critic_loss)):
+        for actor_loss, critic_loss in (
+            (model.learner.objectives.actor_loss, model.learner.objectives.critic_loss),
+            (maac_actor_loss, sac_critic_loss),
+        ):
             th.manual_seed(11)  # compiled losses draw the eager random streams
-            loss, log_prob = actor_loss(starts, *args, model._ent_coef())
+            loss, log_prob = actor_loss(starts, *args, model.learner.temperature.value())
             actor_grads = th.autograd.grad(loss, list(model.actor.parameters()))
-            q_loss = critic_loss(batch, model.actor, model.critic, model.critic_target, model._ent_coef(), model.gamma)
+            q_loss = critic_loss(
+                batch, model.actor, model.critic, model.critic_target, model.learner.temperature.value(), model.gamma
+            )
             critic_grads = th.autograd.grad(q_loss, list(model.critic.parameters()))
             results.append((loss, log_prob, q_loss, *actor_grads, *critic_grads))
     for compiled, eager in zip(*results):
@@ -102,7 +109,7 @@ def test_compiled_training_equals_eager_training_and_survives_save_load(compiled
 
     compiled.save(tmp_path / "compiled.zip")
     loaded = POMP.load(tmp_path / "compiled.zip", env=gym.make("Hopper-v5"))
-    assert loaded.compile_updates is True and isinstance(loaded._actor_loss, CompiledLoss)
+    assert loaded.compile_updates is True and isinstance(loaded.learner.objectives.actor_loss, CompiledLoss)
     obs = np.stack([compiled.observation_space.sample() for _ in range(4)])
     th.manual_seed(0)
     expected, _ = compiled.predict(obs, deterministic=True)
@@ -132,16 +139,16 @@ def test_whole_update_is_one_graph_and_equals_the_eager_update(whole_update_run)
     """One compiled update and one eager update (backward, fused Adam) from the same state and seed: same losses,
     weights, target, temperature and optimiser moments (the moments carry the gradients)."""
     model, n_graphs, n_breaks = whole_update_run
-    assert isinstance(model._compiled_update, CompiledUpdate)
+    assert isinstance(model.learner.compiled_update, CompiledUpdate)
     assert n_graphs <= 1 and n_breaks == 0  # one graph for the whole update (none if compiled earlier here)
-    batch = model._sample_critic_batches(1)[0]
+    batch = critic_batches(model, 1)[0]
     starts = model._real_view().sample(model.batch_size).observations
     with model.dynamics.frozen_elites():
         (losses, state), (eager_losses, eager_state) = updates_from_one_state(
             model,
             [
-                lambda: model._update_function(None)(0, batch, starts),
-                lambda: model._eager_update(0, batch, starts, None),
+                lambda: update_fn(model)(0, batch, starts),
+                lambda: update_fn(model, eager=True)(0, batch, starts),
             ],
         )
     for value, eager_value in zip(losses, eager_losses):
@@ -153,14 +160,14 @@ def test_whole_update_is_one_graph_and_equals_the_eager_update(whole_update_run)
 def test_whole_update_training_equals_eager_training(no_termination_runs):
     """80 updates and a model fit: every weight, target weight, temperature and optimiser moment as in eager mode."""
     eager, model = no_termination_runs
-    assert isinstance(model._compiled_update, CompiledUpdate) and eager._compiled_update is None
+    assert isinstance(model.learner.compiled_update, CompiledUpdate) and eager.learner.compiled_update is None
     assert model._n_updates == eager._n_updates > 0
     assert_close_states(agent_state(model), agent_state(eager), rtol=1e-4, atol=1e-6)
 
 
 def test_whole_update_survives_save_load(whole_update_run, reloaded_whole_update):
     model, loaded = whole_update_run[0], reloaded_whole_update
-    assert loaded.compile_updates == "update" and isinstance(loaded._compiled_update, CompiledUpdate)
+    assert loaded.compile_updates == "update" and isinstance(loaded.learner.compiled_update, CompiledUpdate)
     assert_close_states(agent_state(loaded), agent_state(model), rtol=0.0, atol=0.0)
     n_updates = loaded._n_updates
     loaded.learn(5, reset_num_timesteps=False)  # keeps training with the compiled update
@@ -175,12 +182,12 @@ def test_whole_update_undoes_a_faulty_train_call(reloaded_whole_update):
     good = corrupted.detach().clone()
     with th.no_grad():
         corrupted.mul_(1e25)
-    before, skipped = agent_state(model), model._n_skipped_train_calls
+    before, skipped = agent_state(model), model.learner.n_skipped_calls
     try:
         with pytest.warns(RuntimeWarning, match=r"non-finite values \(NaN/inf\) in the critic/actor updates"):
             model.train(gradient_steps=1)
         assert_close_states(agent_state(model), before, rtol=0.0, atol=0.0)
-        assert model._n_skipped_train_calls == skipped + 1
+        assert model.learner.n_skipped_calls == skipped + 1
     finally:
         with th.no_grad():
             corrupted.copy_(good)

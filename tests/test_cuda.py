@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from settings import predict_members
+from settings import critic_batches, predict_members
 from stable_baselines3 import SAC
 from torch import nn
 
@@ -106,7 +106,7 @@ def cpu_agent_file(tiny_pomp_config, tmp_path_factory) -> tuple[POMP, str]:
 def test_pomp_trains_on_cuda_with_everything_on_the_device(cuda_agent: POMP) -> None:
     agent = cuda_agent
     assert agent.device.type == th.device(DEVICE).type
-    assert agent._n_updates > 0 and agent._n_model_fits >= 1 and agent.dynamics.is_fitted
+    assert agent._n_updates > 0 and agent.model_pipeline.n_fits >= 1 and agent.dynamics.is_fitted
     assert_module_on_device(agent.policy, "policy")  # actor, critic, target critic and the dynamics ensemble
     assert on_device(agent.log_ent_coef)
     assert_optimizer_on_device(agent.actor.optimizer, "actor optimizer")
@@ -116,7 +116,7 @@ def test_pomp_trains_on_cuda_with_everything_on_the_device(cuda_agent: POMP) -> 
 
     assert agent.model_buffer.size() > 0 and agent.model_buffer.device.type == th.device(DEVICE).type
     assert all(on_device(t) for t in agent.model_buffer._storage)
-    for batch in (agent._real_view().sample(16), agent.model_buffer.sample(16), *agent._sample_critic_batches(2)):
+    for batch in (agent._real_view().sample(16), agent.model_buffer.sample(16), *critic_batches(agent, 2)):
         assert all(on_device(t) for t in batch), "a sampled batch left the device"
 
     obs = replay_obs(agent, 8, DEVICE)
@@ -276,9 +276,9 @@ def test_save_on_cuda_load_on_cpu_and_train_on(cuda_agent: POMP, tmp_path) -> No
     assert_same_plans(plan_with(loaded, obs), plan_with(cuda_agent, obs.to(DEVICE)), atol=1e-4)
 
     loaded.load_replay_buffer(tmp_path / "buffer.pkl")
-    n_updates, n_fits = loaded._n_updates, loaded._n_model_fits
+    n_updates, n_fits = loaded._n_updates, loaded.model_pipeline.n_fits
     loaded.learn(60, reset_num_timesteps=False)  # a refit (every 50 steps), rollouts and updates on the CPU
-    assert loaded._n_updates > n_updates and loaded._n_model_fits > n_fits
+    assert loaded._n_updates > n_updates and loaded.model_pipeline.n_fits > n_fits
     assert all(bool(th.isfinite(p).all()) for p in loaded.policy.parameters())
 
 
@@ -295,16 +295,19 @@ def test_compiled_updates_on_cuda_equal_eager(tiny_pomp_config) -> None:
         th.testing.assert_close(a, b, rtol=1e-3, atol=2e-4)
 
     starts = compiled._real_view().sample(compiled.batch_size).observations
-    batch = compiled._sample_critic_batches(1)[0]
+    batch = critic_batches(compiled, 1)[0]
     m = compiled
     args = (m.actor, m.critic, m.dynamics, m.termination_fn, m.horizon, m.gamma)
     results = []
     with m.dynamics.frozen_elites():
-        for actor_loss, critic_loss in ((m._actor_loss, m._critic_loss), (maac_actor_loss, sac_critic_loss)):
+        for actor_loss, critic_loss in (
+            (m.learner.objectives.actor_loss, m.learner.objectives.critic_loss),
+            (maac_actor_loss, sac_critic_loss),
+        ):
             th.manual_seed(11)  # the compiled losses draw the eager random streams
-            loss, _ = actor_loss(starts, *args, m._ent_coef())
+            loss, _ = actor_loss(starts, *args, m.learner.temperature.value())
             actor_grads = th.autograd.grad(loss, list(m.actor.parameters()))
-            q_loss = critic_loss(batch, m.actor, m.critic, m.critic_target, m._ent_coef(), m.gamma)
+            q_loss = critic_loss(batch, m.actor, m.critic, m.critic_target, m.learner.temperature.value(), m.gamma)
             critic_grads = th.autograd.grad(q_loss, list(m.critic.parameters()))
             results.append((loss, q_loss, *actor_grads, *critic_grads))
     for c, e in zip(*results):

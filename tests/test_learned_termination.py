@@ -97,7 +97,7 @@ def test_pomp_learns_the_rule_where_none_is_written(caplog):
         isinstance(model.termination_fn, LearnedTermination) and model.termination_fn is model.policy.termination_model
     )
     model.learn(260)  # random actions never reach the goal: no termination seen, it predicts none (no warning)
-    info = model._last_termination_fit_info
+    info = model.model_pipeline.last_termination_fit_info
     assert info is not None and info.n_terminations == 0 and not info.trained
     obs = model._real_view().all().observations
     assert not model.termination_fn(obs, obs[:, :1], obs).any()
@@ -111,7 +111,7 @@ def test_pomp_trains_and_uses_a_learned_rule_on_hopper_and_warns_while_terminati
     few = [w for w in caught if "fewer than the 10 needed to learn the termination rule" in str(w.message)]
     assert len(few) == 1 and issubclass(few[0].category, RuntimeWarning)  # once, the log has every refit
     learned = model.policy.termination_model
-    assert bool(learned.active) and model._last_termination_fit_info.trained
+    assert bool(learned.active) and model.model_pipeline.last_termination_fit_info.trained
     # Model rollouts stop where the learned rule says (the same function the MAAC loss and the planner get).
     data = model._real_view().all()
     decided = model.termination_fn(data.observations, data.actions, data.next_observations)
@@ -138,7 +138,7 @@ def test_truncations_are_not_terminations():
     model = POMP("MlpPolicy", "Pendulum-v1", seed=0, planner=None, termination_fn="learned", **TINY_POMP_KWARGS)
     model.learn(450)
     assert model._episode_num >= 2 and model.replay_buffer.timeouts[:450].sum() >= 2
-    assert model._last_termination_fit_info.n_terminations == 0
+    assert model.model_pipeline.last_termination_fit_info.n_terminations == 0
 
 
 def test_a_written_rule_stays_the_default_and_old_zips_load_with_theirs():

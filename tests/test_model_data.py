@@ -130,7 +130,7 @@ def test_pomp_model_buffer_holds_the_last_retain_refits():
         model.learn(50, reset_num_timesteps=False)
         state = model.model_buffer.state_dict()
         blocks.append((state["blocks"], state["transitions"]["observations"]))
-    assert model._n_model_fits == 4 and model.model_buffer.capacity == 2 * n
+    assert model.model_pipeline.n_fits == 4 and model.model_buffer.capacity == 2 * n
     assert [b for b, _ in blocks] == [[n], [n, n], [n, n], [n, n]]
     for (_, older), (_, newer) in zip(blocks, blocks[1:]):
         assert th.equal(newer[:n], older[-n:])  # the previous refit's rollouts stay, now the oldest block

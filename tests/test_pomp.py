@@ -14,9 +14,10 @@ from stable_baselines3.sac.policies import Actor
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.losses import maac_actor_loss
-from sb3_pomp.pomp.model_data import rollout_length_at
+from sb3_pomp.pomp.model_pipeline import rollout_length_at
 from sb3_pomp.pomp.policies import SquashedGaussianActor
-from sb3_pomp.pomp.pomp import soft_update
+from sb3_pomp.pomp.temperature import temperature_gradient
+from sb3_pomp.pomp.update import OptimizerStepper, soft_update
 
 
 class KeyRecorder(KVWriter):
@@ -50,7 +51,7 @@ def trained_hopper(trained_hopper_run) -> POMP:
 def test_learn_fits_model_fills_buffer_and_logs(trained_hopper_run):
     model, logged_keys = trained_hopper_run
     assert model.dynamics.is_fitted
-    assert model._n_model_fits >= 2  # at 101 and at >=151, >=201
+    assert model.model_pipeline.n_fits >= 2  # at 101 and at >=151, >=201
     assert model.model_buffer.size() > 0
     assert model._n_updates == (220 - 100) * 2
     for key in ("train/actor_loss", "train/critic_loss", "train/ent_coef", "model/holdout_mse", "model/buffer_size"):
@@ -131,7 +132,8 @@ def test_temperature_step_matches_autograd_of_sac_loss(tiny_pomp_kwargs):
         ref_loss.backward()
         ref_grad = reference.grad.clone()
         reference_opt.step()
-        loss = model._temperature_step(log_prob)
+        grad, loss = temperature_gradient(log_prob, model.log_ent_coef, model.target_entropy)
+        OptimizerStepper(model.ent_coef_optimizer)([grad])
         th.testing.assert_close(model.log_ent_coef.grad, ref_grad)
         th.testing.assert_close(loss, ref_loss.detach())
         th.testing.assert_close(model.log_ent_coef.detach(), reference.detach())
@@ -164,7 +166,7 @@ def test_save_load_round_trip(trained_hopper, tmp_path):
         th.testing.assert_close(v, v2)
     assert loaded.dynamics.is_fitted
     assert loaded.dynamics.elites.tolist() == model.dynamics.elites.tolist()
-    assert loaded._last_model_fit_timestep == model._last_model_fit_timestep
+    assert loaded.model_pipeline.last_fit_timestep == model.model_pipeline.last_fit_timestep
     assert loaded.model_buffer.size() == 0  # not saved, regenerated at the next training step
     opt_a = model.policy.dynamics_trainer.optimizer.state_dict()["state"]
     opt_b = loaded.policy.dynamics_trainer.optimizer.state_dict()["state"]
@@ -201,10 +203,10 @@ def test_model_fit_steps_gives_flat_refits_after_the_first_fit(tiny_pomp_kwargs,
     model = POMP("MlpPolicy", "InvertedPendulum-v5", seed=3, model_fit_steps=30, **kwargs)
     assert model.policy.dynamics_trainer.steps_per_fit == 30
     model.learn(101)  # the first fit, at step 101
-    first = model._last_fit_info
+    first = model.model_pipeline.last_fit_info
     model.learn(100, reset_num_timesteps=False)  # refits at 151 and 201
-    assert model._n_model_fits == 3 and first.gradient_steps != 30
-    assert model._last_fit_info.gradient_steps == 30 and model._last_fit_info.improved
+    assert model.model_pipeline.n_fits == 3 and first.gradient_steps != 30
+    assert model.model_pipeline.last_fit_info.gradient_steps == 30 and model.model_pipeline.last_fit_info.improved
     model.save(tmp_path / "flat")
     assert POMP.load(tmp_path / "flat").policy.dynamics_trainer.steps_per_fit == 30
 

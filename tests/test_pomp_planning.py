@@ -144,7 +144,7 @@ def test_squashed_log_prob_matches_sb3(agent):
 
 def test_entropy_bonus_modes_reach_the_objective(agent):
     """``entropy_bonus``: ``-alpha log pi`` in data collection only (the default), in both modes, or nowhere."""
-    alpha = float(agent._ent_coef())
+    alpha = float(agent.learner.temperature.value())
     assert alpha > 0 and agent.policy.planner.rule.settings.entropy_bonus == "collection"
     obs = th.as_tensor(_obs(agent))
     expected = {"collection": (0.0, alpha), "always": (alpha, alpha), "never": (0.0, 0.0)}
@@ -217,7 +217,7 @@ def test_the_entropy_bonus_mode_is_saved_with_the_model(agent, tmp_path, caplog)
         for mode in ("always", None):
             agent.set_planner("d3p", **PLANNER_KWARGS, **({"entropy_bonus": mode} if mode else {}))
             agent.save(tmp_path / "agent.zip")
-            with caplog.at_level("INFO", logger="sb3_pomp.pomp.pomp"):
+            with caplog.at_level("INFO", logger="sb3_pomp.pomp"):
                 loaded = POMP.load(tmp_path / "agent.zip", device="cpu")
             assert loaded.policy.planner.rule.settings.entropy_bonus == (mode or "collection")
             assert loaded.planner_kwargs["entropy_bonus"] == (mode or "collection")
@@ -235,7 +235,7 @@ def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path, capl
     data = Path(__file__).parent / "data"
     reference = json.loads((data / "pomp_before_issue14.json").read_text())
     obs = np.asarray(reference["observations"], dtype=np.float32)
-    with caplog.at_level("INFO", logger="sb3_pomp.pomp.pomp"):
+    with caplog.at_level("INFO", logger="sb3_pomp.pomp"):
         model = POMP.load(data / "pomp_before_issue14.zip", device="cpu")
     # Saved when the bonus was in both modes: it keeps that objective, and says so.
     assert model.policy.planner.rule.settings.entropy_bonus == "always"

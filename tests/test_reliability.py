@@ -25,7 +25,7 @@ from sb3_pomp import POMP
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.memory_check import RSSRecorder, buffers_full_step, rss_slope
 from sb3_pomp.model_trainer import EnsembleTrainer
-from sb3_pomp.pomp.model_data import rollout_length_at
+from sb3_pomp.pomp.model_pipeline import rollout_length_at
 
 ENV = "InvertedPendulum-v5"
 TINY = TINY_POMP_KWARGS  # refits at steps 101, 151, 201, ...
@@ -39,8 +39,8 @@ def counters(model: POMP) -> dict[str, object]:
         num_timesteps=model.num_timesteps,
         agent_timesteps=model._agent_timesteps,
         n_updates=model._n_updates,
-        n_model_fits=model._n_model_fits,
-        last_model_fit=model._last_model_fit_timestep,
+        n_model_fits=model.model_pipeline.n_fits,
+        last_model_fit=model.model_pipeline.last_fit_timestep,
         rollout_length=rollout_length_at(model.rollout_length, model._agent_timesteps),
         episodes=model._episode_num,
     )
@@ -118,7 +118,7 @@ def test_resume_is_exact_at_a_model_refit(tmp_path):
     assert counters(resumed) == counters(single)
     assert_same(agent_state(resumed), agent_state(single))
     assert_same(replay(resumed), replay(single))
-    assert resumed._n_model_fits == 2 and resumed._last_model_fit_timestep == 151
+    assert resumed.model_pipeline.n_fits == 2 and resumed.model_pipeline.last_fit_timestep == 151
 
 
 def test_resume_between_refits_diverges_within_the_adam_bound(tmp_path):
@@ -204,7 +204,9 @@ def test_checkpoint_callback_restores_the_run(tmp_path):
     assert resumed.model_buffer.size() == 0
 
     resumed.learn(60, reset_num_timesteps=False)  # steps 161..220: the model buffer is regenerated at 161
-    assert resumed._last_model_fit_timestep == 201 and resumed._n_model_fits == count["n_model_fits"] + 1
+    assert (
+        resumed.model_pipeline.last_fit_timestep == 201 and resumed.model_pipeline.n_fits == count["n_model_fits"] + 1
+    )
     assert resumed.model_buffer.size() > 0 and all_finite(resumed)
 
 
@@ -226,7 +228,10 @@ def test_resume_with_reset_num_timesteps_keeps_the_model_schedule(fitted, tmp_pa
     assert resumed.num_timesteps == 60 and resumed._agent_timesteps == 220
     # The schedule continues from step 160: rollouts of length 2 at 161, a refit at 201 (50 after 151).
     assert lengths[0] == rollout_length_at(SCHEDULE, 161) == 2
-    assert resumed._last_model_fit_timestep == 201 and resumed._n_model_fits == fitted._n_model_fits + 1
+    assert (
+        resumed.model_pipeline.last_fit_timestep == 201
+        and resumed.model_pipeline.n_fits == fitted.model_pipeline.n_fits + 1
+    )
 
 
 # ------------------------------------------------------------------------------------ 2. interrupts and files
@@ -551,8 +556,8 @@ def test_faulty_env_transitions_never_reach_training():
     assert "in a transition's next observation" in messages and "Likely causes" in messages
     # One faulty reward, and each faulty observation ends one transition and starts the next.
     assert model._n_invalid_transitions == 5
-    assert model._n_skipped_train_calls == 0 and model._n_failed_model_fits == 0
-    assert model._last_model_fit_timestep == 201 and all_finite(model)
+    assert model.learner.n_skipped_calls == 0 and model.model_pipeline.n_failed_fits == 0
+    assert model.model_pipeline.last_fit_timestep == 201 and all_finite(model)
     batch = model._real_view().sample(20_000)
     assert all(bool((t.abs() <= 1e6).all()) for t in batch)
     next_obs, reward = model.dynamics.step_elite_mean(batch.observations[:100], batch.actions[:100])
@@ -578,11 +583,11 @@ def test_a_faulty_policy_update_is_undone(fitted, fault):
         else:
             corrupted.mul_(value)
     try:
-        before, n_updates, skipped = policy_state(), fitted._n_updates, fitted._n_skipped_train_calls
+        before, n_updates, skipped = policy_state(), fitted._n_updates, fitted.learner.n_skipped_calls
         with pytest.warns(RuntimeWarning, match=r"non-finite values \(NaN/inf\) in the critic/actor updates.*Likely"):
             fitted.train(gradient_steps=1)
         assert_same(policy_state(), before)
-        assert fitted._n_updates == n_updates and fitted._n_skipped_train_calls == skipped + 1
+        assert fitted._n_updates == n_updates and fitted.learner.n_skipped_calls == skipped + 1
     finally:
         with th.no_grad():
             corrupted.copy_(good)
@@ -621,14 +626,14 @@ def test_a_nan_model_loss_leaves_a_trainable_model():
 
 def test_a_failed_model_retrain_keeps_the_previous_model(fitted):
     before = {k: v.clone() for k, v in fitted.dynamics.state_dict().items()}
-    fits, failed = fitted._n_model_fits, fitted._n_failed_model_fits
+    fits, failed = fitted.model_pipeline.n_fits, fitted.model_pipeline.n_failed_fits
     lr = _set_lr(fitted.policy.dynamics_trainer.optimizer, 1e35)  # a real failing fit: the first step overflows
     try:
         with pytest.warns(RuntimeWarning, match="previous model is kept.*Likely causes: NaN/inf or unnormalised"):
             fitted.train_dynamics()
     finally:
         _set_lr(fitted.policy.dynamics_trainer.optimizer, lr)
-    assert fitted._n_model_fits == fits and fitted._n_failed_model_fits == failed + 1
+    assert fitted.model_pipeline.n_fits == fits and fitted.model_pipeline.n_failed_fits == failed + 1
     assert_same({k: v for k, v in fitted.dynamics.state_dict().items()}, before)
     assert fitted.train_dynamics().improved  # and the next refit works
 

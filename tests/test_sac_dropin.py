@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from settings import TINY_POMP_KWARGS
+from settings import TINY_POMP_KWARGS, critic_batches
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
@@ -146,7 +146,7 @@ def test_other_sac_arguments_behave_as_in_sac(tmp_path):
     assert list(tmp_path.glob("POMP_1/events.out.tfevents.*"))
     # A fixed temperature, as SAC's ent_coef=0.1: no temperature optimiser, the value is used as is.
     fixed = POMP("MlpPolicy", "Pendulum-v1", ent_coef=0.1, **tiny())
-    assert fixed.ent_coef_optimizer is None and fixed._ent_coef().item() == pytest.approx(0.1)
+    assert fixed.ent_coef_optimizer is None and fixed.learner.temperature.value().item() == pytest.approx(0.1)
 
 
 def test_n_critics_and_dict_net_arch_as_in_sac():
@@ -200,7 +200,7 @@ class PhaseRecorder(BaseCallback):
         self.phase = "collect"
         model = self.model
         if model._n_updates > 0:  # a train() call just ended
-            pairs = zip(model.batch_norm_stats, model.batch_norm_stats_target)
+            pairs = zip(model.learner.batch_norm_stats, model.learner.batch_norm_stats_target)
             self.stats_copied.append(all(th.equal(a, b) for a, b in pairs))
 
     def _on_rollout_end(self) -> None:
@@ -227,7 +227,7 @@ def test_batch_norm_and_dropout_modes_and_target_statistics(share_features_extra
             module.register_forward_pre_hook(
                 lambda mod, args: records.append((recorder.phase, mod.training, int(args[0].shape[0])))
             )
-    assert len(model.batch_norm_stats) == 2 == len(model.batch_norm_stats_target)  # running mean and var
+    assert len(model.learner.batch_norm_stats) == 2 == len(model.learner.batch_norm_stats_target)  # running mean and var
 
     model.learn(160, callback=recorder)  # model fits at 101 and 151, 60 train() calls
 
@@ -243,9 +243,9 @@ def test_batch_norm_and_dropout_modes_and_target_statistics(share_features_extra
     assert update_calls and all(training for _, training, _ in update_calls)  # critic and MAAC updates: train mode
     # SAC's copy of the running statistics at every target update (tau only averages the weights).
     assert len(recorder.stats_copied) == 59 and all(recorder.stats_copied)
-    for critic_stat, target_stat in zip(model.batch_norm_stats, model.batch_norm_stats_target):
+    for critic_stat, target_stat in zip(model.learner.batch_norm_stats, model.learner.batch_norm_stats_target):
         assert th.equal(critic_stat, target_stat)
-    assert not th.equal(model.batch_norm_stats[0], th.zeros_like(model.batch_norm_stats[0]))  # they did move
+    assert not th.equal(model.learner.batch_norm_stats[0], th.zeros_like(model.learner.batch_norm_stats[0]))  # they did move
 
     obs = np.stack([model.observation_space.sample() for _ in range(4)])
     first, _ = model.predict(obs, deterministic=True)
@@ -296,7 +296,7 @@ def test_zip_saved_before_issue15_loads_predicts_and_trains(tmp_path):
     model.set_env(make_vec_env("Pendulum-v1", n_envs=1, seed=1))
     # The replay buffer was not saved: warm up again (num_timesteps restarts), refit at agent step 401, update.
     model.learn(150)
-    assert model.dynamics.n_fits.item() == 5 and model._last_model_fit_timestep == 401 and model._n_updates > 0
+    assert model.dynamics.n_fits.item() == 5 and model.model_pipeline.last_fit_timestep == 401 and model._n_updates > 0
     assert all(th.isfinite(p).all() for p in model.policy.parameters())
     model.save(tmp_path / "after.zip")
     again = POMP.load(tmp_path / "after.zip", device="cpu")
@@ -365,7 +365,7 @@ def hopper_normalized(tiny_pomp_config):
 
 def test_vec_normalize_model_is_raw_actor_and_critic_normalised(hopper_normalized):
     model, env, termination = hopper_normalized
-    assert model._n_model_fits >= 2 and model._n_updates == 240
+    assert model.model_pipeline.n_fits >= 2 and model._n_updates == 240
     # SB3 stores original observations; the model is fitted on them (Hopper's height is about 1.2, not 0).
     raw = model.replay_buffer.observations[: model.replay_buffer.size(), 0]
     np.testing.assert_allclose(raw.mean(axis=0)[0], model.dynamics.input_mean[0].item(), atol=0.05)
@@ -378,9 +378,9 @@ def test_vec_normalize_model_is_raw_actor_and_critic_normalised(hopper_normalize
     norm = model._normalization()
     assert norm is not None and norm.reward_std is not None
     th.manual_seed(0)
-    raw_batch = model._sample_critic_batches(1)[0]
+    raw_batch = critic_batches(model, 1)[0]
     th.manual_seed(0)
-    critic_batch = model._sample_critic_batches(1, norm)[0]
+    critic_batch = critic_batches(model, 1, norm)[0]
     expected_obs = env.normalize_obs(raw_batch.observations.numpy())
     np.testing.assert_allclose(critic_batch.observations.numpy(), expected_obs, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(

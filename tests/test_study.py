@@ -330,8 +330,8 @@ def test_resumed_run_equals_uninterrupted_run(runs, arm):
         without_keys(r, "model/fit_seconds") for r in a_log
     ]
     if arm == "pomp":
-        assert a._n_model_fits == b._n_model_fits == 2  # steps 101 and 201: the resumed half refitted
-        assert a._last_model_fit_timestep == b._last_model_fit_timestep == 201
+        assert a.model_pipeline.n_fits == b.model_pipeline.n_fits == 2  # steps 101 and 201: the resumed half refitted
+        assert a.model_pipeline.last_fit_timestep == b.model_pipeline.last_fit_timestep == 201
         assert a.policy.planner is not None and b.policy.planner is not None  # the planner arm stays one
 
 

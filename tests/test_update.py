@@ -1,13 +1,13 @@
-"""The whole POMP update as one function (``compile_updates="update"``, run eagerly here): its Adam step and
-gradient clipping equal torch's, and one update equals one iteration of POMP's eager update loop."""
+"""The one POMP update function (:func:`pomp_update`, run eagerly here): the compiled whole update's Adam step and
+gradient clipping equal torch's, and its update with those steps equals its update with the optimisers' own."""
 
 import pytest
 import torch as th
-from settings import assert_close_states, updates_from_one_state
+from settings import assert_close_states, critic_batches, update_fn, updates_from_one_state
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.adam import AdamSettings, AdamTensors, adam_step_
-from sb3_pomp.pomp.update import UpdateNetworks, clip_gradients_, pomp_update
+from sb3_pomp.pomp.update import TensorAdamStepper, UpdateNetworks, clip_gradients_, pomp_update
 
 
 def _adam_params(seed: int) -> list[th.Tensor]:
@@ -79,27 +79,33 @@ def fitted(request, tiny_pomp_config) -> POMP:
 @pytest.mark.parametrize(
     "clip_value, max_norm, step", [(5.0, None, 0), (None, None, 0), (0.01, 0.5, 0), (5.0, None, 1)]
 )
-def test_update_function_equals_one_eager_update(fitted, monkeypatch, clip_value, max_norm, step):
-    """:func:`pomp_update` (not compiled) and the eager loop body: same losses, weights, target and optimiser
-    states (``step=1`` with ``target_update_interval=2``: no target update)."""
+def test_tensor_adam_update_equals_the_optimiser_steps(fitted, monkeypatch, clip_value, max_norm, step):
+    """:func:`pomp_update` (not compiled) with the compiled update's Adam on tensors and with the optimisers' own
+    (fused) steps, as eager training runs it: same losses, weights, target and optimiser states (``step=1`` with
+    ``target_update_interval=2``: no target update)."""
     model = fitted
     monkeypatch.setattr(model, "actor_grad_clip_value", clip_value)
     monkeypatch.setattr(model, "actor_max_grad_norm", max_norm)
     monkeypatch.setattr(model, "target_update_interval", 2)
-    batch = model._sample_critic_batches(1)[0]
+    batch = critic_batches(model, 1)[0]
     starts = model._real_view().sample(model.batch_size).observations
     networks = UpdateNetworks(
         model.actor, model.critic, model.critic_target, model.dynamics, model.termination_fn, None
     )
 
     def whole() -> object:
-        tensors, settings = model._update_tensors(), model._update_settings()
-        return pomp_update(batch, starts, networks, tensors, settings, update_target=step % 2 == 0)
+        learner, temperature = model.learner, model.learner.temperature
+        state = learner.update_state()._replace(
+            critic_step=TensorAdamStepper(model.critic.optimizer, "critic"),
+            actor_step=TensorAdamStepper(model.actor.optimizer, "actor"),
+            temperature_step=None if temperature.optimizer is None else TensorAdamStepper(temperature.optimizer, "t"),
+        )
+        return pomp_update(batch, starts, networks, state, model._update_settings(), update_target=step % 2 == 0)
 
     with model.dynamics.frozen_elites():
         target_before = [p.detach().clone() for p in model.critic_target.parameters()]
         (losses, state), (eager_losses, eager_state) = updates_from_one_state(
-            model, [whole, lambda: model._eager_update(step, batch, starts, None)]
+            model, [whole, lambda: update_fn(model, eager=True)(step, batch, starts)]
         )
     for name, value in eager_losses._asdict().items():
         if value is None:

@@ -235,12 +235,12 @@ def test_zoo_resume_with_replay_buffer_restores_the_run(tmp_path: Path) -> None:
     zoo(f"train {common} -n 300 --seed 5 -params", *TINY, cwd=tmp_path)
     first_dir = tmp_path / "logs" / "pomp" / "Pendulum-v1_1"
     first = POMP.load(first_dir / "Pendulum-v1.zip", device="cpu")
-    assert first._n_model_fits == 2 and first._agent_timesteps == 300  # refits at steps 101 and 201
+    assert first.model_pipeline.n_fits == 2 and first._agent_timesteps == 300  # refits at steps 101 and 201
     # -params learning_starts:0: rl_zoo3 restarts num_timesteps, so SB3 would warm up again (docs/reliability.md).
     resume = f"train {common} -n 100 --seed 6 -i {first_dir / 'Pendulum-v1.zip'} -params"
     zoo(resume, *TINY, "learning_starts:0", cwd=tmp_path)
     resumed = POMP.load(tmp_path / "logs" / "pomp" / "Pendulum-v1_2" / "Pendulum-v1.zip", device="cpu")
-    assert resumed._agent_timesteps == 400 and resumed._n_model_fits == 3  # the 3rd refit at step 301
+    assert resumed._agent_timesteps == 400 and resumed.model_pipeline.n_fits == 3  # the 3rd refit at step 301
     resumed.load_replay_buffer(tmp_path / "logs" / "pomp" / "Pendulum-v1_2" / "replay_buffer.pkl")
     assert resumed.replay_buffer.size() == 400  # 300 restored + 100 new transitions
     # The first run's transitions are the restored buffer's first 300 rows.

@@ -13,7 +13,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pomp.pomp.compilation import compile_scope
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES
-from sb3_pomp.termination import TerminationFn
+from sb3_pomp.termination import TerminationFn, is_learned_termination
 from sb3_pomp.termination_lookup import termination_fn_for_env
 
 if TYPE_CHECKING:
@@ -208,6 +208,34 @@ def termination_fn_for_agent(env: VecEnv) -> TerminationFn | None:
         warnings.warn(message, stacklevel=3)
         logger.warning(message)
     return fn
+
+
+def resolve_termination(
+    termination_fn: TerminationFn | str | None, env: VecEnv | None, obs_dim: int, action_dim: int
+) -> tuple[TerminationFn | None, bool]:
+    """
+    The termination rule of a new agent: the user's function (checked), the env's written rule, or a learned
+    rule (asked for, or where no rule is known: logged).
+
+    :param termination_fn: The agent's ``termination_fn`` argument.
+    :param env: The agent's env.
+    :param obs_dim: The observation size (to check a function on a batch).
+    :param action_dim: The action size.
+    :return: ``(the function, None when learned; whether it is learned)``.
+    """
+    if is_learned_termination(termination_fn, obs_dim, action_dim):
+        return None, True
+    if termination_fn is not None:
+        return termination_fn, False  # type: ignore[return-value]
+    rule = termination_fn_for_env(env, allow_vec_normalize=True) if env is not None else None
+    if rule is not None:
+        return rule, False
+    logger.warning(
+        "POMP: no termination rule is known for env %r: learning one from the real buffer's terminations "
+        "(termination_fn='learned'; pass termination_fn=fn to use your own).",
+        env_id_of(env),
+    )
+    return None, True
 
 
 def env_id_of(env: VecEnv | None) -> str | None:

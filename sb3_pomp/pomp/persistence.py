@@ -1,247 +1,208 @@
 """
-Saving and loading a POMP agent: SB3's ``save``/``load`` and replay-buffer files, written atomically, with clear
-errors for bad files, the RNG states for an exact resume, and float-only ``get_parameters`` (docs/reliability.md).
+Saving and loading a POMP agent (docs/reliability.md): what the zip holds besides SB3's own data (RNG states for
+an exact resume, the policy's integer state, the parts' counters), the conversion of older zips (in one place:
+:func:`upgrade_saved_data` and :func:`upgrade_params`), float-only parameters, and checked buffer files.
 """
 
 from __future__ import annotations
 
 import io
+import logging
 import pathlib
 import pickle
-import zipfile
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, save_to_pkl
-from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_pkl
 
-from sb3_pomp.pomp.safety import atomic_write, capture_rng_state, check_model_zip, restore_rng_state
+from sb3_pomp.buffers import ModelReplayBuffer
+from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS
+from sb3_pomp.pomp.safety import atomic_write, capture_rng_state
 
-SelfAlgorithm = TypeVar("SelfAlgorithm", bound="POMPPersistence")
+logger = logging.getLogger(__name__)
+
+#: Attributes of a POMP agent that the zip's data does not hold: rebuilt by ``_setup_model`` from the saved
+#: settings, saved by SB3 as state dicts, or added by :func:`saved_extras` under other names.
+EXCLUDED_PARAMS = (
+    "actor",
+    "critic",
+    "critic_target",
+    "dynamics",
+    "model_buffer",
+    "model_pipeline",
+    "learner",
+    "_pending_rng_state",
+)
+
+#: Zips saved before the model pipeline owned its counters (issue 32) hold them as agent attributes.
+_LEGACY_PIPELINE_KEYS = {
+    "_last_model_fit_timestep": "last_fit_timestep",
+    "_n_model_fits": "n_fits",
+    "_n_failed_model_fits": "n_failed_fits",
+    "_last_fit_info": "last_fit_info",
+    "_last_termination_fit_info": "last_termination_fit_info",
+    "_warned_few_terminations": "warned_few_terminations",
+}
 
 
-class POMPPersistence(OffPolicyAlgorithm):
+def excluded_save_params(learned_termination: bool) -> list[str]:
+    """:data:`EXCLUDED_PARAMS`, and the termination rule when it is learned (the policy's module, saved in
+    ``policy.pth``)."""
+    return [*EXCLUDED_PARAMS, *(["termination_fn"] if learned_termination else [])]
+
+
+def torch_save_params(policy: BasePolicy, temperature_learned: bool) -> tuple[list[str], list[str]]:
+    """SB3's ``_get_torch_save_params`` for POMP (SAC's names for the temperature, so that zips stay SAC-like)."""
+    state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics_trainer.optimizer"]
+    if getattr(policy, "termination_trainer", None) is not None:
+        state_dicts.append("policy.termination_trainer.optimizer")
+    if temperature_learned:
+        return [*state_dicts, "ent_coef_optimizer"], ["log_ent_coef"]
+    return state_dicts, ["ent_coef_tensor"]
+
+
+def saved_extras(
+    pending_rng_state: dict[str, Any] | None,
+    action_space: spaces.Space,
+    policy: BasePolicy,
+    parts_state: dict[str, dict[str, Any]],
+) -> dict[str, Any]:
     """
-    The persistence half of :class:`sb3_pomp.POMP` (a base class of it, never used alone).
+    What ``save`` adds to SB3's data.
 
-    * ``save`` writes atomically (a temporary file, then ``os.replace``) and adds the process-wide RNG states;
-      ``load`` gives a ``ValueError`` naming the file for a truncated, corrupted or foreign zip, and restores
-      the RNG states at the next ``learn()``.
-    * ``get_parameters`` holds floating-point tensors only; the integer state (the ensemble's elites, batch-norm
-      counters) travels in the zip's data.
-    * ``save_replay_buffer``/``load_replay_buffer``: atomic, and checked against the agent's spaces.
-    * ``save_model_buffer``/``load_model_buffer``: the model rollouts, for an exact resume between refits.
+    :param pending_rng_state: The RNG states of the run a loaded agent came from, while it has not trained yet
+        (they are kept); ``None``: the process's states now.
+    :param action_space: The agent's action space (its sampler's state is saved too).
+    :param policy: The policy, whose integer state leaves ``get_parameters`` and is saved here.
+    :param parts_state: ``{"_model_pipeline_state": ..., "_learner_state": ...}``, the parts' counters.
     """
+    rng_state = pending_rng_state if pending_rng_state is not None else capture_rng_state(action_space)
+    return {"_saved_rng_state": rng_state, "_policy_integer_state": integer_state(policy), **parts_state}
 
-    def _excluded_save_params(self) -> list[str]:
-        return [
-            *super()._excluded_save_params(),
-            "actor",
-            "critic",
-            "critic_target",
-            "dynamics",
-            "model_buffer",
-            "_pending_rng_state",
-            "_critic_loss",
-            "_actor_loss",
-            "_compiled_update",
-            "batch_norm_stats",
-            "batch_norm_stats_target",
-            # A learned termination rule is the policy's module (saved in policy.pth): rebuilt by _setup_model.
-            *(["termination_fn"] if self.__dict__.get("_learned_termination") else []),
-        ]
 
-    def save(
-        self,
-        path: str | pathlib.Path | io.BufferedIOBase,
-        exclude: Any = None,
-        include: Any = None,
-    ) -> None:
-        """
-        SB3's ``save``, written atomically (temporary file, then ``os.replace``) and with the process-wide RNG
-        states (torch, numpy, python, action space) so that a resumed run continues the same random streams.
-        """
-        # A loaded agent that has not trained yet keeps the streams of the run it was loaded from.
-        pending = self.__dict__.get("_pending_rng_state")
-        self._saved_rng_state = pending if pending is not None else capture_rng_state(self.action_space)
-        # Integer state leaves get_parameters() (float tensors only) and travels in the zip's data instead.
-        self._policy_integer_state = self._integer_state()
-        self._refresh_vec_normalize_stats(training=False)
-        try:
-            atomic_write(
-                path, "zip", lambda file: super(POMPPersistence, self).save(file, exclude=exclude, include=include)
+def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """
+    Take the parts' saved counters out of a loaded agent's data (its ``__dict__``), converting older zips: the
+    one place where saved formats meet today's.
+
+    :param data: The agent's attributes after SB3 restored the zip's data (nothing for a new agent).
+    :return: ``(model pipeline state, learner state)`` for their ``load_state_dict``.
+    """
+    pipeline = data.pop("_model_pipeline_state", None)
+    legacy = {new: data.pop(old) for old, new in _LEGACY_PIPELINE_KEYS.items() if old in data}
+    learner = data.pop("_learner_state", None)
+    skipped = data.pop("_n_skipped_train_calls", None)
+    if learner is None:
+        learner = {} if skipped is None else {"n_skipped_calls": skipped}
+    if "entropy_bonus" not in data.get("planner_kwargs", {"entropy_bonus": None}):
+        # Saved when D3P's objective had the entropy bonus in both modes: it keeps that objective.
+        data["planner_kwargs"] = {**data["planner_kwargs"], "entropy_bonus": "always"}
+        if data.get("planner") is not None:
+            logger.info(
+                "POMP: this model was saved when D3P's objective had the entropy bonus in both modes; it keeps it "
+                "(entropy_bonus='always'). For today's default, without the bonus in the evaluation decision, call "
+                "model.set_planner(model.planner, **{**model.planner_kwargs, 'entropy_bonus': %r}).",
+                DEFAULT_ENTROPY_BONUS,
             )
-        finally:
-            self.__dict__.pop("_saved_rng_state", None)
-            self.__dict__.pop("_policy_integer_state", None)
+    return (legacy if pipeline is None else pipeline), learner
 
-    def _integer_state(self) -> dict[str, Any]:
-        """The policy's non-floating-point state (the ensemble's ``elites`` and ``n_fits``, batch-norm counters)."""
-        return {name: t.tolist() for name, t in self.policy.state_dict().items() if not t.is_floating_point()}
 
-    def get_parameters(self) -> dict[str, dict]:
-        """
-        SB3's ``get_parameters`` with floating-point tensors only in the policy's state dict, so that code that
-        treats every entry as a parameter (``th.rand_like(p)``, averaging, ...) works. The integer state (the
-        ensemble's ``elites`` and ``n_fits``, batch-norm ``num_batches_tracked``) is saved in the zip's data by
-        :meth:`save` and restored by :meth:`load`; ``model.policy.state_dict()`` still holds everything.
-        """
-        params = super().get_parameters()
-        params["policy"] = type(params["policy"])(
-            (name, t) for name, t in params["policy"].items() if t.is_floating_point()
-        )
-        return params
+def upgrade_params(params: dict[str, Any]) -> dict[str, Any]:
+    """The state dicts of a zip under today's names (the ensemble trainer's optimiser left the ensemble in
+    issue 14)."""
+    params = dict(params)
+    if "policy.dynamics.optimizer" in params:
+        params["policy.dynamics_trainer.optimizer"] = params.pop("policy.dynamics.optimizer")
+    return params
 
-    def set_parameters(
-        self,
-        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, Any],
-        exact_match: bool = True,
-        device: th.device | str = "auto",
-    ) -> None:
-        """
-        SB3's ``set_parameters``, for the float-only state dicts of :meth:`get_parameters` as well as for full ones
-        (zips saved before the integer state moved to the data still load). Integer entries missing from the
-        policy's state dict come from the zip's data when loading a zip, else keep their current values.
 
-        :param load_path_or_dict: A zip saved by :meth:`save`, or a dict as returned by :meth:`get_parameters`.
-        :param exact_match: As in SB3: every float parameter of every module must be given.
-        :param device: Device to load the tensors on.
-        """
-        integer_state = self.__dict__.pop("_policy_integer_state", None)  # set by load() from the zip's data
-        if isinstance(load_path_or_dict, dict):
-            params = dict(load_path_or_dict)
+def integer_state(policy: BasePolicy) -> dict[str, Any]:
+    """The policy's non-floating-point state (the ensemble's ``elites`` and ``n_fits``, batch-norm counters)."""
+    return {name: t.tolist() for name, t in policy.state_dict().items() if not t.is_floating_point()}
+
+
+def float_state(state: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    """A state dict with its floating-point tensors only (the type, e.g. ``OrderedDict``, kept)."""
+    return type(state)((name, t) for name, t in state.items() if t.is_floating_point())
+
+
+def with_integer_state(
+    policy: BasePolicy, state: dict[str, th.Tensor], saved: dict[str, Any] | None
+) -> dict[str, th.Tensor]:
+    """
+    ``state`` completed with the policy's integer entries it lacks: from ``saved`` (a zip's data), else the
+    policy's current values.
+
+    :raises ValueError: When a saved entry's shape differs from the policy's (another ``n_elites``).
+    """
+    full = type(state)(state)
+    for name, current in policy.state_dict().items():
+        if current.is_floating_point() or name in full:
+            continue
+        if saved is not None and name in saved:
+            value = th.as_tensor(saved[name], dtype=current.dtype)
+            if value.shape != current.shape:
+                raise ValueError(
+                    f"POMP.set_parameters: the saved {name} has shape {tuple(value.shape)}, this agent's "
+                    f"{tuple(current.shape)}: the zip was saved by an agent with other settings (e.g. n_elites); "
+                    "load it with POMP.load instead."
+                )
+            full[name] = value
         else:
-            data, params, _ = load_from_zip_file(load_path_or_dict, device=device)
-            integer_state = (data or {}).get("_policy_integer_state")
-        if "policy.dynamics.optimizer" in params:  # zips saved before the trainer left the ensemble (issue 14)
-            params["policy.dynamics_trainer.optimizer"] = params.pop("policy.dynamics.optimizer")
-        if isinstance(params.get("policy"), dict):
-            params["policy"] = self._with_integer_state(params["policy"], integer_state)
-        super().set_parameters(params, exact_match=exact_match, device=device)
+            full[name] = current.clone()
+    return full
 
-    def _with_integer_state(self, state: dict[str, th.Tensor], integer_state: dict[str, Any] | None) -> dict:
-        """``state`` completed with the policy's integer entries it lacks (from ``integer_state``, else current)."""
-        full = type(state)(state)
-        for name, current in self.policy.state_dict().items():
-            if current.is_floating_point() or name in full:
-                continue
-            if integer_state is not None and name in integer_state:
-                value = th.as_tensor(integer_state[name], dtype=current.dtype)
-                if value.shape != current.shape:
-                    raise ValueError(
-                        f"POMP.set_parameters: the saved {name} has shape {tuple(value.shape)}, this agent's "
-                        f"{tuple(current.shape)}: the zip was saved by an agent with other settings "
-                        "(e.g. n_elites); load it with POMP.load instead."
-                    )
-                full[name] = value
-            else:
-                full[name] = current.clone()
-        return full
 
-    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """SB3's ``save_replay_buffer``, written atomically (the model buffer is not saved: see docs/reliability.md)."""
-        assert self.replay_buffer is not None, "The replay buffer is not defined"
-        atomic_write(path, "pkl", lambda file: save_to_pkl(file, self.replay_buffer, self.verbose))
+def load_checked_replay_buffer(
+    path: str | pathlib.Path | io.BufferedIOBase,
+    verbose: int,
+    observation_space: spaces.Space,
+    action_dim: int,
+    device: th.device,
+) -> ReplayBuffer:
+    """
+    SB3's ``load_from_pkl`` for a replay buffer, with clear errors.
 
-    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
-        """
-        SB3's ``load_replay_buffer`` with clear errors: a truncated or corrupted file, or a buffer whose spaces
-        do not match this agent, raises a ``ValueError`` naming the file and leaves the current buffer in place.
-        """
-        try:
-            buffer = load_from_pkl(path, self.verbose)
-        except FileNotFoundError:
-            raise
-        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as e:
-            raise ValueError(f"POMP.load_replay_buffer: could not read {path} (truncated or corrupted?): {e!r}") from e
-        if not isinstance(buffer, ReplayBuffer):
-            kind = type(buffer).__name__
-            raise ValueError(f"POMP.load_replay_buffer: {path} holds a {kind}, not an SB3 ReplayBuffer.")
-        if tuple(buffer.obs_shape) != tuple(self.observation_space.shape) or buffer.action_dim != self._action_dim:
-            raise ValueError(
-                f"POMP.load_replay_buffer: {path} holds observations {tuple(buffer.obs_shape)} and actions of size "
-                f"{buffer.action_dim}, this agent has {tuple(self.observation_space.shape)} and {self._action_dim}."
-            )
-        if not hasattr(buffer, "handle_timeout_termination"):  # pragma: no cover - SB3 < 2.1 buffers
-            buffer.handle_timeout_termination = False
-            buffer.timeouts = np.zeros_like(buffer.dones)
-        buffer.device = self.device
-        self.replay_buffer = buffer
+    :raises ValueError: For a truncated or corrupted file, one holding something else than an SB3
+        ``ReplayBuffer``, or a buffer of other spaces (naming the file).
+    """
+    try:
+        buffer = load_from_pkl(path, verbose)
+    except FileNotFoundError:
+        raise
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as e:
+        raise ValueError(f"POMP.load_replay_buffer: could not read {path} (truncated or corrupted?): {e!r}") from e
+    if not isinstance(buffer, ReplayBuffer):
+        kind = type(buffer).__name__
+        raise ValueError(f"POMP.load_replay_buffer: {path} holds a {kind}, not an SB3 ReplayBuffer.")
+    if tuple(buffer.obs_shape) != tuple(observation_space.shape) or buffer.action_dim != action_dim:  # type: ignore[arg-type]
+        raise ValueError(
+            f"POMP.load_replay_buffer: {path} holds observations {tuple(buffer.obs_shape)} and actions of size "
+            f"{buffer.action_dim}, this agent has {tuple(observation_space.shape)} and {action_dim}."  # type: ignore[arg-type]
+        )
+    if not hasattr(buffer, "handle_timeout_termination"):  # pragma: no cover - SB3 < 2.1 buffers
+        buffer.handle_timeout_termination = False
+        buffer.timeouts = np.zeros_like(buffer.dones)
+    buffer.device = device
+    return buffer
 
-    def save_model_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """
-        Save the model buffer (the retained refits' model rollouts, ``D_model``) atomically, so that a resumed
-        run samples the same critic batches as an uninterrupted one (``load_model_buffer``). Optional: without it
-        a loaded agent regenerates the buffer from its restored model at its next training step, holding one
-        refit's rollouts until ``model_buffer_retain`` refits have refilled it (docs/reliability.md).
-        """
-        atomic_write(path, "pt", lambda file: th.save(self.model_buffer.state_dict(), file))
 
-    def load_model_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
-        """Restore a model buffer written by ``save_model_buffer`` (a ``ValueError`` for one of other settings)."""
-        try:
-            state = th.load(path, map_location="cpu", weights_only=True)
-        except FileNotFoundError:
-            raise
-        except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError) as e:
-            raise ValueError(f"POMP.load_model_buffer: could not read {path} (truncated or corrupted?): {e!r}") from e
-        self.model_buffer.load_state_dict(state)
+def save_model_buffer(buffer: ModelReplayBuffer, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """Write a model buffer's state atomically (:meth:`ModelReplayBuffer.state_dict`)."""
+    atomic_write(path, "pt", lambda file: th.save(buffer.state_dict(), file))
 
-    @classmethod
-    def load(  # type: ignore[override]
-        cls: type[SelfAlgorithm],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        resume_rng: bool | None = None,
-        **kwargs: Any,
-    ) -> SelfAlgorithm:
-        """
-        SB3's ``load`` with clear errors (a ``ValueError`` naming the file for a truncated or corrupted zip
-        and for a zip saved by another algorithm) and an exact resume of the random streams.
 
-        :param resume_rng: Restore the torch/numpy/python/action-space RNG states saved in the zip at the
-            next ``learn()`` (so that ``learn(N); save; load; learn(M)`` draws what ``learn(N + M)`` draws).
-            ``None`` (default): restore unless a ``seed`` is passed, which then wins.
-        :param kwargs: As in SB3 (attributes to change, e.g. ``learning_starts=0``).
-        """
-        check_model_zip(path)
-        try:
-            model = super().load(
-                path,
-                env=env,
-                device=device,
-                custom_objects=custom_objects,
-                print_system_info=print_system_info,
-                force_reset=force_reset,
-                **kwargs,
-            )
-        except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, KeyError) as error:
-            raise ValueError(f"POMP.load: could not load {path}: {error}") from error
-        rng_state = model.__dict__.pop("_saved_rng_state", None)
-        if resume_rng is None:
-            resume_rng = "seed" not in kwargs
-        if resume_rng and isinstance(rng_state, dict):
-            model._pending_rng_state = rng_state
-        return model
-
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics_trainer.optimizer"]
-        if getattr(self.policy, "termination_trainer", None) is not None:
-            state_dicts.append("policy.termination_trainer.optimizer")
-        if self.ent_coef_optimizer is not None:
-            state_dicts.append("ent_coef_optimizer")
-            return state_dicts, ["log_ent_coef"]
-        return state_dicts, ["ent_coef_tensor"]
-
-    def _resume_rng_streams(self) -> None:
-        """At the first ``learn()`` after ``load``: continue the random streams of the saved run."""
-        pending_rng = self.__dict__.pop("_pending_rng_state", None)
-        if pending_rng is not None:
-            restore_rng_state(pending_rng, self.action_space)
+def load_model_buffer(buffer: ModelReplayBuffer, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+    """Restore a model buffer written by :func:`save_model_buffer` (a ``ValueError`` for a bad file or one of
+    other settings)."""
+    try:
+        state = th.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError) as e:
+        raise ValueError(f"POMP.load_model_buffer: could not read {path} (truncated or corrupted?): {e!r}") from e
+    buffer.load_state_dict(state)

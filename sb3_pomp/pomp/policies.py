@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -181,6 +182,10 @@ class SquashedGaussianActor(Actor):
         return squashed_gaussian_log_prob(self, obs, actions)
 
 
+def _no_logger() -> Logger | None:
+    return None
+
+
 class POMPPolicy(SACPolicy):
     """
     Policy for POMP: a squashed-Gaussian actor, a batched twin Q critic with its target, and the probabilistic
@@ -238,6 +243,8 @@ class POMPPolicy(SACPolicy):
         self._fallback_rows: th.Tensor | None = None
         #: Returns the ``VecNormalize`` statistics in use (set by POMP; ``None``: observations are raw).
         self.normalization_source: Callable[[], Normalization | None] | None = None
+        #: Returns the agent's SB3 logger, ``None`` before ``learn`` set one up (set by POMP).
+        self.sb3_logger: Callable[[], Logger | None] = _no_logger
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
@@ -359,13 +366,22 @@ class POMPPolicy(SACPolicy):
         """
         SB3's ``predict`` plus the input checks of :meth:`obs_to_tensor` and a last guard on the output:
         non-finite actions are replaced by the middle of the action box and all actions are clipped to the
-        bounds.
+        bounds. New counts of either are recorded under ``reliability/`` in :attr:`sb3_logger`'s logger.
         """
         self._fallback_rows = None
+        before = (self.n_nonfinite_obs, self.n_nonfinite_actions)
         try:
             actions, state = super().predict(observation, state, episode_start, deterministic)
+            return self._finite_actions(actions), state
         finally:
             self._fallback_rows = None
+            counts, sb3_logger = (self.n_nonfinite_obs, self.n_nonfinite_actions), self.sb3_logger()
+            if counts != before and sb3_logger is not None:
+                sb3_logger.record("reliability/n_nonfinite_obs", counts[0])
+                sb3_logger.record("reliability/n_nonfinite_actions", counts[1])
+
+    def _finite_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Non-finite actions replaced by the middle of the action box (counted, warned), all clipped to the box."""
         assert isinstance(self.action_space, spaces.Box)
         low, high = self.action_space.low, self.action_space.high
         bad = ~np.isfinite(actions)
@@ -378,9 +394,9 @@ class POMPPolicy(SACPolicy):
                 "POMP.predict: the policy produced non-finite actions (NaN/inf weights or activations); they were "
                 "replaced by the middle of the action box.",
                 f"({n_bad} action(s); {self.n_nonfinite_actions} in total)",
-                stacklevel=3,  # POMPPolicy.predict < POMP.predict < caller
+                stacklevel=4,  # _finite_actions < POMPPolicy.predict < POMP.predict < caller
             )
-        return np.clip(actions, low, high).astype(actions.dtype, copy=False), state
+        return np.clip(actions, low, high).astype(actions.dtype, copy=False)
 
 
 MlpPolicy = POMPPolicy

@@ -2,68 +2,61 @@
 
 from __future__ import annotations
 
+import io
 import logging
-from collections.abc import Callable
+import pathlib
+import pickle
+import zipfile
 from typing import Any, ClassVar, TypeVar
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_pomp.buffers import ModelReplayBuffer, TransitionBatch
+from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
-from sb3_pomp.normalization import Normalization, VecNormalizeSupport
+from sb3_pomp.normalization import Normalization, agent_normalization, check_vec_normalize, refreshed_stats
 from sb3_pomp.planning import make_planner
-from sb3_pomp.pomp.adam import AdamSettings, AdamTensors
+from sb3_pomp.pomp import persistence
 from sb3_pomp.pomp.arguments import (
     check_hyperparameters,
     check_observation_space,
     dynamics_kwargs,
-    env_id_of,
     refuse_unsupported_sac_arguments,
+    resolve_termination,
     resolve_update_rate,
     termination_fn_for_agent,
 )
-from sb3_pomp.pomp.compilation import CompiledUpdate, compile_scope, update_losses
 from sb3_pomp.pomp.decision import PlannedDecision
-from sb3_pomp.pomp.guards import POMPGuards
-from sb3_pomp.pomp.losses import maac_actor_loss, sac_critic_loss
-from sb3_pomp.pomp.model_data import (
-    ModelData,
+from sb3_pomp.pomp.guards import count_invalid_transitions, log_interrupted_learn
+from sb3_pomp.pomp.learner import Learner, TrainCallLosses
+from sb3_pomp.pomp.model_pipeline import (
+    ModelPipeline,
     RolloutLength,
+    RolloutSettings,
     model_buffer_capacity,
     validate_rollout_length,
 )
-from sb3_pomp.pomp.persistence import POMPPersistence
 from sb3_pomp.pomp.policies import MlpPolicy, POMPPolicy, no_distribution_validation
-from sb3_pomp.pomp.safety import TensorSnapshot, all_finite
-from sb3_pomp.pomp.temperature import EntropyTemperature
-from sb3_pomp.pomp.update import (
-    UpdateLosses,
-    UpdateNetworks,
-    UpdateSettings,
-    UpdateTensors,
-    pomp_update,
-    soft_update,
-)
-from sb3_pomp.termination import TerminationFn, is_learned_termination
-from sb3_pomp.termination_lookup import termination_fn_for_env
+from sb3_pomp.pomp.safety import atomic_write, check_model_zip, restore_rng_state
+from sb3_pomp.pomp.temperature import Temperature
+from sb3_pomp.pomp.update import UpdateSettings
+from sb3_pomp.termination import TerminationFn
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
 logger = logging.getLogger(__name__)
 
-#: ``(step, critic batch, actor start states) -> logged values``: one update of a ``train()`` call.
-UpdateFn = Callable[[int, TransitionBatch, th.Tensor], UpdateLosses]
 
-
-class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormalizeSupport):
+class POMP(OffPolicyAlgorithm):
     """
     Policy Optimization with Model Planning (POMP) with the D3P planner.
 
@@ -77,8 +70,7 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
     :param env: The environment to learn from (Box actions, flat Box observations).
     :param learning_rate: Actor, critic and temperature learning rate (3e-4 in the paper).
     :param buffer_size: Real replay buffer size.
-    :param learning_starts: Random-action warm-up steps before the first model fit and update
-        (5000 in the authors' code).
+    :param learning_starts: Random-action steps before the first model fit and update (5000, authors' code).
     :param batch_size: Critic minibatch size (256).
     :param tau: Soft update coefficient of the target critic.
     :param gamma: Discount factor.
@@ -97,13 +89,9 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
     :param actor_batch_size: Real start states per MAAC actor update (``None``: ``batch_size``).
     :param actor_grad_clip_value: Clip actor gradients by value (5.0 in the authors' code, ``None`` to disable).
     :param actor_max_grad_norm: Also clip actor gradients by global norm (``None`` to disable).
-    :param compile_updates: Compile the updates with ``torch.compile``: ``True`` (or ``"losses"``) compiles the
-        critic loss and the MAAC actor loss (forward and backward); ``"update"`` compiles each whole update (both
-        losses, their gradients, gradient clipping, the Adam steps of critic, actor and temperature, the target
-        update) into one graph, the fastest (needs Adam or AdamW optimisers, the default). Either way a one-off
-        compilation at the first update, then faster training (measured in ``docs/results.md``), same results as
-        eager mode up to float rounding (eager random streams). Needs a C++ compiler on CPU (Triton on CUDA); a
-        failure raises an error, never a silent fallback. ``False`` (the default): eager.
+    :param compile_updates: ``torch.compile`` the updates (:mod:`sb3_pomp.pomp.compilation`): ``True`` /
+        ``"losses"``: the two losses; ``"update"``: each whole update as one graph, the fastest (Adam/AdamW
+        optimisers); ``False`` (default): eager. Same results up to float rounding; a compiler failure raises.
     :param model_train_freq: Refit the dynamics ensemble every this many environment steps (250).
     :param n_ensemble: Ensemble members (7).
     :param n_elites: Elite members (5).
@@ -113,49 +101,36 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
     :param model_holdout_ratio: Holdout fraction for early stopping and elites (0.2).
     :param model_max_holdout: Holdout cap (5000).
     :param model_max_epochs: Cap on epochs per refit (``None``: MBPO early stopping only).
-    :param model_fit_steps: A fixed budget of gradient steps per refit (minibatches drawn from the whole real
-        buffer, holdout checks every 100 steps with MBPO's snapshots and patience), so that a refit costs the
-        same at any buffer size; the first fit still uses MBPO's epochs. ``None`` (default): MBPO's epoch rule
-        at every refit (:class:`~sb3_pomp.model_trainer.EnsembleTrainer`'s ``steps_per_fit``).
-    :param model_kwargs: Extra arguments of the :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` and its
-        :class:`~sb3_pomp.model_trainer.EnsembleTrainer` (split by name).
+    :param model_fit_steps: A fixed budget of gradient steps per refit after the first (the same cost at any
+        buffer size; :class:`~sb3_pomp.model_trainer.EnsembleTrainer`'s ``steps_per_fit``); ``None``: MBPO's epochs.
+    :param model_kwargs: Extra arguments of the ensemble and its trainer (split by name).
     :param rollout_batch_size: Number of branched model rollouts started at each refit (100k).
     :param rollout_length: Constant rollout length or ``(start_timestep, end_timestep, min_len, max_len)``.
     :param model_buffer_retain: How many refits' rollouts the model buffer keeps, first in first out (4 = MBPO's
         one epoch of 1000 steps at ``model_train_freq=250``).
-    :param model_buffer_size: Explicit model buffer capacity in transitions (overrides ``model_buffer_retain``:
-        the buffer then keeps the last ``model_buffer_size`` transitions).
-    :param termination_fn: ``(obs, act, next_obs) -> bool`` tensor function for model rollouts, the MAAC loss
-        and the planner; ``"learned"``: a classifier of the state after a step
-        (:class:`~sb3_pomp.learned_termination.LearnedTermination`) trained with the dynamics model on the real
-        buffer's terminations (truncations excluded), saved with the agent; ``None`` (default): the env's written
-        rule where one is known (:mod:`sb3_pomp.termination_lookup`), else ``"learned"`` (logged). A function is
-        called once at construction and refused unless it returns a bool tensor of the batch's shape.
+    :param model_buffer_size: Explicit capacity in transitions (overrides ``model_buffer_retain``; FIFO).
+    :param termination_fn: ``(obs, act, next_obs) -> bool`` tensor function (checked once at construction);
+        ``"learned"``: a classifier refit with the model (:mod:`sb3_pomp.learned_termination`), saved with the
+        agent; ``None`` (default): the env's written rule (:mod:`sb3_pomp.termination_lookup`), else ``"learned"``.
     :param planner: Decision-time planner name (``"d3p"``, the default, ``"cem"``, ``"mppi"``, ``"gradient"``,
         ``"random_shooting"``) or ``None`` to act with the policy alone (which makes POMP plain MAAC).
-    :param planner_kwargs: Keyword arguments of the planner and of the decision rule (see
-        :class:`sb3_pomp.pomp.decision.PlannedDecision` and :class:`sb3_pomp.decision_rule.DecisionSettings`;
-        its ``entropy_bonus`` is set to ``"collection"``, the bonus in data collection only, unless given, and
-        saved with the model).
-    :param nonfinite_obs: What ``predict`` does with observation rows holding NaN/inf: ``"fallback"`` (act
-        with the policy on a sanitised observation, count and warn) or ``"raise"`` (``ValueError``, also
-        during ``learn``). See ``docs/reliability.md``.
-    :param max_abs_transition_value: Real transitions with a NaN/inf, or a value larger than this in absolute
-        value, in the observation, action, reward or next observation are counted and warned about when
-        stored, and kept out of model fits, model rollouts and critic/actor batches (``None``: only NaN/inf).
+    :param planner_kwargs: Arguments of the planner and of the decision rule
+        (:class:`~sb3_pomp.decision_rule.DecisionSettings`; ``entropy_bonus="collection"`` unless given; saved).
+    :param nonfinite_obs: ``predict`` on NaN/inf observation rows: ``"fallback"`` (the policy acts on a sanitised
+        observation, counted and warned) or ``"raise"`` (``ValueError``). See ``docs/reliability.md``.
+    :param max_abs_transition_value: Real transitions holding NaN/inf or a larger absolute value are counted,
+        warned about, and kept out of training (``None``: only NaN/inf).
     :param stats_window_size: Window size for the rollout logging.
     :param tensorboard_log: The log location for tensorboard (if None, no logging).
     :param policy_kwargs: Additional arguments to be passed to the policy on creation.
     :param verbose: Verbosity level: 0 no output, 1 info, 2 debug.
     :param seed: Seed for the pseudo random generators.
     :param device: Device (cpu, cuda, ...) on which the code should be run.
-    :param gradient_steps: SB3's ``gradient_steps``, for SAC users (instead of ``n_policy_updates``): critic and
-        actor updates per ``train()`` call, i.e. every ``train_freq``; ``-1``: as many as env transitions collected
-        since the last call; ``0``: no training (no model fit either). ``None`` (default): ``n_policy_updates``.
+    :param gradient_steps: SB3's ``gradient_steps`` (instead of ``n_policy_updates``): updates per ``train()``
+        call; ``-1``: one per env transition collected; ``0``: no training. ``None`` (default): ``n_policy_updates``.
     :param optimize_memory_usage: Must stay ``False`` (SAC's argument; the model needs every next observation).
     :param n_steps: Must stay ``1`` (SAC's n-step returns; POMP's lookahead is ``horizon``).
-    :param use_sde: Must stay ``False`` (gSDE changes the actor's distribution that the MAAC loss and the
-        planner rely on).
+    :param use_sde: Must stay ``False`` (the MAAC loss and the planner need the squashed Gaussian).
     :param sde_sample_freq: SAC's gSDE argument, without effect (``use_sde`` is always ``False``).
     :param use_sde_at_warmup: SAC's gSDE argument, without effect (``use_sde`` is always ``False``).
     :param _init_setup_model: Whether or not to build the network at the creation of the instance.
@@ -255,54 +230,39 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
             supported_action_spaces=(spaces.Box,),
             support_multi_env=True,
         )
-        self.target_entropy = target_entropy
-        self.log_ent_coef: th.Tensor | None = None
-        self.ent_coef = ent_coef
+        # SAC's temperature and target, the MAAC actor's loss and clipping (read at every train() call).
+        self.ent_coef, self.target_entropy = ent_coef, target_entropy
         self.target_update_interval = target_update_interval
-        self.ent_coef_optimizer: th.optim.Adam | None = None
-        self.n_policy_updates = n_policy_updates
-        self.horizon = horizon
-        self.real_ratio = real_ratio
-        self.actor_batch_size = actor_batch_size
-        self.actor_grad_clip_value = actor_grad_clip_value
-        self.actor_max_grad_norm = actor_max_grad_norm
-        self.compile_updates = compile_updates
-        self.model_train_freq = model_train_freq
-        self.n_ensemble = n_ensemble
-        self.n_elites = n_elites
-        self.model_hidden_sizes = tuple(model_hidden_sizes)
-        self.model_learning_rate = model_learning_rate
-        self.model_batch_size = model_batch_size
-        self.model_holdout_ratio = model_holdout_ratio
-        self.model_max_holdout = model_max_holdout
-        self.model_max_epochs = model_max_epochs
-        self.model_fit_steps = model_fit_steps
-        self.model_kwargs = dict(model_kwargs or {})
-        self.rollout_batch_size = rollout_batch_size
-        self.rollout_length = rollout_length
-        self.model_buffer_retain = model_buffer_retain
-        self.model_buffer_size = model_buffer_size
+        self.n_policy_updates, self.horizon, self.real_ratio = n_policy_updates, horizon, real_ratio
+        self.actor_batch_size, self.compile_updates = actor_batch_size, compile_updates
+        self.actor_grad_clip_value, self.actor_max_grad_norm = actor_grad_clip_value, actor_max_grad_norm
+        # The model pipeline's: the ensemble and its refits, the model rollouts and buffer.
+        self.model_train_freq, self.n_ensemble, self.n_elites = model_train_freq, n_ensemble, n_elites
+        self.model_hidden_sizes, self.model_kwargs = tuple(model_hidden_sizes), dict(model_kwargs or {})
+        self.model_learning_rate, self.model_batch_size = model_learning_rate, model_batch_size
+        self.model_holdout_ratio, self.model_max_holdout = model_holdout_ratio, model_max_holdout
+        self.model_max_epochs, self.model_fit_steps = model_max_epochs, model_fit_steps
+        self.rollout_batch_size, self.rollout_length = rollout_batch_size, rollout_length
+        self.model_buffer_retain, self.model_buffer_size = model_buffer_retain, model_buffer_size
         self.termination_fn = termination_fn
         self.planner = planner
         # Saved with the model, so that it keeps its objective if the default changes again (see _setup_model).
         self.planner_kwargs = {"entropy_bonus": DEFAULT_ENTROPY_BONUS, **(planner_kwargs or {})}
         self.nonfinite_obs = nonfinite_obs
         self.max_abs_transition_value = max_abs_transition_value
-        # Counters that make a resumed run continue the same schedule (saved with the agent).
-        # `_last_model_fit_timestep` is in agent timesteps (`_agent_timesteps`: env steps over all learn()
-        # calls, which SB3's num_timesteps is not after `learn(reset_num_timesteps=True)`).
-        self._last_model_fit_timestep: int | None = None
-        self._n_model_fits = 0
+        # Agent timesteps (`_agent_timesteps`): env steps over all learn() calls, which SB3's num_timesteps is not
+        # after `learn(reset_num_timesteps=True)`; the model schedule counts them (saved with the agent).
         self._timestep_offset = 0
-        self._last_fit_info: EnsembleFitInfo | None = None
-        # Fault counters (saved with the agent, logged under reliability/).
-        self._n_failed_model_fits = 0
-        self._n_skipped_train_calls = 0
+        # Real transitions with NaN/inf or huge values seen (saved, logged under reliability/).
         self._n_invalid_transitions = 0
+        # The VecNormalize statistics, saved for a load without an env (`_normalization`); None without VecNormalize.
+        self._vec_normalize_stats: dict[str, Any] | None = None
         # Whether the termination rule is learned (saved; zips from before it existed load with their rule).
         self._learned_termination = False
         if _init_setup_model:
-            self._learned_termination = self._resolve_termination()
+            self.termination_fn, self._learned_termination = resolve_termination(
+                self.termination_fn, self.env, self._obs_dim, self._action_dim
+            )
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
@@ -312,78 +272,47 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         check_observation_space(vec_env.observation_space)
         return vec_env
 
-    def _resolve_termination(self) -> bool:
-        """At construction: the written rule of the env, the user's function (checked), or a learned rule."""
-        if is_learned_termination(self.termination_fn, self._obs_dim, self._action_dim):
-            self.termination_fn = None
-            return True
-        if self.termination_fn is not None:
-            return False
-        rule = termination_fn_for_env(self.env, allow_vec_normalize=True) if self.env is not None else None
-        if rule is not None:
-            self.termination_fn = rule
-            return False
-        logger.warning(
-            "POMP: no termination rule is known for env %r: learning one from the real buffer's terminations "
-            "(termination_fn='learned'; pass termination_fn=fn to use your own).",
-            env_id_of(self.env),
-        )
-        return True
-
     def _setup_model(self) -> None:
+        """SB3's setup (buffers, policy), then POMP's parts: the model pipeline, the learner, the decision rule."""
         check_hyperparameters(self)
+        pipeline_state, learner_state = persistence.upgrade_saved_data(self.__dict__)
         self.rollout_length = validate_rollout_length(self.rollout_length)
         # Fused Adam (one kernel per step instead of one per parameter) unless the user chose otherwise.
         self.policy_kwargs = {"optimizer_kwargs": {"fused": True}, **self.policy_kwargs}
         self.policy_kwargs["dynamics_kwargs"] = dynamics_kwargs(self)
         self.policy_kwargs["termination_kwargs"] = {} if self._learned_termination else None
         super()._setup_model()
-        self._create_aliases()
-        # Batch-norm running statistics, copied to the target at every target update as in SAC (empty for MLPs).
-        self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
-        self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
-        self._setup_temperature()
+        self.actor, self.critic, self.critic_target = self.policy.actor, self.policy.critic, self.policy.critic_target
+        self.dynamics: ProbabilisticEnsemble = self.policy.dynamics
         capacity = model_buffer_capacity(
             self.rollout_batch_size, self.rollout_length, self.model_buffer_retain, self.model_buffer_size
         )
         # FIFO over the last model_buffer_retain refits (MBPO's model pool); an explicit size bounds transitions only.
         retain = None if self.model_buffer_size is not None else int(self.model_buffer_retain)
         self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device, retain=retain)
+        self.model_pipeline = ModelPipeline(self.policy, self.model_buffer)
+        self.model_pipeline.load_state_dict(pipeline_state)
+        temperature = Temperature(
+            self.ent_coef, self.target_entropy, self._action_dim, self.lr_schedule(1), self.device
+        )
+        # SAC's attributes, under SAC's names (saved and loaded as SAC's).
+        self.target_entropy = temperature.target_entropy
+        self.log_ent_coef, self.ent_coef_optimizer = temperature.log_ent_coef, temperature.optimizer
+        if temperature.fixed is not None:
+            self.ent_coef_tensor = temperature.fixed
+        self.learner = Learner(self.actor, self.critic, self.critic_target, temperature, self.compile_updates)
+        self.learner.load_state_dict(learner_state)
         if self._learned_termination:
             self.termination_fn = self.policy.termination_model
         elif self.termination_fn is None and self.env is not None:  # a zip saved without a rule (before issue 33)
             self.termination_fn = termination_fn_for_agent(self.env)
-        scope = compile_scope(self.compile_updates)
-        self._critic_loss, self._actor_loss = update_losses(sac_critic_loss, maac_actor_loss, scope == "losses")
-        self._compiled_update = CompiledUpdate(pomp_update) if scope == "update" else None
-        if self._compiled_update is not None:
-            self._update_settings()  # refuses optimisers the compiled update cannot step, before any training
-        self._keep_saved_entropy_bonus()
         self.set_planner(self.planner, **self.planner_kwargs)
         self.policy.nonfinite_obs = self.nonfinite_obs
-        self.policy.normalization_source = self._normalization
+        self.policy.normalization_source, self.policy.sb3_logger = self._normalization, self._sb3_logger
 
-    def _keep_saved_entropy_bonus(self) -> None:
-        """
-        A model saved before ``entropy_bonus`` had modes (its ``planner_kwargs`` lack the key, which
-        ``__init__`` always sets now) planned with the bonus in both modes: it keeps that objective.
-        """
-        if "entropy_bonus" in self.planner_kwargs:
-            return
-        self.planner_kwargs = {**self.planner_kwargs, "entropy_bonus": "always"}
-        if self.planner is not None:
-            logger.info(
-                "POMP: this model was saved when D3P's objective had the entropy bonus in both modes; it keeps it "
-                "(entropy_bonus='always'). For today's default, without the bonus in the evaluation decision, call "
-                "model.set_planner(model.planner, **{**model.planner_kwargs, 'entropy_bonus': %r}).",
-                DEFAULT_ENTROPY_BONUS,
-            )
-
-    def _create_aliases(self) -> None:
-        self.actor = self.policy.actor
-        self.critic = self.policy.critic
-        self.critic_target = self.policy.critic_target
-        self.dynamics: ProbabilisticEnsemble = self.policy.dynamics
+    def _sb3_logger(self) -> Logger | None:
+        """The SB3 logger, ``None`` until ``learn`` sets it up (for the policy's and the planner's records)."""
+        return getattr(self, "_logger", None)
 
     @property
     def _obs_dim(self) -> int:
@@ -411,11 +340,37 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
             return
         settings, own_kwargs = DecisionSettings.split(self.planner_kwargs)
         own_kwargs.setdefault("horizon", int(self.horizon))
-        rule = DecisionRule(settings, self.gamma, self.termination_fn, temperature=lambda: float(self._ent_coef()))
-        sb3_logger = lambda: getattr(self, "_logger", None)  # noqa: E731 - None until learn() sets it up
-        self.policy.planner = PlannedDecision(make_planner(planner, **own_kwargs), rule, sb3_logger)
+        temperature = self.learner.temperature
+        rule = DecisionRule(settings, self.gamma, self.termination_fn, temperature=lambda: float(temperature.value()))
+        self.policy.planner = PlannedDecision(make_planner(planner, **own_kwargs), rule, self._sb3_logger)
 
-    # ------------------------------------------------------------------ learning
+    def _normalization(self) -> Normalization | None:
+        """The ``VecNormalize`` statistics in use now (:func:`~sb3_pomp.normalization.agent_normalization`)."""
+        return agent_normalization(self._vec_normalize_env, self.env, self._vec_normalize_stats, self.device)
+
+    # ------------------------------------------------------------------ learning (Algorithm 2)
+    def learn(
+        self: SelfPOMP,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "POMP",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfPOMP:
+        """SB3's ``learn``; interrupted (Ctrl-C, an error), it leaves a usable agent (docs/reliability.md)."""
+        try:
+            return super().learn(
+                total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar
+            )
+        except BaseException as error:
+            # A Ctrl-C can land between env.step() and storing that step's transition, leaving the env one step
+            # ahead of `_last_obs`: the next learn() resets the env, so that no stored transition joins two
+            # unrelated states. An interrupted model fit restores the previous model.
+            self._last_obs = None  # type: ignore[assignment]
+            log_interrupted_learn(self.num_timesteps, error)
+            raise
+
     def _setup_learn(
         self,
         total_timesteps: int,
@@ -427,8 +382,10 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         if reset_num_timesteps:
             # SB3 restarts num_timesteps at 0 (rl_zoo3's `-i` does this): keep the model schedule's position.
             self._timestep_offset += int(self.num_timesteps)
-        self._resume_rng_streams()  # after load(): continue the saved run's random streams (docs/reliability.md)
-        self._check_vec_normalize()
+        pending_rng = self.__dict__.pop("_pending_rng_state", None)
+        if pending_rng is not None:  # after load(): continue the saved run's random streams (docs/reliability.md)
+            restore_rng_state(pending_rng, self.action_space)
+        check_vec_normalize(self._vec_normalize_env, self._vec_normalize_stats, self.observation_space.shape)
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     @property
@@ -436,166 +393,211 @@ class POMP(ModelData, EntropyTemperature, POMPGuards, POMPPersistence, VecNormal
         """Environment steps over the agent's whole life (all learn() calls), for the model schedule."""
         return int(self._timestep_offset) + int(self.num_timesteps)
 
-    def _model_fit_due(self) -> bool:
-        return (
-            not self.dynamics.is_fitted
-            or self._last_model_fit_timestep is None
-            or self._agent_timesteps - self._last_model_fit_timestep >= self.model_train_freq
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        limit, n_so_far = self.max_abs_transition_value, self._n_invalid_transitions
+        n_bad = count_invalid_transitions(
+            self._last_obs, buffer_action, new_obs, reward, dones, infos, limit, n_so_far, self.num_timesteps
         )
-
-    def _actor_step(self, loss: th.Tensor) -> None:
-        params = list(self.actor.parameters())
-        self.actor.optimizer.zero_grad(set_to_none=True)
-        # Only the actor's parameters receive gradients: the model and the critic are left untouched.
-        loss.backward(inputs=params)
-        if self.actor_grad_clip_value is not None:
-            th.nn.utils.clip_grad_value_(params, self.actor_grad_clip_value)
-        if self.actor_max_grad_norm is not None:
-            th.nn.utils.clip_grad_norm_(params, self.actor_max_grad_norm)
-        self.actor.optimizer.step()
+        if n_bad:
+            self._n_invalid_transitions += n_bad
+            if getattr(self, "_logger", None) is not None:
+                self.logger.record("reliability/n_invalid_transitions", self._n_invalid_transitions)
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
-        """One POMP training phase: refit the model when due, then N_p critic and actor updates per env step."""
-        # NaN from a blown-up model state must reach the finite check of _policy_updates, not raise in torch.
-        with no_distribution_validation():
-            self._train(gradient_steps)
-
-    def _train(self, gradient_steps: int) -> None:
-        # Train mode for the updates, as SAC's train(); the model rollouts below switch to eval mode themselves.
+        """
+        One POMP training phase (Algorithm 2, lines 5-15): refit the model and regenerate the model data when
+        due, then N_p critic and actor updates per env step collected.
+        """
+        # Train mode for the updates, as SAC's train(); the model rollouts switch to eval mode themselves.
         self.policy.set_training_mode(True)
-        self._refresh_vec_normalize_stats(training=True)
+        self._vec_normalize_stats = refreshed_stats(self._vec_normalize_env, self.env, self._vec_normalize_stats, True)
         normalization = self._normalization()  # fixed during one call: the env does not step meanwhile
-        if self._model_fit_due():
-            self.train_dynamics()
-            self.generate_model_rollouts()  # a new refit's block; the oldest goes beyond model_buffer_retain
-        elif self.model_buffer.size() == 0:
-            # E.g. right after load() without load_model_buffer(): regenerate it from the restored model.
-            self.generate_model_rollouts()
-        optimizers = [self.actor.optimizer, self.critic.optimizer]
-        if self.ent_coef_optimizer is not None:
-            optimizers.append(self.ent_coef_optimizer)
-        self._update_learning_rate(optimizers)
+        # NaN from a blown-up model state must reach the learner's finite check, not raise in torch.
+        with no_distribution_validation():
+            if self.model_pipeline.fit_due(self._agent_timesteps, self.model_train_freq):
+                self.train_dynamics()
+                self.generate_model_rollouts()  # a new refit's block; the oldest goes beyond model_buffer_retain
+            elif self.model_buffer.size() == 0:
+                # E.g. right after load() without load_model_buffer(): regenerate it from the restored model.
+                self.generate_model_rollouts()
+            self._update_learning_rate(self.learner.optimizers())
+            # POMP's mode: N_p updates per env step collected; SB3's gradient_steps mode: as given.
+            n_updates = int(gradient_steps) * (1 if self.n_policy_updates is None else int(self.n_policy_updates))
+            critic_batches = self.model_pipeline.critic_batches(
+                self._real_view(), self._rollout_settings(), n_updates, normalization
+            )
+            actor_batch = int(self.actor_batch_size or self.batch_size)
+            actor_starts = self._real_view().sample(actor_batch * n_updates).observations.split(actor_batch)
+            with self.dynamics.frozen_elites():
+                update = self.learner.update_function(
+                    self.dynamics,
+                    self.termination_fn,
+                    normalization,
+                    self._update_settings(),
+                    self.target_update_interval,
+                )
+                losses = self.learner.train_call(critic_batches, actor_starts, update, self._agent_timesteps)
+        self._log_train_call(losses)
 
-        # POMP's mode: N_p updates per env step collected; SB3's gradient_steps mode: as given.
-        per_step = 1 if self.n_policy_updates is None else int(self.n_policy_updates)
-        n_updates = int(gradient_steps) * per_step
-        critic_batches = self._sample_critic_batches(n_updates, normalization)
-        actor_batch = int(self.actor_batch_size or self.batch_size)
-        actor_starts = self._real_view().sample(actor_batch * n_updates).observations.split(actor_batch)
-        with self.dynamics.frozen_elites():
-            self._policy_updates(critic_batches, actor_starts, normalization)
-
-    def _policy_updates(
-        self,
-        critic_batches: list[TransitionBatch],
-        actor_starts: tuple[th.Tensor, ...],
-        normalization: Normalization | None = None,
-    ) -> None:
-        """
-        N_p critic and MAAC actor updates per env step (Algorithm 2, lines 12-15).
-
-        After each critic update on the schedule of ``target_update_interval``, the target critic is Polyak
-        averaged and, as in SAC, gets a copy of the critic's batch-norm running statistics (even with ``tau=0``).
-
-        Guarded against numerical faults with one check per call (one host synchronisation, which the loss
-        logging needs anyway): if a loss, a weight or an optimiser moment came out NaN/inf, every update of
-        this call is undone (weights, target, temperature and optimiser states restored), counted in
-        ``reliability/n_skipped_train_calls`` and warned about.
-        """
-        tensors, optimizers = self._policy_tensors()
-        snapshot = TensorSnapshot(tensors, optimizers)
-        update = self._update_function(normalization)
-        n_updates = len(critic_batches)
-        results = [update(step, critic_batches[step], actor_starts[step]) for step in range(n_updates)]
-        critic_losses = [result.critic_loss for result in results]
-        actor_losses = [result.actor_loss for result in results]
-        ent_coef_losses = [result.ent_coef_loss for result in results if result.ent_coef_loss is not None]
-
-        losses = [*critic_losses, *actor_losses, *ent_coef_losses]
-        if not all_finite([*losses, *snapshot.current_tensors()]):
-            self._undo_train_call(snapshot, critic_losses, actor_losses)
-            return
-        self._n_updates += n_updates
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/ent_coef", th.stack([result.ent_coef for result in results]).mean().item())
-        self.logger.record("train/actor_loss", th.stack(actor_losses).mean().item())
-        self.logger.record("train/critic_loss", th.stack(critic_losses).mean().item())
-        if ent_coef_losses:
-            self.logger.record("train/ent_coef_loss", th.stack(ent_coef_losses).mean().item())
-        self.logger.record("model/buffer_size", self.model_buffer.size())
-
-    def _update_function(self, normalization: Normalization | None) -> UpdateFn:
-        """One update of this ``train()`` call: the eager loop body, or the compiled whole update."""
-        if self._compiled_update is None:
-            return lambda step, batch, starts: self._eager_update(step, batch, starts, normalization)
-        compiled, interval = self._compiled_update, int(self.target_update_interval)
-        networks = UpdateNetworks(
-            self.actor, self.critic, self.critic_target, self.dynamics, self.termination_fn, normalization
+    def train_dynamics(self) -> EnsembleFitInfo:
+        """Refit the ensemble (and a learned termination rule) on the whole real buffer (Algorithm 2, lines 5-9)."""
+        return self.model_pipeline.refit(
+            self._real_view(), self._agent_timesteps, int(self.horizon), self.termination_fn, self.logger
         )
-        tensors, settings = self._update_tensors(), self._update_settings()
-        return lambda step, batch, starts: compiled(batch, starts, networks, tensors, settings, step % interval == 0)
 
-    def _eager_update(
-        self, step: int, critic_batch: TransitionBatch, actor_starts: th.Tensor, normalization: Normalization | None
-    ) -> UpdateLosses:
-        """One update with autograd's ``backward`` and the optimisers' ``step`` (the loss functions may be
-        compiled: ``compile_updates=True``)."""
-        ent_coef = self._ent_coef()
-        critic_loss = self._critic_loss(critic_batch, self.actor, self.critic, self.critic_target, ent_coef, self.gamma)
-        self.critic.optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic.optimizer.step()
-
-        actor_loss, log_prob = self._actor_loss(
-            actor_starts,
-            self.actor,
-            self.critic,
-            self.dynamics,
+    def generate_model_rollouts(self) -> int:
+        """Branched model rollouts into the model buffer (Algorithm 2, line 10); returns the transitions added."""
+        return self.model_pipeline.generate_rollouts(
+            self._real_view(),
+            self._rollout_settings(),
+            self._agent_timesteps,
             self.termination_fn,
-            self.horizon,
-            self.gamma,
-            ent_coef,
-            normalization=normalization,
+            self._normalization(),
+            self.logger,
         )
-        self._actor_step(actor_loss)
 
-        ent_coef_loss = None
-        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-            ent_coef_loss = self._temperature_step(log_prob)
+    def _real_view(self) -> RealBufferView:
+        assert isinstance(self.replay_buffer, ReplayBuffer)
+        return RealBufferView(self.replay_buffer, self.device, max_abs=self.max_abs_transition_value)
 
-        if step % self.target_update_interval == 0:
-            soft_update(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
-            if self.batch_norm_stats:
-                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
-        return UpdateLosses(critic_loss.detach(), actor_loss.detach(), ent_coef, ent_coef_loss)
-
-    def _update_tensors(self) -> UpdateTensors:
-        """What the compiled whole update changes in place (optimiser states created where missing)."""
-        learned = self.ent_coef_optimizer is not None and self.log_ent_coef is not None
-        return UpdateTensors(
-            critic=AdamTensors.of(self.critic.optimizer),
-            actor=AdamTensors.of(self.actor.optimizer),
-            log_ent_coef=self.log_ent_coef if learned else None,
-            temperature=AdamTensors.of(self.ent_coef_optimizer) if learned else None,  # type: ignore[arg-type]
-            ent_coef=None if learned else self.ent_coef_tensor,
-            target_params=list(self.critic_target.parameters()),
-            critic_params=list(self.critic.parameters()),
-            batch_norm_target=self.batch_norm_stats_target,
-            batch_norm_stats=self.batch_norm_stats,
+    def _rollout_settings(self) -> RolloutSettings:
+        return RolloutSettings(
+            int(self.rollout_batch_size),
+            self.rollout_length,
+            int(self.batch_size),
+            float(self.real_ratio),
+            int(self.horizon),
         )
 
     def _update_settings(self) -> UpdateSettings:
-        """The constants of the compiled whole update (a ``ValueError`` for an optimiser it cannot step)."""
-        learned = self.ent_coef_optimizer is not None and self.log_ent_coef is not None
-        clip_value, max_norm = self.actor_grad_clip_value, self.actor_max_grad_norm
-        return UpdateSettings(
-            gamma=float(self.gamma),
-            horizon=int(self.horizon),
-            tau=float(self.tau),
-            target_entropy=float(self.target_entropy),
-            actor_grad_clip_value=None if clip_value is None else float(clip_value),
-            actor_max_grad_norm=None if max_norm is None else float(max_norm),
-            critic_adam=AdamSettings.of(self.critic.optimizer, "critic"),
-            actor_adam=AdamSettings.of(self.actor.optimizer, "actor"),
-            temperature_adam=AdamSettings.of(self.ent_coef_optimizer, "temperature") if learned else None,  # type: ignore[arg-type]
+        return UpdateSettings.of(
+            gamma=self.gamma,
+            horizon=self.horizon,
+            tau=self.tau,
+            target_entropy=self.target_entropy,
+            actor_grad_clip_value=self.actor_grad_clip_value,
+            actor_max_grad_norm=self.actor_max_grad_norm,
         )
+
+    def _log_train_call(self, losses: TrainCallLosses | None) -> None:
+        if losses is None:
+            self.logger.record("reliability/n_skipped_train_calls", self.learner.n_skipped_calls)
+            return
+        self._n_updates += losses.n_updates
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/ent_coef", losses.ent_coef)
+        self.logger.record("train/actor_loss", losses.actor_loss)
+        self.logger.record("train/critic_loss", losses.critic_loss)
+        if losses.ent_coef_loss is not None:
+            self.logger.record("train/ent_coef_loss", losses.ent_coef_loss)
+        self.logger.record("model/buffer_size", self.model_buffer.size())
+
+    # ------------------------------------------------------------------ saving and loading
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), *persistence.excluded_save_params(self._learned_termination)]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return persistence.torch_save_params(self.policy, self.learner.temperature.learned)
+
+    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None) -> None:
+        """SB3's ``save``, written atomically (a temporary file, then ``os.replace``), with the process-wide RNG
+        states so that a resumed run continues the same random streams."""
+        self._vec_normalize_stats = refreshed_stats(self._vec_normalize_env, self.env, self._vec_normalize_stats, False)
+        parts = {"_model_pipeline_state": self.model_pipeline.state_dict(), "_learner_state": self.learner.state_dict()}
+        extras = persistence.saved_extras(
+            self.__dict__.get("_pending_rng_state"), self.action_space, self.policy, parts
+        )
+        self.__dict__.update(extras)
+        try:
+            atomic_write(path, "zip", lambda file: super(POMP, self).save(file, exclude=exclude, include=include))
+        finally:
+            for key in extras:
+                self.__dict__.pop(key, None)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfPOMP],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        resume_rng: bool | None = None,
+        **kwargs: Any,
+    ) -> SelfPOMP:
+        """
+        SB3's ``load`` with clear errors (a ``ValueError`` naming the file for a truncated or corrupted zip and for
+        one saved by another algorithm) and an exact resume of the random streams.
+
+        :param resume_rng: Restore the RNG states saved in the zip at the next ``learn()`` (so that
+            ``learn(N); save; load; learn(M)`` draws what ``learn(N + M)`` draws). ``None`` (default): restore
+            unless a ``seed`` is passed, which then wins.
+        :param kwargs: As in SB3 (attributes to change, e.g. ``learning_starts=0``).
+        """
+        check_model_zip(path)
+        try:
+            model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, KeyError) as error:
+            raise ValueError(f"POMP.load: could not load {path}: {error}") from error
+        rng_state = model.__dict__.pop("_saved_rng_state", None)
+        if (("seed" not in kwargs) if resume_rng is None else resume_rng) and isinstance(rng_state, dict):
+            model._pending_rng_state = rng_state
+        return model
+
+    def get_parameters(self) -> dict[str, dict]:
+        """SB3's ``get_parameters`` with floating-point tensors only in the policy's state dict; the integer state
+        (the ensemble's ``elites``, batch-norm counters) travels in the zip's data (``policy.state_dict()`` has all)."""
+        params = super().get_parameters()
+        params["policy"] = persistence.float_state(params["policy"])
+        return params
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | pathlib.Path | io.BufferedIOBase | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, for :meth:`get_parameters`' float-only state dicts as well as full ones; the
+        integer entries missing from a state dict come from the zip's data, else keep their current values."""
+        integer_state = self.__dict__.pop("_policy_integer_state", None)  # set by load() from the zip's data
+        if isinstance(load_path_or_dict, dict):
+            params = dict(load_path_or_dict)
+        else:
+            data, params, _ = load_from_zip_file(load_path_or_dict, device=device)
+            integer_state = (data or {}).get("_policy_integer_state")
+        params = persistence.upgrade_params(params)
+        if isinstance(params.get("policy"), dict):
+            params["policy"] = persistence.with_integer_state(self.policy, params["policy"], integer_state)
+        super().set_parameters(params, exact_match=exact_match, device=device)
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """SB3's ``save_replay_buffer``, written atomically (the model buffer: :meth:`save_model_buffer`)."""
+        assert self.replay_buffer is not None, "The replay buffer is not defined"
+        atomic_write(path, "pkl", lambda file: save_to_pkl(file, self.replay_buffer, self.verbose))
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``; a truncated or corrupted file, or a buffer of other spaces, raises a
+        ``ValueError`` naming the file and leaves the current buffer in place."""
+        self.replay_buffer = persistence.load_checked_replay_buffer(
+            path, self.verbose, self.observation_space, self._action_dim, self.device
+        )
+
+    def save_model_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Save the model buffer (the retained refits' rollouts) atomically, so that a resumed run samples the same
+        critic batches as an uninterrupted one. Without it a loaded agent regenerates the buffer from its model at
+        its next training step, holding one refit's rollouts until ``model_buffer_retain`` refits refill it."""
+        persistence.save_model_buffer(self.model_buffer, path)
+
+    def load_model_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Restore a model buffer written by :meth:`save_model_buffer` (a ``ValueError`` for other settings)."""
+        persistence.load_model_buffer(self.model_buffer, path)

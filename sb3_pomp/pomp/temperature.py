@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 
 def temperature_gradient(
@@ -25,48 +24,53 @@ def temperature_gradient(
     return grad.reshape_as(log_ent_coef), loss
 
 
-class EntropyTemperature(OffPolicyAlgorithm):
+class Temperature:
     """
-    The temperature half of :class:`sb3_pomp.POMP` (a base class of it, never used alone), as in SB3's SAC:
-    ``ent_coef="auto"`` (or ``"auto_<init>"``) learns ``log alpha`` with Adam towards ``target_entropy``
-    (``"auto"``: ``-dim(A)``); a float fixes alpha. The attributes (``log_ent_coef``, ``ent_coef_optimizer``,
-    ``ent_coef_tensor``) are SAC's, so they save and load as SAC's do.
+    SAC's entropy temperature alpha, as in SB3's SAC: ``ent_coef="auto"`` (or ``"auto_<init>"``) learns
+    ``log alpha`` with Adam towards ``target_entropy`` (``"auto"``: ``-dim(A)``); a float fixes alpha.
+
+    :param ent_coef: ``"auto"``, ``"auto_<init>"`` or a float.
+    :param target_entropy: ``"auto"`` or a float.
+    :param action_dim: The action dimension (for ``target_entropy="auto"``).
+    :param learning_rate: Adam's learning rate for ``log alpha``.
+    :param device: Where the tensors live.
+    :raises ValueError: For an initial value ``<= 0``.
     """
 
-    ent_coef: str | float
-    target_entropy: str | float
-    log_ent_coef: th.Tensor | None
-    ent_coef_optimizer: th.optim.Adam | None
-
-    def _setup_temperature(self) -> None:
-        """Resolve ``target_entropy`` and create alpha (learned or fixed); called by ``_setup_model``."""
-        if self.target_entropy == "auto":
-            self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))  # type: ignore[union-attr]
+    def __init__(
+        self,
+        ent_coef: str | float,
+        target_entropy: str | float,
+        action_dim: int,
+        learning_rate: float,
+        device: th.device,
+    ) -> None:
+        if target_entropy == "auto":
+            self.target_entropy = float(-np.prod((action_dim,)).astype(np.float32))
         else:
-            self.target_entropy = float(self.target_entropy)
-        if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
-            init_value = float(self.ent_coef.split("_")[1]) if "_" in self.ent_coef else 1.0
+            self.target_entropy = float(target_entropy)
+        #: ``log alpha`` (learned) and its optimiser; ``None`` with a fixed temperature.
+        self.log_ent_coef: th.Tensor | None = None
+        self.optimizer: th.optim.Adam | None = None
+        #: The fixed alpha; ``None`` when it is learned.
+        self.fixed: th.Tensor | None = None
+        if isinstance(ent_coef, str) and ent_coef.startswith("auto"):
+            init_value = float(ent_coef.split("_")[1]) if "_" in ent_coef else 1.0
             if init_value <= 0.0:
-                raise ValueError(f"POMP: the initial value of ent_coef must be > 0, got {self.ent_coef!r}.")
-            self.log_ent_coef = th.log(th.ones(1, device=self.device) * init_value).requires_grad_(True)
-            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
+                raise ValueError(f"POMP: the initial value of ent_coef must be > 0, got {ent_coef!r}.")
+            self.log_ent_coef = th.log(th.ones(1, device=device) * init_value).requires_grad_(True)
+            self.optimizer = th.optim.Adam([self.log_ent_coef], lr=learning_rate, fused=True)
         else:
-            self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+            self.fixed = th.tensor(float(ent_coef), device=device)
 
-    def _ent_coef(self) -> th.Tensor:
+    @property
+    def learned(self) -> bool:
+        """Whether alpha is learned."""
+        return self.log_ent_coef is not None
+
+    def value(self) -> th.Tensor:
+        """alpha now (detached)."""
         if self.log_ent_coef is not None:
             return th.exp(self.log_ent_coef.detach())
-        return self.ent_coef_tensor
-
-    def _temperature_step(self, log_prob: th.Tensor) -> th.Tensor:
-        """
-        One Adam step on SAC's temperature loss, its gradient (:func:`temperature_gradient`) written into
-        ``.grad`` directly.
-
-        :param log_prob: Log-probabilities of the actor's actions (any shape; detached here).
-        :return: The loss value (before the step), for logging.
-        """
-        assert self.log_ent_coef is not None and self.ent_coef_optimizer is not None
-        self.log_ent_coef.grad, loss = temperature_gradient(log_prob, self.log_ent_coef, float(self.target_entropy))
-        self.ent_coef_optimizer.step()
-        return loss
+        assert self.fixed is not None
+        return self.fixed

@@ -1,20 +1,24 @@
 """
-One whole POMP update as one function of tensors, which ``compile_updates="update"`` compiles into one graph.
+One POMP update as one function (:func:`pomp_update`), run eagerly or compiled into one graph.
 
-An update (Algorithm 2, lines 12-15) is: the critic loss, its gradient and the critic's Adam step; the MAAC
-actor loss with the updated critic, its gradient with respect to the actor's parameters only, clipping and the
-actor's Adam step; the temperature step when it is learned; and, on the ``target_update_interval`` schedule,
-the Polyak update of the target critic and the copy of the critic's batch-norm statistics. :func:`pomp_update`
-does all of it with ``torch.autograd.grad`` (which Dynamo traces into the graph with
-``torch._dynamo.config.trace_autograd_ops``) and :func:`~sb3_pomp.pomp.adam.adam_step_` (Adam as foreach ops
-on the optimisers' own state), in the order of POMP's eager loop, drawing the same random numbers in the same
-order: compiled, it equals the eager update up to float rounding.
+An update (Algorithm 2, lines 12-15) is: the critic loss, its gradient and the critic's optimiser step; the
+MAAC actor loss with the updated critic, its gradient with respect to the actor's parameters only, clipping
+and the actor's step; the temperature step when it is learned; and, on the ``target_update_interval``
+schedule, the Polyak update of the target critic and the copy of the critic's batch-norm statistics.
+
+The gradients come from ``torch.autograd.grad`` (which Dynamo traces into the graph with
+``torch._dynamo.config.trace_autograd_ops``), the optimiser steps from an :class:`OptimizerStep`: in eager
+mode the optimiser's own ``step()`` (:class:`OptimizerStepper`, e.g. fused Adam), in the compiled whole update
+Adam as foreach ops on the optimiser's own state (:class:`TensorAdamStepper`,
+:func:`~sb3_pomp.pomp.adam.adam_step_`), which inductor fuses with the gradient computation. Both draw the same
+random numbers in the same order: compiled, the update equals the eager one up to float rounding.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import torch as th
 from stable_baselines3.sac.policies import Actor
@@ -47,6 +51,18 @@ class UpdateLosses(NamedTuple):
     ent_coef_loss: th.Tensor | None
 
 
+class Objectives(NamedTuple):
+    """
+    The two loss functions an update calls (compiled ones with ``compile_updates=True``).
+
+    :param critic_loss: :func:`~sb3_pomp.pomp.losses.sac_critic_loss` or a function with its signature.
+    :param actor_loss: :func:`~sb3_pomp.pomp.losses.maac_actor_loss` or a function with its signature.
+    """
+
+    critic_loss: Callable[..., th.Tensor] = sac_critic_loss
+    actor_loss: Callable[..., tuple[th.Tensor, th.Tensor]] = maac_actor_loss
+
+
 class UpdateNetworks(NamedTuple):
     """
     The modules an update runs and what the actor loss needs besides them.
@@ -67,14 +83,58 @@ class UpdateNetworks(NamedTuple):
     normalization: Normalization | None
 
 
-class UpdateTensors(NamedTuple):
-    """
-    The state an update changes in place, as tensors (gathered once per ``train()`` call).
+class OptimizerStep(Protocol):
+    """One optimiser step from given gradients, one per parameter in the optimiser's order (``None``: the
+    parameter has no gradient and is left as it is)."""
 
-    :param critic: The critic optimiser's tensors.
-    :param actor: The actor optimiser's tensors.
+    def __call__(self, grads: list[th.Tensor | None]) -> None: ...
+
+
+class OptimizerStepper:
+    """
+    The eager step: the gradients become the parameters' ``.grad`` and the optimiser steps (any
+    ``torch.optim.Optimizer``, fused Adam included), as ``backward()`` and ``step()`` would.
+
+    :param optimizer: The optimiser.
+    """
+
+    def __init__(self, optimizer: th.optim.Optimizer) -> None:
+        self.optimizer = optimizer
+        self.params = [param for group in optimizer.param_groups for param in group["params"]]
+
+    def __call__(self, grads: list[th.Tensor | None]) -> None:
+        for param, grad in zip(self.params, grads):
+            param.grad = grad
+        self.optimizer.step()
+
+
+class TensorAdamStepper:
+    """
+    The compiled update's step: Adam as foreach ops on the optimiser's own state
+    (:func:`~sb3_pomp.pomp.adam.adam_step_`), its state created where missing.
+
+    :param optimizer: An Adam or AdamW optimiser with one parameter group.
+    :param name: Its name in the error for an optimiser the step cannot replace (e.g. ``"actor"``).
+    :raises ValueError: For such an optimiser.
+    """
+
+    def __init__(self, optimizer: th.optim.Optimizer, name: str) -> None:
+        self.settings = AdamSettings.of(optimizer, name)
+        self.tensors = AdamTensors.of(optimizer)
+        self.params = self.tensors.params
+
+    def __call__(self, grads: list[th.Tensor | None]) -> None:
+        adam_step_(self.tensors, grads, self.settings)
+
+
+class UpdateState(NamedTuple):
+    """
+    The state an update changes, and how (gathered once per ``train()`` call).
+
+    :param critic_step: The critic optimiser's step.
+    :param actor_step: The actor optimiser's step.
     :param log_ent_coef: ``log alpha`` when the temperature is learned, else ``None``.
-    :param temperature: The temperature optimiser's tensors (``None`` with a fixed temperature).
+    :param temperature_step: The temperature optimiser's step (``None`` with a fixed temperature).
     :param ent_coef: The fixed temperature (``None`` when it is learned).
     :param target_params: The target critic's parameters.
     :param critic_params: The critic's parameters, in the same order (the Polyak update's sources).
@@ -82,10 +142,10 @@ class UpdateTensors(NamedTuple):
     :param batch_norm_stats: The critic's, in the same order.
     """
 
-    critic: AdamTensors
-    actor: AdamTensors
+    critic_step: OptimizerStepper | TensorAdamStepper
+    actor_step: OptimizerStepper | TensorAdamStepper
     log_ent_coef: th.Tensor | None
-    temperature: AdamTensors | None
+    temperature_step: OptimizerStepper | TensorAdamStepper | None
     ent_coef: th.Tensor | None
     target_params: list[th.Tensor]
     critic_params: list[th.Tensor]
@@ -104,9 +164,6 @@ class UpdateSettings:
     :param target_entropy: Target entropy of the learned temperature.
     :param actor_grad_clip_value: Clip actor gradients by value (``None``: no clipping).
     :param actor_max_grad_norm: Clip actor gradients by global norm (``None``: no clipping).
-    :param critic_adam: The critic optimiser's hyperparameters.
-    :param actor_adam: The actor optimiser's hyperparameters.
-    :param temperature_adam: The temperature optimiser's (``None`` with a fixed temperature).
     """
 
     gamma: float
@@ -115,9 +172,19 @@ class UpdateSettings:
     target_entropy: float
     actor_grad_clip_value: float | None
     actor_max_grad_norm: float | None
-    critic_adam: AdamSettings
-    actor_adam: AdamSettings
-    temperature_adam: AdamSettings | None
+
+    @classmethod
+    def of(cls, **values: Any) -> UpdateSettings:
+        """The settings from an agent's attribute values (``None`` clips kept, numbers converted)."""
+        clip, norm = values.pop("actor_grad_clip_value"), values.pop("actor_max_grad_norm")
+        return cls(
+            gamma=float(values["gamma"]),
+            horizon=int(values["horizon"]),
+            tau=float(values["tau"]),
+            target_entropy=float(values["target_entropy"]),
+            actor_grad_clip_value=None if clip is None else float(clip),
+            actor_max_grad_norm=None if norm is None else float(norm),
+        )
 
 
 def gradients(loss: th.Tensor, params: list[th.Tensor]) -> list[th.Tensor | None]:
@@ -151,9 +218,10 @@ def pomp_update(
     critic_batch: TransitionBatch,
     actor_starts: th.Tensor,
     networks: UpdateNetworks,
-    tensors: UpdateTensors,
+    state: UpdateState,
     settings: UpdateSettings,
     update_target: bool,
+    objectives: Objectives = Objectives(),  # noqa: B008 - an immutable tuple of functions
 ) -> UpdateLosses:
     """
     One critic and one MAAC actor update, the temperature step and (when due) the target update, in place.
@@ -161,22 +229,25 @@ def pomp_update(
     :param critic_batch: The critic's minibatch of mixed real and model transitions.
     :param actor_starts: Real start states of the actor loss' model rollouts.
     :param networks: The modules.
-    :param tensors: The parameters and optimiser states to update.
+    :param state: The parameters to update and their optimiser steps.
     :param settings: The constants.
     :param update_target: Polyak-average the target critic and copy the batch-norm statistics after this update.
+    :param objectives: The loss functions.
     :return: The detached losses and the temperature used, for logging.
     """
-    if tensors.log_ent_coef is not None:
-        ent_coef = th.exp(tensors.log_ent_coef.detach())
+    if state.log_ent_coef is not None:
+        ent_coef = th.exp(state.log_ent_coef.detach())
     else:
-        assert tensors.ent_coef is not None
-        ent_coef = tensors.ent_coef
-    critic_loss = sac_critic_loss(
+        assert state.ent_coef is not None
+        ent_coef = state.ent_coef
+    # Eq. (J_Q): the soft Bellman residual of the twin critic.
+    critic_loss = objectives.critic_loss(
         critic_batch, networks.actor, networks.critic, networks.critic_target, ent_coef, settings.gamma
     )
-    adam_step_(tensors.critic, gradients(critic_loss, tensors.critic.params), settings.critic_adam)
+    state.critic_step(gradients(critic_loss, state.critic_step.params))
 
-    actor_loss, log_prob = maac_actor_loss(
+    # Eq. (J_pi): MAAC's pathwise loss through the model, with the critic just updated.
+    actor_loss, log_prob = objectives.actor_loss(
         actor_starts,
         networks.actor,
         networks.critic,
@@ -187,17 +258,17 @@ def pomp_update(
         ent_coef,
         normalization=networks.normalization,
     )
-    actor_grads = gradients(actor_loss, tensors.actor.params)
+    actor_grads = gradients(actor_loss, state.actor_step.params)
     clip_gradients_(actor_grads, settings.actor_grad_clip_value, settings.actor_max_grad_norm)
-    adam_step_(tensors.actor, actor_grads, settings.actor_adam)
+    state.actor_step(actor_grads)
 
     ent_coef_loss = None
-    if tensors.log_ent_coef is not None and tensors.temperature is not None and settings.temperature_adam is not None:
-        grad, ent_coef_loss = temperature_gradient(log_prob, tensors.log_ent_coef, settings.target_entropy)
-        adam_step_(tensors.temperature, [grad], settings.temperature_adam)
+    if state.log_ent_coef is not None and state.temperature_step is not None:
+        grad, ent_coef_loss = temperature_gradient(log_prob, state.log_ent_coef, settings.target_entropy)
+        state.temperature_step([grad])
 
     if update_target:
-        soft_update(tensors.target_params, tensors.critic_params, settings.tau)
-        if tensors.batch_norm_stats:
-            soft_update(tensors.batch_norm_target, tensors.batch_norm_stats, 1.0)  # a copy, as SAC's
+        soft_update(state.target_params, state.critic_params, settings.tau)
+        if state.batch_norm_stats:
+            soft_update(state.batch_norm_target, state.batch_norm_stats, 1.0)  # a copy, as SAC's
     return UpdateLosses(critic_loss.detach(), actor_loss.detach(), ent_coef, ent_coef_loss)
