@@ -145,7 +145,7 @@ def run_windows(
     """Every window arm at every size (see the module docstring); arms already complete in ``out`` are skipped,
     and the start models are kept in the checkpoints folder, so a stopped run goes on where it was."""
     agent = POMP("MlpPolicy", ENV_ID, seed=0, **settings)  # the ensemble and trainer a study run builds
-    start = agent.policy.dynamics_trainer
+    start = agent.model_pipeline.trainer
     arms: dict[str, int | None] = {"mbpo": None, **{f"flat_{s}": s for s in steps}}
     done = done_rows(out)
     for size in sizes:
@@ -187,8 +187,8 @@ def run_chain(
     ``checkpoint_every`` refits between them (a stopped chain loses at most that many refits); rows already in
     ``out`` are not written again.
     """
-    fresh = POMP("MlpPolicy", ENV_ID, seed=0, **settings).policy  # a new model, as at the start of a run
-    trainer = EnsembleTrainer(fresh.dynamics, **{**fresh.dynamics_trainer.config(), "steps_per_fit": steps})
+    fresh = POMP("MlpPolicy", ENV_ID, seed=0, **settings)  # a new model, as at the start of a run
+    trainer = EnsembleTrainer(fresh.dynamics, **{**fresh.model_pipeline.trainer.config(), "steps_per_fit": steps})
     arm = f"run_flat_{steps}"
     recorded = {s - refits * REFIT_EVERY + k * REFIT_EVERY: (s, k) for s in sizes for k in range(1, refits + 1)}
     done = done_rows(out)

@@ -161,7 +161,7 @@ def run(
         refit_s, epochs, rollouts_ms = timed_refit(pomp)
         refits = {"mbpo": (refit_s, epochs)}
         if flat_steps:
-            trainer = pomp.policy.dynamics_trainer
+            trainer = pomp.model_pipeline.trainer
             trainer.steps_per_fit = flat_steps  # model_fit_steps: the same refit on the same buffer, flat
             flat_s, flat_epochs, _ = timed_refit(pomp)
             trainer.steps_per_fit = None

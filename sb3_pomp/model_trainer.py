@@ -18,7 +18,7 @@ import copy
 import inspect
 import logging
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -28,7 +28,7 @@ from torch import nn
 from sb3_pomp.buffers import valid_rows
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 
-__all__ = ["EnsembleFitInfo", "EnsembleTrainer", "gaussian_nll", "split_model_kwargs"]
+__all__ = ["EnsembleFitInfo", "EnsembleTrainer", "gaussian_nll"]
 
 logger = logging.getLogger(__name__)
 
@@ -39,29 +39,6 @@ EpochCallback = Callable[[int, float], None]
 
 def _argument_names(cls: type, positional: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(name for name in inspect.signature(cls).parameters if name not in positional)
-
-
-def split_model_kwargs(kwargs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """
-    Split model arguments by name into those of the ensemble and those of its trainer (POMP's
-    ``dynamics_kwargs`` and ``PlannedAgent``'s ``model_kwargs`` hold both).
-
-    :param kwargs: Keyword arguments of :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` (except ``obs_dim``
-        and ``action_dim``) and of :class:`EnsembleTrainer` (except ``ensemble``), mixed.
-    :return: The ensemble's arguments and the trainer's.
-    :raises ValueError: For a name that is neither, listing the valid ones.
-    """
-    model_names = _argument_names(ProbabilisticEnsemble, ("obs_dim", "action_dim"))
-    trainer_names = _argument_names(EnsembleTrainer, ("ensemble",))
-    unknown = sorted(set(kwargs) - set(model_names) - set(trainer_names))
-    if unknown:
-        raise ValueError(
-            f"Unknown model argument(s) {unknown}. Valid keys: {', '.join(model_names)} (the ensemble) and "
-            f"{', '.join(trainer_names)} (its training)."
-        )
-    model = {k: v for k, v in kwargs.items() if k in model_names}
-    trainer = {k: v for k, v in kwargs.items() if k in trainer_names}
-    return model, trainer
 
 
 def default_weight_decays(n_layers: int) -> tuple[float, ...]:

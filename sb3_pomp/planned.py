@@ -30,7 +30,8 @@ from sb3_pomp.buffers import RealBufferView, TransitionBatch
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, AgentParts, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.learned_termination import LearnedTermination, TerminationFitInfo, TerminationTrainer
-from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer, split_model_kwargs
+from sb3_pomp.model_settings import ModelSettings
+from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer
 from sb3_pomp.planning import D3P_PAPER_SETTINGS, BasePlanner, PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.losses import min_q
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
@@ -227,7 +228,8 @@ class PlannedAgent:
         self.planner_name = planner
         self.planner_kwargs = {**_default_planner_kwargs(agent, planner), **(planner_kwargs or {})}
         self.model_kwargs = dict(model_kwargs or {})
-        self._ensemble_kwargs, self._trainer_kwargs = split_model_kwargs(
+        #: The fitted model's settings (``model_kwargs`` over the defaults), as POMP's.
+        self.model_settings = ModelSettings().replace(
             {k: v for k, v in self.model_kwargs.items() if k not in ("obs_dim", "action_dim")}
         )
         settings = DecisionSettings(
@@ -335,17 +337,18 @@ class PlannedAgent:
         return fn
 
     def _new_ensemble(self) -> ProbabilisticEnsemble:
-        return ProbabilisticEnsemble(self.obs_dim, self.action_dim, **self._ensemble_kwargs).to(self.device)
+        return self.model_settings.ensemble(self.obs_dim, self.action_dim).to(self.device)
 
     def _trainer_for(self, ensemble: ProbabilisticEnsemble) -> EnsembleTrainer:
         """
         The trainer that fits ``ensemble``: :attr:`dynamics_trainer` or a POMP agent's own when it trains that
         model, else a new one with the training arguments of ``model_kwargs``.
         """
-        for trainer in (self.dynamics_trainer, getattr(self.agent.policy, "dynamics_trainer", None)):
+        own = getattr(getattr(self.agent, "model_pipeline", None), "trainer", None)  # a POMP agent's
+        for trainer in (self.dynamics_trainer, own):
             if trainer is not None and trainer.ensemble is ensemble:
                 return trainer
-        return EnsembleTrainer(ensemble, **self._trainer_kwargs)
+        return self.model_settings.trainer(ensemble)
 
     def _set_dynamics(self, dynamics: ProbabilisticEnsemble) -> None:
         if (dynamics.obs_dim, dynamics.action_dim) != (self.obs_dim, self.action_dim):
@@ -635,10 +638,9 @@ class PlannedAgent:
                 )
         config = dict(settings["ensemble"])
         obs_dim, action_dim = config.pop("obs_dim"), config.pop("action_dim")
-        # Files saved before issue 14 hold the training arguments in the ensemble's config.
-        ensemble_config, trainer_config = split_model_kwargs(config)
-        trainer_config = settings.get("trainer", trainer_config)
-        ensemble = ProbabilisticEnsemble(obs_dim, action_dim, **ensemble_config)
+        # Files saved before issue 14 hold the training arguments in the ensemble's config, later ones apart.
+        model = ModelSettings().replace({**config, **settings.get("trainer", {})})
+        ensemble = model.ensemble(obs_dim, action_dim)
         ensemble.load_state_dict(state)
         options = {
             key: settings[key]
@@ -657,7 +659,7 @@ class PlannedAgent:
         options.update(kwargs)
         planned = cls(agent, ensemble.to(agent.device), **options)
         planned.agent_path = agent_path
-        planned.dynamics_trainer = EnsembleTrainer(planned.dynamics, **trainer_config)
+        planned.dynamics_trainer = model.trainer(planned.dynamics)
         return planned
 
 

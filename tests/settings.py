@@ -79,7 +79,7 @@ def agent_state(model: POMP) -> dict[str, th.Tensor]:
     optimizers = {
         "actor": model.actor.optimizer,
         "critic": model.critic.optimizer,
-        "dynamics": model.policy.dynamics_trainer.optimizer,
+        "dynamics": model.model_pipeline.trainer.optimizer,
         "ent_coef": model.ent_coef_optimizer,
     }
     for name, opt in optimizers.items():

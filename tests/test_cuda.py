@@ -111,7 +111,7 @@ def test_pomp_trains_on_cuda_with_everything_on_the_device(cuda_agent: POMP) -> 
     assert on_device(agent.log_ent_coef)
     assert_optimizer_on_device(agent.actor.optimizer, "actor optimizer")
     assert_optimizer_on_device(agent.critic.optimizer, "critic optimizer")
-    assert_optimizer_on_device(agent.policy.dynamics_trainer.optimizer, "ensemble optimizer")
+    assert_optimizer_on_device(agent.model_pipeline.trainer.optimizer, "ensemble optimizer")
     assert all(bool(th.isfinite(p).all()) for p in agent.policy.parameters())
 
     assert agent.model_buffer.size() > 0 and agent.model_buffer.device.type == th.device(DEVICE).type

@@ -5,7 +5,8 @@ import torch as th
 from settings import predict_members
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
-from sb3_pomp.model_trainer import EnsembleTrainer, gaussian_nll, split_model_kwargs
+from sb3_pomp.model_settings import ModelSettings
+from sb3_pomp.model_trainer import EnsembleTrainer, gaussian_nll
 
 
 def _toy_data(n: int, noise: float, seed: int = 0):
@@ -134,17 +135,30 @@ def test_bad_arguments():
     assert EnsembleTrainer(ProbabilisticEnsemble(3, 1)).weight_decays == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 
 
-def test_model_arguments_split_by_name_and_unknown_ones_are_named():
-    kwargs = dict(n_members=3, hidden_sizes=(8,), activation_fn=th.nn.ReLU, max_epochs=2, learning_rate=0.1)
-    model, trainer = split_model_kwargs(kwargs)
-    assert model == dict(n_members=3, hidden_sizes=(8,), activation_fn=th.nn.ReLU)
-    assert trainer == dict(max_epochs=2, learning_rate=0.1)
+def test_model_settings_build_the_ensemble_and_trainer_and_refuse_unknown_names():
+    settings = ModelSettings().replace(
+        dict(n_members=3, hidden_sizes=[8], activation_fn=th.nn.ReLU, max_epochs=2, learning_rate=0.1)
+    )
+    ensemble = settings.ensemble(4, 2)
+    assert (ensemble.n_members, ensemble.hidden_sizes, type(ensemble.activation)) == (3, (8,), th.nn.ReLU)
+    trainer = settings.trainer(ensemble)
+    assert trainer.ensemble is ensemble and (trainer.max_epochs, trainer.learning_rate) == (2, 0.1)
     with pytest.raises(ValueError, match=r"Unknown model argument\(s\) \['lr', 'n_member'\]\. Valid keys: n_members,"):
-        split_model_kwargs(dict(lr=0.1, n_member=3, n_elites=2))
-    with pytest.raises(
-        ValueError, match=r"max_epochs_since_update, .*logvar_bound_coef, steps_per_fit, holdout_every \(its training\)"
-    ):
-        split_model_kwargs(dict(obs_dim=3))  # given apart, not a keyword argument
+        ModelSettings().replace(dict(lr=0.1, n_member=3, n_elites=2))
+    with pytest.raises(ValueError, match=r"n_elites must be in \[1, n_members=3\]"):
+        ModelSettings(n_members=3, n_elites=4)
+
+
+def test_model_settings_defaults_are_the_constructors_defaults():
+    """One source of the model's defaults for POMP and PlannedAgent: the settings equal what the ensemble and the
+    trainer take by default (a default changed in one place and not the other fails here)."""
+    ensemble, settings = ProbabilisticEnsemble(3, 1), ModelSettings()
+    assert (settings.n_members, settings.n_elites, settings.hidden_sizes) == (
+        ensemble.n_members,
+        ensemble.n_elites,
+        tuple(ensemble.hidden_sizes),
+    )
+    assert settings.trainer(ensemble).config() == EnsembleTrainer(ensemble).config()
 
 
 def test_the_model_has_no_optimiser_and_a_new_trainer_refits_a_fitted_model():

@@ -123,9 +123,10 @@ def test_pomp_trains_and_uses_a_learned_rule_on_hopper_and_warns_while_terminati
     assert loaded._learned_termination and loaded.termination_fn is loaded.policy.termination_model
     for name, value in learned.state_dict().items():
         assert th.equal(loaded.policy.termination_model.state_dict()[name], value), name
-    optimizer = loaded.policy.termination_trainer.optimizer.state_dict()
+    optimizer = loaded.model_pipeline.termination_trainer.optimizer.state_dict()
     assert optimizer["state"] and th.equal(
-        optimizer["state"][0]["exp_avg"], model.policy.termination_trainer.optimizer.state_dict()["state"][0]["exp_avg"]
+        optimizer["state"][0]["exp_avg"],
+        model.model_pipeline.termination_trainer.optimizer.state_dict()["state"][0]["exp_avg"],
     )
     assert th.equal(loaded.termination_fn(data.observations, data.actions, data.next_observations), decided)
     loaded.set_planner("d3p", n_iterations=2, n_step_sizes=4)  # the planner plans with it

@@ -199,7 +199,7 @@ def test_pomp_agent_plans_with_its_own_model_at_the_same_cost_as_its_predict(tin
     planned = PlannedAgent(agent, progress_bar=False)
     assert planned.dynamics is agent.policy.dynamics and planned.horizon == agent.horizon
     assert planned.planner_kwargs == {}  # the agent's own planner settings (its constructor's defaults here)
-    assert planned._trainer_for(planned.dynamics) is agent.policy.dynamics_trainer  # refits train the agent's model
+    assert planned._trainer_for(planned.dynamics) is agent.model_pipeline.trainer  # refits train the agent's model
     obs = _states(agent, 4).numpy()
     th.manual_seed(0)
     mine, _ = planned.predict(obs, deterministic=True)

@@ -168,8 +168,8 @@ def test_save_load_round_trip(trained_hopper, tmp_path):
     assert loaded.dynamics.elites.tolist() == model.dynamics.elites.tolist()
     assert loaded.model_pipeline.last_fit_timestep == model.model_pipeline.last_fit_timestep
     assert loaded.model_buffer.size() == 0  # not saved, regenerated at the next training step
-    opt_a = model.policy.dynamics_trainer.optimizer.state_dict()["state"]
-    opt_b = loaded.policy.dynamics_trainer.optimizer.state_dict()["state"]
+    opt_a = model.model_pipeline.trainer.optimizer.state_dict()["state"]
+    opt_b = loaded.model_pipeline.trainer.optimizer.state_dict()["state"]
     th.testing.assert_close(opt_a[0]["exp_avg"], opt_b[0]["exp_avg"])
     th.testing.assert_close(model.log_ent_coef, loaded.log_ent_coef)
     # The loaded agent keeps training: the model buffer is regenerated from the restored model.
@@ -201,14 +201,14 @@ def test_model_fit_steps_gives_flat_refits_after_the_first_fit(tiny_pomp_kwargs,
     """``model_fit_steps``: the first fit of a run uses MBPO's epochs, every later refit the fixed step budget."""
     kwargs = {**tiny_pomp_kwargs, "model_max_epochs": None}
     model = POMP("MlpPolicy", "InvertedPendulum-v5", seed=3, model_fit_steps=30, **kwargs)
-    assert model.policy.dynamics_trainer.steps_per_fit == 30
+    assert model.model_pipeline.trainer.steps_per_fit == 30
     model.learn(101)  # the first fit, at step 101
     first = model.model_pipeline.last_fit_info
     model.learn(100, reset_num_timesteps=False)  # refits at 151 and 201
     assert model.model_pipeline.n_fits == 3 and first.gradient_steps != 30
     assert model.model_pipeline.last_fit_info.gradient_steps == 30 and model.model_pipeline.last_fit_info.improved
     model.save(tmp_path / "flat")
-    assert POMP.load(tmp_path / "flat").policy.dynamics_trainer.steps_per_fit == 30
+    assert POMP.load(tmp_path / "flat").model_pipeline.trainer.steps_per_fit == 30
 
 
 def test_n_envs_2(tiny_pomp_kwargs):
@@ -267,7 +267,7 @@ def test_unsupported_spaces():
         (dict(horizon=0), "horizon"),
         (dict(ent_coef="auto_0"), "ent_coef"),
         (dict(compile_updates="yes"), "compile_updates must be False, True, 'losses' or 'update'"),
-        (dict(model_kwargs=dict(max_epochs=2)), r"model_kwargs sets \['max_epochs'\].*model_max_epochs="),
+        (dict(model_kwargs=dict(max_epochs=2)), r"model_kwargs sets \[.max_epochs.\].*model_max_epochs="),
         (dict(model_fit_steps=0), r"steps_per_fit must be >= 1 or None"),
         (dict(model_kwargs=dict(max_epoch=2)), r"Unknown model argument\(s\) \['max_epoch'\]\. Valid keys: n_members"),
     ],

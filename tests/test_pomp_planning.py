@@ -241,7 +241,7 @@ def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path, capl
     assert model.policy.planner.rule.settings.entropy_bonus == "always"
     assert "entropy bonus in both modes" in caplog.text
     assert model.dynamics.n_fits.item() == reference["n_fits"] and model.dynamics.elites.tolist() == reference["elites"]
-    assert model.policy.dynamics_trainer.optimizer.state  # its Adam moments, saved as policy.dynamics.optimizer
+    assert model.model_pipeline.trainer.optimizer.state  # its Adam moments, saved as policy.dynamics.optimizer
     decision = model.policy.planner
     assert decision.rule.settings.conservative_coef == 0.2  # a decision-rule setting in its planner_kwargs
     assert decision.planner.n_iterations == 2 and decision.planner.n_step_sizes == 4

@@ -627,12 +627,12 @@ def test_a_nan_model_loss_leaves_a_trainable_model():
 def test_a_failed_model_retrain_keeps_the_previous_model(fitted):
     before = {k: v.clone() for k, v in fitted.dynamics.state_dict().items()}
     fits, failed = fitted.model_pipeline.n_fits, fitted.model_pipeline.n_failed_fits
-    lr = _set_lr(fitted.policy.dynamics_trainer.optimizer, 1e35)  # a real failing fit: the first step overflows
+    lr = _set_lr(fitted.model_pipeline.trainer.optimizer, 1e35)  # a real failing fit: the first step overflows
     try:
         with pytest.warns(RuntimeWarning, match="previous model is kept.*Likely causes: NaN/inf or unnormalised"):
             fitted.train_dynamics()
     finally:
-        _set_lr(fitted.policy.dynamics_trainer.optimizer, lr)
+        _set_lr(fitted.model_pipeline.trainer.optimizer, lr)
     assert fitted.model_pipeline.n_fits == fits and fitted.model_pipeline.n_failed_fits == failed + 1
     assert_same({k: v for k, v in fitted.dynamics.state_dict().items()}, before)
     assert fitted.train_dynamics().improved  # and the next refit works

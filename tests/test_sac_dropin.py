@@ -227,7 +227,9 @@ def test_batch_norm_and_dropout_modes_and_target_statistics(share_features_extra
             module.register_forward_pre_hook(
                 lambda mod, args: records.append((recorder.phase, mod.training, int(args[0].shape[0])))
             )
-    assert len(model.learner.batch_norm_stats) == 2 == len(model.learner.batch_norm_stats_target)  # running mean and var
+    assert (
+        len(model.learner.batch_norm_stats) == 2 == len(model.learner.batch_norm_stats_target)
+    )  # running mean and var
 
     model.learn(160, callback=recorder)  # model fits at 101 and 151, 60 train() calls
 
@@ -245,7 +247,9 @@ def test_batch_norm_and_dropout_modes_and_target_statistics(share_features_extra
     assert len(recorder.stats_copied) == 59 and all(recorder.stats_copied)
     for critic_stat, target_stat in zip(model.learner.batch_norm_stats, model.learner.batch_norm_stats_target):
         assert th.equal(critic_stat, target_stat)
-    assert not th.equal(model.learner.batch_norm_stats[0], th.zeros_like(model.learner.batch_norm_stats[0]))  # they did move
+    assert not th.equal(
+        model.learner.batch_norm_stats[0], th.zeros_like(model.learner.batch_norm_stats[0])
+    )  # they did move
 
     obs = np.stack([model.observation_space.sample() for _ in range(4)])
     first, _ = model.predict(obs, deterministic=True)
@@ -285,7 +289,7 @@ def test_zip_saved_before_issue15_loads_predicts_and_trains(tmp_path):
     obs = np.asarray(reference["observations"], dtype=np.float32)
     model = POMP.load(BEFORE_ZIP, device="cpu")
     assert model.dynamics.is_fitted and model.dynamics.n_fits.item() == 4  # integer state from the old layout
-    assert model.policy.dynamics_trainer.optimizer.state  # the ensemble's Adam moments, saved before issue 14
+    assert model.model_pipeline.trainer.optimizer.state  # the ensemble's Adam moments, saved before issue 14
     model.set_planner(None)
     policy_actions, _ = model.predict(obs, deterministic=True)
     np.testing.assert_allclose(policy_actions, reference["policy_actions"], atol=1e-5)

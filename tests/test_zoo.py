@@ -480,7 +480,7 @@ def test_hub_push_load_enjoy_round_trip(pendulum_ip_logs: Path, can_render: bool
     if can_render:
         assert (repo / "replay.mp4").stat().st_size > 1000
     with zipfile.ZipFile(repo / "pomp-InvertedPendulum-v5.zip") as archive:
-        assert "policy.dynamics_trainer.optimizer.pth" in archive.namelist()
+        assert "model_pipeline.trainer.optimizer.pth" in archive.namelist()
         with archive.open("policy.pth") as f:
             state = th.load(f, map_location="cpu", weights_only=True)
     assert any(key.startswith("dynamics.") for key in state)  # the ensemble travels inside the policy

@@ -11,6 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_pomp.model_settings import ModelSettings
 from sb3_pomp.pomp.compilation import compile_scope
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES
 from sb3_pomp.termination import TerminationFn, is_learned_termination
@@ -112,21 +113,6 @@ def refuse_unsupported_sac_arguments(
         )
 
 
-#: Arguments of the ensemble and its trainer that POMP sets from its own constructor arguments: argument ->
-#: (POMP attribute, conversion).
-MODEL_ARGUMENTS: dict[str, tuple[str, Any]] = {
-    "n_members": ("n_ensemble", int),
-    "n_elites": ("n_elites", int),
-    "hidden_sizes": ("model_hidden_sizes", tuple),
-    "learning_rate": ("model_learning_rate", float),
-    "batch_size": ("model_batch_size", int),
-    "holdout_ratio": ("model_holdout_ratio", float),
-    "max_holdout": ("model_max_holdout", int),
-    "max_epochs": ("model_max_epochs", None),
-    "steps_per_fit": ("model_fit_steps", None),
-}
-
-
 def check_hyperparameters(algo: POMP) -> None:
     """
     Refuse, with what was wrong, POMP settings out of their range (called when the model is set up).
@@ -170,25 +156,47 @@ def check_hyperparameters(algo: POMP) -> None:
     check_observation_space(algo.observation_space)
 
 
-def dynamics_kwargs(algo: POMP) -> dict[str, Any]:
+#: The model settings that POMP's own arguments set (``model_kwargs`` sets the others).
+POMP_MODEL_SETTINGS = (
+    "n_members",
+    "n_elites",
+    "hidden_sizes",
+    "learning_rate",
+    "batch_size",
+    "holdout_ratio",
+    "max_holdout",
+    "max_epochs",
+    "steps_per_fit",
+)
+
+
+def model_settings(algo: POMP) -> ModelSettings:
     """
-    The ensemble's keyword arguments: POMP's own model arguments (:data:`MODEL_ARGUMENTS`) and ``model_kwargs``.
+    The learned model's settings from POMP's arguments (``n_ensemble``, ``n_elites``, ``model_*``) and, for the
+    others, ``model_kwargs``.
 
     :param algo: The agent.
-    :raises ValueError: When ``model_kwargs`` sets an argument that POMP sets from its own constructor argument.
+    :raises ValueError: When ``model_kwargs`` sets one that POMP has an argument for, or one that is no setting.
     """
-    explicit = {}
-    for arg, (attr, convert) in MODEL_ARGUMENTS.items():
-        value = getattr(algo, attr)
-        explicit[arg] = value if convert is None else convert(value)
-    clash = sorted(set(explicit) & set(algo.model_kwargs))
+    settings = ModelSettings(
+        n_members=int(algo.n_ensemble),
+        n_elites=int(algo.n_elites),
+        hidden_sizes=tuple(algo.model_hidden_sizes),
+        learning_rate=float(algo.model_learning_rate),
+        batch_size=int(algo.model_batch_size),
+        holdout_ratio=float(algo.model_holdout_ratio),
+        max_holdout=int(algo.model_max_holdout),
+        max_epochs=algo.model_max_epochs,
+        steps_per_fit=algo.model_fit_steps,
+    )
+    clash = sorted(set(POMP_MODEL_SETTINGS) & set(algo.model_kwargs))
     if clash:
-        hint = ", ".join(f"{k!r} -> POMP(..., {MODEL_ARGUMENTS[k][0]}=...)" for k in clash)
         raise ValueError(
-            f"model_kwargs sets {clash}, which POMP already passes to the ensemble from its own arguments: "
-            f"use those instead ({hint})."
+            f"model_kwargs sets {clash}, which POMP sets from its own arguments: use those (n_ensemble=, n_elites=, "
+            "model_hidden_sizes=, model_learning_rate=, model_batch_size=, model_holdout_ratio=, model_max_holdout=, "
+            "model_max_epochs=, model_fit_steps=)."
         )
-    return {**explicit, **algo.model_kwargs}
+    return settings.replace(algo.model_kwargs)
 
 
 def termination_fn_for_agent(env: VecEnv) -> TerminationFn | None:

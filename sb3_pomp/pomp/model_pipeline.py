@@ -25,6 +25,7 @@ from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView, TransitionBatch
 from sb3_pomp.diagnose import episodes_from_buffer, open_loop_errors
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.learned_termination import TerminationFitInfo, TerminationTrainer
+from sb3_pomp.model_settings import ModelSettings
 from sb3_pomp.model_trainer import EnsembleTrainer
 from sb3_pomp.normalization import Normalization, normalize_batch, normalize_obs
 from sb3_pomp.rollout import rollout
@@ -193,17 +194,22 @@ class ModelPipeline:
     """
     MBPO's model loop for a POMP agent: when to refit, the refit of the ensemble (and of a learned termination
     rule) on the real buffer with its logging, the branched rollouts into the model buffer and the critic
-    batches. It owns the model buffer and the refit counters (saved with the agent through :meth:`state_dict`).
+    batches. It owns the model buffer, the trainers (with their optimisers, saved by the agent as
+    ``model_pipeline.trainer.optimizer`` and ``model_pipeline.termination_trainer.optimizer``) and the refit
+    counters (saved through :meth:`state_dict`).
 
-    :param policy: The agent's policy, whose ensemble (``policy.dynamics``, fitted by
-        ``policy.dynamics_trainer``) and learned termination rule (``policy.termination_trainer``, when there is
-        one) the pipeline fits, and whose actor acts in the rollouts.
+    :param policy: The agent's policy, whose ensemble (``policy.dynamics``) and learned termination rule
+        (``policy.termination_model``, when there is one) the pipeline fits, and whose actor acts in the rollouts.
     :param model_buffer: The model buffer (``D_model``).
+    :param model_settings: The model's settings (the trainer's rule).
     """
 
-    def __init__(self, policy: POMPPolicy, model_buffer: ModelReplayBuffer) -> None:
+    def __init__(self, policy: POMPPolicy, model_buffer: ModelReplayBuffer, model_settings: ModelSettings) -> None:
         self.policy = policy
         self.model_buffer = model_buffer
+        self.trainer: EnsembleTrainer = model_settings.trainer(policy.dynamics)
+        termination = policy.termination_model
+        self.termination_trainer = None if termination is None else TerminationTrainer(termination)
         #: Agent step of the last refit (``None`` before the first).
         self.last_fit_timestep: int | None = None
         #: Refits that improved the model, and refits that did not (the previous model was kept).
@@ -216,14 +222,6 @@ class ModelPipeline:
     @property
     def dynamics(self) -> ProbabilisticEnsemble:
         return self.policy.dynamics
-
-    @property
-    def trainer(self) -> EnsembleTrainer:
-        return self.policy.dynamics_trainer
-
-    @property
-    def termination_trainer(self) -> TerminationTrainer | None:
-        return self.policy.termination_trainer
 
     def fit_due(self, timestep: int, model_train_freq: int) -> bool:
         """Whether the model is to be refit at agent step ``timestep``: never fitted, or ``model_train_freq`` steps

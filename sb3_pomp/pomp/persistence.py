@@ -57,9 +57,9 @@ def excluded_save_params(learned_termination: bool) -> list[str]:
 
 def torch_save_params(policy: BasePolicy, temperature_learned: bool) -> tuple[list[str], list[str]]:
     """SB3's ``_get_torch_save_params`` for POMP (SAC's names for the temperature, so that zips stay SAC-like)."""
-    state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "policy.dynamics_trainer.optimizer"]
-    if getattr(policy, "termination_trainer", None) is not None:
-        state_dicts.append("policy.termination_trainer.optimizer")
+    state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "model_pipeline.trainer.optimizer"]
+    if getattr(policy, "termination_model", None) is not None:
+        state_dicts.append("model_pipeline.termination_trainer.optimizer")
     if temperature_learned:
         return [*state_dicts, "ent_coef_optimizer"], ["log_ent_coef"]
     return state_dicts, ["ent_coef_tensor"]
@@ -98,6 +98,8 @@ def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, 
     skipped = data.pop("_n_skipped_train_calls", None)
     if learner is None:
         learner = {} if skipped is None else {"n_skipped_calls": skipped}
+    if "dynamics_kwargs" in data.get("policy_kwargs", {}):  # before the model settings were typed (issue 32)
+        data["policy_kwargs"] = {k: v for k, v in data["policy_kwargs"].items() if k != "dynamics_kwargs"}
     if "entropy_bonus" not in data.get("planner_kwargs", {"entropy_bonus": None}):
         # Saved when D3P's objective had the entropy bonus in both modes: it keeps that objective.
         data["planner_kwargs"] = {**data["planner_kwargs"], "entropy_bonus": "always"}
@@ -111,13 +113,18 @@ def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, 
     return (legacy if pipeline is None else pipeline), learner
 
 
+#: Where the trainers' optimisers were saved before (the ensemble's until issue 14, the policy's trainers' until
+#: issue 32) -> where they are now.
+_LEGACY_OPTIMIZER_NAMES = {
+    "policy.dynamics.optimizer": "model_pipeline.trainer.optimizer",
+    "policy.dynamics_trainer.optimizer": "model_pipeline.trainer.optimizer",
+    "policy.termination_trainer.optimizer": "model_pipeline.termination_trainer.optimizer",
+}
+
+
 def upgrade_params(params: dict[str, Any]) -> dict[str, Any]:
-    """The state dicts of a zip under today's names (the ensemble trainer's optimiser left the ensemble in
-    issue 14)."""
-    params = dict(params)
-    if "policy.dynamics.optimizer" in params:
-        params["policy.dynamics_trainer.optimizer"] = params.pop("policy.dynamics.optimizer")
-    return params
+    """The state dicts of a zip under today's names (:data:`_LEGACY_OPTIMIZER_NAMES`)."""
+    return {_LEGACY_OPTIMIZER_NAMES.get(name, name): value for name, value in params.items()}
 
 
 def integer_state(policy: BasePolicy) -> dict[str, Any]:

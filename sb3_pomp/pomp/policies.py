@@ -22,8 +22,8 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACP
 from torch import nn
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
-from sb3_pomp.learned_termination import LearnedTermination, TerminationTrainer
-from sb3_pomp.model_trainer import EnsembleTrainer, split_model_kwargs
+from sb3_pomp.learned_termination import LearnedTermination
+from sb3_pomp.model_settings import ModelSettings
 from sb3_pomp.normalization import Normalization, normalize_obs
 
 logger = logging.getLogger(__name__)
@@ -188,9 +188,11 @@ def _no_logger() -> Logger | None:
 
 class POMPPolicy(SACPolicy):
     """
-    Policy for POMP: a squashed-Gaussian actor, a batched twin Q critic with its target, and the probabilistic
-    dynamics/reward ensemble, so that ``policy.pth`` (and ``.to(device)``) carries everything the planner
-    needs: ensemble weights, input/target normalisers and the elite indices.
+    Policy for POMP: a squashed-Gaussian actor, a batched twin Q critic with its target, the probabilistic
+    dynamics/reward ensemble and, where the termination rule is learned, its classifier, so that ``policy.pth``
+    (and ``.to(device)``) carries everything the planner needs: ensemble weights, input/target normalisers and
+    the elite indices. It holds networks, as SB3's policies do; their trainers are the model pipeline's
+    (:class:`sb3_pomp.pomp.model_pipeline.ModelPipeline`).
 
     Decisions go through :meth:`_predict`: when a planner is attached (see
     :meth:`sb3_pomp.POMP.set_planner`) and the dynamics model has been fitted, actions are planned with the
@@ -208,11 +210,11 @@ class POMPPolicy(SACPolicy):
     :param observation_space: Observation space (1-D Box).
     :param action_space: Action space (Box).
     :param lr_schedule: Learning rate schedule for actor and critic.
-    :param dynamics_kwargs: Keyword arguments of :class:`sb3_pomp.dynamics.ProbabilisticEnsemble` and of its
-        :class:`sb3_pomp.model_trainer.EnsembleTrainer` (``policy.dynamics_trainer``), mixed (split by name).
+    :param model_settings: The learned model's settings (:class:`~sb3_pomp.model_settings.ModelSettings`; the
+        policy uses its architecture). ``None``: the defaults.
     :param termination_kwargs: Keyword arguments of a :class:`sb3_pomp.learned_termination.LearnedTermination`
-        (``policy.termination_model``, trained by ``policy.termination_trainer``) when the termination rule is
-        learned; ``None``: no termination model (a written rule is used).
+        (``policy.termination_model``) when the termination rule is learned; ``None``: no termination model (a
+        written rule is used).
     :param kwargs: Everything :class:`stable_baselines3.sac.policies.SACPolicy` accepts.
     """
 
@@ -221,7 +223,7 @@ class POMPPolicy(SACPolicy):
         observation_space: spaces.Space,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        dynamics_kwargs: dict[str, Any] | None = None,
+        model_settings: ModelSettings | None = None,
         termination_kwargs: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> None:
@@ -230,7 +232,7 @@ class POMPPolicy(SACPolicy):
                 f"POMP's MlpPolicy needs a flat 1-D Box observation space, got {observation_space}. "
                 "Flatten Dict observations (gymnasium.wrappers.FlattenObservation) and use state, not image, inputs."
             )
-        self.dynamics_kwargs = dict(dynamics_kwargs or {})
+        self.model_settings = model_settings if model_settings is not None else ModelSettings()
         self.termination_kwargs = None if termination_kwargs is None else dict(termination_kwargs)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
         self.planner: Any | None = None
@@ -250,14 +252,10 @@ class POMPPolicy(SACPolicy):
         super()._build(lr_schedule)
         obs_dim = int(self.observation_space.shape[0])
         action_dim = int(self.action_space.shape[0])  # type: ignore[index]
-        model_kwargs, training_kwargs = split_model_kwargs(self.dynamics_kwargs)
-        self.dynamics = ProbabilisticEnsemble(obs_dim, action_dim, **model_kwargs).to(self.device)
-        self.dynamics_trainer = EnsembleTrainer(self.dynamics, **training_kwargs)
+        self.dynamics: ProbabilisticEnsemble = self.model_settings.ensemble(obs_dim, action_dim).to(self.device)
         self.termination_model: LearnedTermination | None = None
-        self.termination_trainer: TerminationTrainer | None = None
         if self.termination_kwargs is not None:
             self.termination_model = LearnedTermination(obs_dim, action_dim, **self.termination_kwargs).to(self.device)
-            self.termination_trainer = TerminationTrainer(self.termination_model)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> SquashedGaussianActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
@@ -269,7 +267,7 @@ class POMPPolicy(SACPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data["dynamics_kwargs"] = self.dynamics_kwargs
+        data["model_settings"] = self.model_settings
         data["termination_kwargs"] = self.termination_kwargs
         return data
 

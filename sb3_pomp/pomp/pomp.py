@@ -30,7 +30,7 @@ from sb3_pomp.pomp import persistence
 from sb3_pomp.pomp.arguments import (
     check_hyperparameters,
     check_observation_space,
-    dynamics_kwargs,
+    model_settings,
     refuse_unsupported_sac_arguments,
     resolve_termination,
     resolve_update_rate,
@@ -279,7 +279,8 @@ class POMP(OffPolicyAlgorithm):
         self.rollout_length = validate_rollout_length(self.rollout_length)
         # Fused Adam (one kernel per step instead of one per parameter) unless the user chose otherwise.
         self.policy_kwargs = {"optimizer_kwargs": {"fused": True}, **self.policy_kwargs}
-        self.policy_kwargs["dynamics_kwargs"] = dynamics_kwargs(self)
+        settings = model_settings(self)
+        self.policy_kwargs["model_settings"] = settings
         self.policy_kwargs["termination_kwargs"] = {} if self._learned_termination else None
         super()._setup_model()
         self.actor, self.critic, self.critic_target = self.policy.actor, self.policy.critic, self.policy.critic_target
@@ -290,7 +291,7 @@ class POMP(OffPolicyAlgorithm):
         # FIFO over the last model_buffer_retain refits (MBPO's model pool); an explicit size bounds transitions only.
         retain = None if self.model_buffer_size is not None else int(self.model_buffer_retain)
         self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device, retain=retain)
-        self.model_pipeline = ModelPipeline(self.policy, self.model_buffer)
+        self.model_pipeline = ModelPipeline(self.policy, self.model_buffer, settings)
         self.model_pipeline.load_state_dict(pipeline_state)
         temperature = Temperature(
             self.ent_coef, self.target_entropy, self._action_dim, self.lr_schedule(1), self.device
