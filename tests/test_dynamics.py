@@ -137,7 +137,7 @@ def test_bad_arguments():
 
 def test_model_settings_build_the_ensemble_and_trainer_and_refuse_unknown_names():
     settings = ModelSettings().replace(
-        dict(n_members=3, hidden_sizes=[8], activation_fn=th.nn.ReLU, max_epochs=2, learning_rate=0.1)
+        dict(n_members=3, n_elites=2, hidden_sizes=[8], activation_fn=th.nn.ReLU, max_epochs=2, learning_rate=0.1)
     )
     ensemble = settings.ensemble(4, 2)
     assert (ensemble.n_members, ensemble.hidden_sizes, type(ensemble.activation)) == (3, (8,), th.nn.ReLU)
