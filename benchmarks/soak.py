@@ -15,7 +15,7 @@ not change what is measured (the code paths and every allocation pattern are the
 transitions (full at step 5000), 5000 model rollouts per refit and at most 10 epochs per model fit. RSS
 is sampled after a ``gc.collect()`` so that it reflects what is retained, not garbage waiting for collection
 (``sb3_pomp.memory_check.RSSRecorder``; the same helpers check any other agent's memory).
-The CI-sized version of this check is ``tests/test_reliability.py::test_short_soak_memory_is_flat``.
+The CI-sized version of this check is ``tests/test_memory.py::test_short_soak_memory_is_flat``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,6 @@
 """PlannedAgent: D3P (and the other planners) on top of trained SB3 / sb3-contrib agents, on real MuJoCo envs."""
 
-import json
 import logging
-import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -149,33 +147,6 @@ def test_save_load_gives_the_same_actions(sac_agent, tmp_path):
     # The same fitted model, another agent given explicitly.
     again = PlannedAgent.load(tmp_path / "referenced.zip", agent=sac_agent)
     np.testing.assert_array_equal(before, again.predict(obs, deterministic=True)[0])
-
-
-def test_zip_saved_before_issue14_loads_plans_the_same_and_refits(tmp_path):
-    """A PlannedAgent saved before the ensemble's trainer was split off (tests/data/README.md): the training
-    arguments in its ensemble config go to its trainer."""
-    reference = json.loads((DATA / "planned_before_issue14.json").read_text())
-    obs = np.asarray(reference["observations"], dtype=np.float32)
-    planned = PlannedAgent.load(DATA / "planned_before_issue14.zip", device="cpu")
-    assert planned.dynamics.elites.tolist() == reference["elites"] and planned.dynamics.n_fits.item() == 1
-    actions, _ = planned.predict(obs, deterministic=True)
-    np.testing.assert_allclose(actions, reference["planned_actions"], rtol=0, atol=1e-6)
-    trainer = planned.dynamics_trainer
-    assert trainer.ensemble is planned.dynamics and trainer.max_epochs == 2 and trainer.batch_size == 256
-    assert trainer.weight_decays == pytest.approx((2.5e-5, 6.25e-5, 1e-4))
-    # Saved by this code: the ensemble's config without training arguments, the trainer's apart; same actions.
-    planned.save(tmp_path / "again.zip")
-    with zipfile.ZipFile(tmp_path / "again.zip") as archive:
-        settings = json.loads(archive.read("planned_agent.json"))
-    assert set(settings["ensemble"]) == {"obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes"}
-    assert settings["trainer"] == trainer.config() and settings["trainer"]["max_epochs"] == 2
-    again = PlannedAgent.load(tmp_path / "again.zip")
-    np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0], actions)
-    # A refit goes on from the loaded model with the saved training settings (max_epochs=2).
-    g = th.Generator().manual_seed(0)
-    arrays = (th.randn(300, 11, generator=g), th.rand(300, 3, generator=g) * 2 - 1, th.randn(300, generator=g))
-    info = again.fit_dynamics((*arrays, arrays[0] + 0.1), min_transitions=200, progress_bar=False, seed=0)
-    assert info.improved and info.epochs == 2 and again.dynamics.n_fits.item() == 2
 
 
 def test_unknown_model_kwargs_are_refused_with_the_valid_keys(sac_agent):

@@ -1,7 +1,5 @@
 """POMP with the planner wired into its decisions (policy._predict)."""
 
-import json
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -224,38 +222,6 @@ def test_the_entropy_bonus_mode_is_saved_with_the_model(agent, tmp_path, caplog)
     finally:
         agent.set_planner("d3p", **PLANNER_KWARGS)
     assert "entropy bonus in both modes" not in caplog.text  # that line is for models saved before the modes
-
-
-def test_zip_saved_before_issue14_loads_plans_and_trains_the_same(tmp_path, caplog):
-    """A zip of commit 8b6dc19 (before the decision rule and the trainer left POMP, tests/data/README.md)."""
-    from pathlib import Path
-
-    from stable_baselines3.common.env_util import make_vec_env
-
-    data = Path(__file__).parent / "data"
-    reference = json.loads((data / "pomp_before_issue14.json").read_text())
-    obs = np.asarray(reference["observations"], dtype=np.float32)
-    with caplog.at_level("INFO", logger="sb3_pomp.pomp"):
-        model = POMP.load(data / "pomp_before_issue14.zip", device="cpu")
-    # Saved when the bonus was in both modes: it keeps that objective, and says so.
-    assert model.policy.planner.rule.settings.entropy_bonus == "always"
-    assert "entropy bonus in both modes" in caplog.text
-    assert model.dynamics.n_fits.item() == reference["n_fits"] and model.dynamics.elites.tolist() == reference["elites"]
-    assert model.model_pipeline.trainer.optimizer.state  # its Adam moments, saved as policy.dynamics.optimizer
-    decision = model.policy.planner
-    assert decision.rule.settings.conservative_coef == 0.2  # a decision-rule setting in its planner_kwargs
-    assert decision.planner.n_iterations == 2 and decision.planner.n_step_sizes == 4
-    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["planner_actions"], atol=1e-5)
-    model.set_planner(None)
-    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["policy_actions"], atol=1e-6)
-
-    model.set_planner("d3p", **reference["planner_kwargs"])
-    model.set_env(make_vec_env("Hopper-v5", n_envs=1, seed=1))
-    model.learn(150)  # warm-up again (no replay buffer saved), then a refit and updates with the planner on
-    assert model.dynamics.n_fits.item() > reference["n_fits"] and model._n_updates > 0
-    model.save(tmp_path / "after.zip")
-    again = POMP.load(tmp_path / "after.zip", device="cpu")
-    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])
 
 
 def test_uncertainty_penalty_in_pomps_own_decision_rule(agent):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import inspect
-import json
 import os
 import subprocess
 import sys
@@ -284,30 +283,6 @@ def test_shared_features_extractor_passes_the_value_gradient_to_the_state():
 
 
 # ---------------------------------------------------------------------------- float-only parameters, old zips
-def test_zip_saved_before_issue15_loads_predicts_and_trains(tmp_path):
-    reference = json.loads((DATA / "pomp_before_issue15.json").read_text())
-    obs = np.asarray(reference["observations"], dtype=np.float32)
-    model = POMP.load(BEFORE_ZIP, device="cpu")
-    assert model.dynamics.is_fitted and model.dynamics.n_fits.item() == 4  # integer state from the old layout
-    assert model.model_pipeline.trainer.optimizer.state  # the ensemble's Adam moments, saved before issue 14
-    model.set_planner(None)
-    policy_actions, _ = model.predict(obs, deterministic=True)
-    np.testing.assert_allclose(policy_actions, reference["policy_actions"], atol=1e-5)
-    model.set_planner("d3p", **reference["planner_kwargs"])
-    planner_actions, _ = model.predict(obs, deterministic=True)
-    np.testing.assert_allclose(planner_actions, reference["planner_actions"], atol=1e-4)
-
-    model.set_env(make_vec_env("Pendulum-v1", n_envs=1, seed=1))
-    # The replay buffer was not saved: warm up again (num_timesteps restarts), refit at agent step 401, update.
-    model.learn(150)
-    assert model.dynamics.n_fits.item() == 5 and model.model_pipeline.last_fit_timestep == 401 and model._n_updates > 0
-    assert all(th.isfinite(p).all() for p in model.policy.parameters())
-    model.save(tmp_path / "after.zip")
-    again = POMP.load(tmp_path / "after.zip", device="cpu")
-    assert again.dynamics.n_fits.item() == 5 and th.equal(again.dynamics.elites, model.dynamics.elites)
-    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])
-
-
 def test_get_parameters_are_floats_and_set_parameters_round_trips(tmp_path):
     model = POMP.load(BEFORE_ZIP, device="cpu")
     elites, n_fits = model.dynamics.elites.clone(), model.dynamics.n_fits.clone()

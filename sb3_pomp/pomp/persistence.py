@@ -25,6 +25,12 @@ from sb3_pomp.pomp.safety import atomic_write, capture_rng_state
 
 logger = logging.getLogger(__name__)
 
+#: The version of what a POMP zip's data holds: 2 since issue 32 (the parts' counters under
+#: ``_model_pipeline_state`` and ``_learner_state``, the trainers' optimisers under ``model_pipeline.``). Zips
+#: without the key are version 1 (every earlier one), converted by :func:`upgrade_saved_data` and
+#: :func:`upgrade_params`, each recorded in ``tests/data`` and loaded by a test.
+SAVE_FORMAT = 2
+
 #: Attributes of a POMP agent that the zip's data does not hold: rebuilt by ``_setup_model`` from the saved
 #: settings, saved by SB3 as state dicts, or added by :func:`saved_extras` under other names.
 EXCLUDED_PARAMS = (
@@ -81,7 +87,12 @@ def saved_extras(
     :param parts_state: ``{"_model_pipeline_state": ..., "_learner_state": ...}``, the parts' counters.
     """
     rng_state = pending_rng_state if pending_rng_state is not None else capture_rng_state(action_space)
-    return {"_saved_rng_state": rng_state, "_policy_integer_state": integer_state(policy), **parts_state}
+    return {
+        "_save_format": SAVE_FORMAT,
+        "_saved_rng_state": rng_state,
+        "_policy_integer_state": integer_state(policy),
+        **parts_state,
+    }
 
 
 def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -92,11 +103,16 @@ def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, 
     :param data: The agent's attributes after SB3 restored the zip's data (nothing for a new agent).
     :return: ``(model pipeline state, learner state)`` for their ``load_state_dict``.
     """
+    version = int(data.pop("_save_format", 1 if "_n_model_fits" in data else SAVE_FORMAT))
+    if version > SAVE_FORMAT:
+        raise ValueError(
+            f"POMP.load: the zip's save format is {version}, this sb3_pomp reads up to {SAVE_FORMAT}: upgrade sb3_pomp."
+        )
     pipeline = data.pop("_model_pipeline_state", None)
-    legacy = {new: data.pop(old) for old, new in _LEGACY_PIPELINE_KEYS.items() if old in data}
     learner = data.pop("_learner_state", None)
-    skipped = data.pop("_n_skipped_train_calls", None)
-    if learner is None:
+    if version == 1:  # the counters were the agent's attributes
+        pipeline = {new: data.pop(old) for old, new in _LEGACY_PIPELINE_KEYS.items() if old in data}
+        skipped = data.pop("_n_skipped_train_calls", None)
         learner = {} if skipped is None else {"n_skipped_calls": skipped}
     if "dynamics_kwargs" in data.get("policy_kwargs", {}):  # before the model settings were typed (issue 32)
         data["policy_kwargs"] = {k: v for k, v in data["policy_kwargs"].items() if k != "dynamics_kwargs"}
@@ -110,7 +126,7 @@ def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, 
                 "model.set_planner(model.planner, **{**model.planner_kwargs, 'entropy_bonus': %r}).",
                 DEFAULT_ENTROPY_BONUS,
             )
-    return (legacy if pipeline is None else pipeline), learner
+    return pipeline or {}, learner or {}
 
 
 #: Where the trainers' optimisers were saved before (the ensemble's until issue 14, the policy's trainers' until
