@@ -41,6 +41,12 @@ TINY_POMP_SETTINGS: dict[str, Any] = dict(
 )
 
 
+def default_checkpoints() -> Path:
+    """Where the learning studies keep their checkpoints and logs: ``$SB3_POMP_STUDY_DIR``, else
+    ``benchmarks/results/checkpoints`` (not tracked by git)."""
+    return Path(os.environ.get("SB3_POMP_STUDY_DIR", RESULTS / "checkpoints")).resolve()
+
+
 def checkout_commit(root: Path = CHECKOUT) -> str:
     """The commit of the checkout at ``root`` (whatever the working directory), ``+uncommitted`` after it when
     its code (``sb3_pomp``, ``benchmarks/*.py``, ``hyperparams``; results and docs excluded) has changes."""

@@ -677,7 +677,7 @@ def attach_study_planner(agent: Any, env_id: str) -> None:
     """
     if agent.policy.planner is not None:
         return
-    from benchmarks.study import pomp_hyperparams
+    from benchmarks.arms import pomp_hyperparams
 
     own = {"entropy_bonus": agent.planner_kwargs["entropy_bonus"]}
     agent.set_planner("d3p", **{**own, **pomp_hyperparams(env_id).get("planner_kwargs", {})})
@@ -717,7 +717,7 @@ def gait_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> 
     over (past ``--flip-angle``; POMP and MAAC snapshots, planning with the study's D3P):
     ``<stem>_flip_rescue.csv``.
     """
-    from benchmarks.study import agent_class, arm_of
+    from benchmarks.arms import agent_class, arm_of
 
     gaits: list[dict[str, Any]] = []
     rescues: list[dict[str, Any]] = []
@@ -793,7 +793,7 @@ def write_flip_rescues(stem: Path, rescues: list[dict[str, Any]]) -> None:
 
 def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -> None:
     """A model-free run (SAC, CrossQ): only the critic's bias (:func:`critic_check`), per snapshot."""
-    from benchmarks.study import agent_class, arm_of
+    from benchmarks.arms import agent_class, arm_of
 
     cls = agent_class(arm_of(args.run))
     rows: list[dict[str, Any]] = []
@@ -814,7 +814,7 @@ def critic_only(args: argparse.Namespace, steps: list[int], paths: list[Path]) -
 def main() -> None:
     import torch as th
 
-    from benchmarks.study import default_checkpoints
+    from benchmarks.common import default_checkpoints
     from sb3_pomp import POMP
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -904,7 +904,7 @@ def main() -> None:
     if args.gait_only:
         gait_only(args, steps, paths)
         return
-    from benchmarks.study import arm_of
+    from benchmarks.arms import arm_of
 
     if arm_of(args.run) in ("sac", "crossq"):
         critic_only(args, steps, paths)

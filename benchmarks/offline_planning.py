@@ -65,7 +65,7 @@ class Row:
 
 
 def checkpoints_dir() -> Path:
-    from benchmarks.study import default_checkpoints
+    from benchmarks.common import default_checkpoints
 
     return default_checkpoints()
 

@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from benchmarks.arms import pomp_hyperparams
 from benchmarks.common import RESULTS, write_machine_info, write_rows
-from benchmarks.study import pomp_hyperparams
 from sb3_pomp import POMP
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import ProbabilisticEnsemble

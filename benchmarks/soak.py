@@ -14,7 +14,7 @@ not change what is measured (the code paths and every allocation pattern are the
 ``n_policy_updates=1``, no decision-time planner (``--planner d3p`` adds it), a real buffer of 5000
 transitions (full at step 5000), 5000 model rollouts per refit and at most 10 epochs per model fit. RSS
 is sampled after a ``gc.collect()`` so that it reflects what is retained, not garbage waiting for collection
-(``sb3_pomp.memory_check.RSSRecorder``; the same helpers check any other agent's memory).
+(``benchmarks.memory_check.RSSRecorder``; the same helpers check any other agent's memory).
 The CI-sized version of this check is ``tests/test_memory.py::test_short_soak_memory_is_flat``.
 """
 
@@ -30,8 +30,8 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.memory_check import RSSRecorder, buffers_full_step, rss_slope  # noqa: E402
 from sb3_pomp import POMP  # noqa: E402
-from sb3_pomp.memory_check import RSSRecorder, buffers_full_step, rss_slope  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -44,9 +44,9 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from benchmarks.arms import pomp_hyperparams
 from benchmarks.common import RESULTS, write_machine_info, write_rows
 from benchmarks.speed import compiled_copy
-from benchmarks.study import pomp_hyperparams
 from sb3_pomp import POMP
 
 ENV_ID = "Hopper-v5"

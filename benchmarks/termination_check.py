@@ -128,7 +128,7 @@ def check(
         from stable_baselines3 import SAC
 
         policies = [SAC.load(SNAPSHOTS / name, device="cpu") for name in SAC_POLICIES]
-    from benchmarks.study import study_env_kwargs
+    from benchmarks.arms import study_env_kwargs
 
     env_kwargs = study_env_kwargs(env_id) if pomp_obs else {}
     train = collect(env_id, n_train, seed, policies, env_kwargs=env_kwargs)

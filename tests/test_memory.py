@@ -7,8 +7,8 @@ import math
 import pytest
 from stable_baselines3 import SAC
 
+from benchmarks.memory_check import RSSRecorder, buffers_full_step, rss_slope
 from sb3_pomp import POMP
-from sb3_pomp.memory_check import RSSRecorder, buffers_full_step, rss_slope
 
 
 def test_memory_check_helpers():

@@ -26,6 +26,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
+import benchmarks.arms as arms
 import benchmarks.study as study
 from sb3_pomp import POMP
 from sb3_pomp.envstate import capture_env_state, restore_env_state
@@ -463,7 +464,7 @@ def test_pack_carries_a_crossq_run_to_a_new_machine(tmp_path):
     assert [int(r["timestep"]) for r in b_rows] == [100, 200, 300]
     assert deterministic(b_rows) == deterministic(a_rows)
     a, b = (
-        study.agent_class("crossq").load(study.RunPaths(*d, ENV, mini.runs[0]).at(300, ".zip"))
+        arms.agent_class("crossq").load(study.RunPaths(*d, ENV, mini.runs[0]).at(300, ".zip"))
         for d in (straight, interrupted)
     )
     nested_equal(b.get_parameters(), a.get_parameters(), "parameters")  # networks, batch-renorm statistics, Adam
@@ -480,7 +481,7 @@ def test_run_gives_the_pomp_arm_the_env_pomp_yml_configures(tmp_path):
         seen["space"] = env.observation_space
         raise Built
 
-    env_kwargs = study.pomp_hyperparams("Ant-v5")["env_kwargs"]
+    env_kwargs = arms.pomp_hyperparams("Ant-v5")["env_kwargs"]
     expected = make_vec_env("Ant-v5", n_envs=1, env_kwargs=env_kwargs).observation_space
     assert expected.shape == (27,)  # MBPO's truncated observation
     try:
@@ -539,7 +540,7 @@ def test_arm_of_inverts_run_names():
     """``arm_of`` reads the arm back from any run name, tagged and hyphenated arms included."""
     specs = [spec for s in study.STUDIES.values() for spec in s.runs]
     assert {spec.tag for spec in specs} >= {"", "long"} and "pomp-nobonus" in {spec.arm for spec in specs}
-    assert all(study.arm_of(spec.name) == spec.arm for spec in specs)
+    assert all(arms.arm_of(spec.name) == spec.arm for spec in specs)
 
 
 def test_lane_pid_files_are_the_studys_own(tmp_path):
@@ -732,13 +733,13 @@ def test_seconds_per_1k_uses_the_last_five_intervals():
 def test_pomp_hyperparams_follow_pomp_yml():
     with (REPO / "hyperparams" / "pomp.yml").open() as f:
         config = yaml.safe_load(f)
-    hopper = study.pomp_hyperparams(ENV)
+    hopper = arms.pomp_hyperparams(ENV)
     assert hopper == {**config[ENV], "rollout_length": tuple(config[ENV]["rollout_length"])}
     assert hopper["rollout_length"] == (20_000, 150_000, 1, 15) and isinstance(hopper["rollout_length"], tuple)
     assert hopper["planner"] == "d3p"
     assert hopper["planner_kwargs"] == dict(n_iterations=10, n_step_sizes=64, step_clip=0.025, max_improvement=20.0)
     assert (hopper["horizon"], hopper["n_policy_updates"], hopper["batch_size"]) == (3, 10, 256)
-    assert study.pomp_hyperparams("Swimmer-v5") == config["default"]  # no entry: the shared settings
+    assert arms.pomp_hyperparams("Swimmer-v5") == config["default"]  # no entry: the shared settings
 
 
 def hyperparameters(model: Any) -> dict[str, Any]:

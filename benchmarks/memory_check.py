@@ -9,7 +9,7 @@ collection, so that it reflects what is retained) and the buffer fill levels eve
 .. code-block:: python
 
     from sb3_pomp import POMP
-    from sb3_pomp.memory_check import RSSRecorder, buffers_full_step, rss_slope
+    from benchmarks.memory_check import RSSRecorder, buffers_full_step, rss_slope
 
     model = POMP("MlpPolicy", "Hopper-v5", buffer_size=5000)
     recorder = RSSRecorder(every=1000)

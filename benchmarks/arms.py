@@ -1,0 +1,167 @@
+"""
+The arms of the learning studies: what agent each arm trains on a task, with which hyper-parameters
+(``hyperparams/pomp.yml`` for the POMP arms, the RL Zoo's for SAC and CrossQ) and compile setting, shared by the
+study runner (:mod:`benchmarks.study`) and the scripts that load its runs and snapshots.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import CHECKOUT as REPO
+
+ARMS = ("pomp", "maac", "sac", "crossq", "pomp-nobonus", "maac-mbpo", "maac-mbpo-ent1", "maac-mbpo-np20")
+#: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
+POMP_ARMS: dict[str, dict[str, Any] | None] = {
+    "pomp": {},
+    "maac": None,
+    "pomp-nobonus": {"entropy_bonus": "never"},
+    # Issue 31's A/B on the learner (MAAC: the planner off). The ``-mbpo`` arms run code with MBPO's model data
+    # (a refit keeps its first epoch on the new data; the model buffer is FIFO over 4 refits), which the plain
+    # ``pomp``/``maac`` runs of the first studies predate; their names keep those runs' files apart.
+    "maac-mbpo": None,
+    "maac-mbpo-ent1": None,
+    "maac-mbpo-np20": None,
+}
+#: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's target entropy (-1 on Hopper) and MBPO's
+#: 20 policy updates per env step.
+ARM_KWARGS: dict[str, dict[str, Any]] = {
+    "maac-mbpo-ent1": {"target_entropy": -1.0},
+    "maac-mbpo-np20": {"target_entropy": -1.0, "n_policy_updates": 20},
+}
+#: The arms evaluated with their planner too.
+PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)
+#: The arms whose unfinished runs ``pack`` keeps: those too expensive to re-run from their seed (a CrossQ step
+#: costs about 30 SAC steps).
+PACKED_ARMS = (*POMP_ARMS, "crossq")
+# Every arm's replay buffer holds the paper's whole budget (no run here is longer), so no buffer ever
+# wraps and the pickled checkpoint holds no empty capacity. The zoo's 1M default never wraps either.
+BUFFER_SIZE = 100_000
+
+
+def arm_of(run: str) -> str:
+    """The arm of a run's :attr:`RunSpec.name` (``arm[_tag]_seed``; arm names have no underscore)."""
+    return run.split("_", 1)[0]
+
+
+# ---------------------------------------------------------------------------------------------- configuration
+def _yaml_entry(path: Path, env_id: str) -> dict[str, Any]:
+    import yaml
+
+    with path.open() as f:
+        config = yaml.safe_load(f)
+    for key in (env_id, env_id.replace("-v5", "-v4"), "default"):
+        if key in config:
+            return dict(config[key])
+    raise KeyError(f"{path} has no entry for {env_id} (nor its -v4 entry, nor 'default').")
+
+
+def _zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """
+    The RL Zoo's hyper-parameters of ``algo`` for ``env_id`` (the zoo has only ``-v4`` MuJoCo entries).
+
+    The file is read without importing ``rl_zoo3``, which would replace gymnasium's ``TimeLimit`` with its own
+    subclass and so give this arm a slightly different env from the POMP arms.
+    """
+    import importlib.util
+
+    found = importlib.util.find_spec("rl_zoo3")
+    if found is None or not found.submodule_search_locations:
+        raise ModuleNotFoundError("rl_zoo3 is needed for the zoo's hyper-parameters: pip install -e '.[zoo]'")
+    zoo_dir = Path(list(found.submodule_search_locations)[0])
+    entry = _yaml_entry(zoo_dir / "hyperparams" / f"{algo}.yml", env_id)
+    if isinstance(entry.get("policy_kwargs"), str):
+        entry["policy_kwargs"] = eval(entry["policy_kwargs"], {"dict": dict})  # the zoo's own convention
+    return entry
+
+
+def pomp_hyperparams(env_id: str) -> dict[str, Any]:
+    """POMP's arguments for ``env_id`` from this checkout's ``hyperparams/pomp.yml`` (as the zoo reads it)."""
+    entry = _yaml_entry(REPO / "hyperparams" / "pomp.yml", env_id)
+    if isinstance(entry.get("rollout_length"), list):
+        entry["rollout_length"] = tuple(entry["rollout_length"])
+    for key in ("planner_kwargs", "policy_kwargs", "model_hidden_sizes"):
+        if isinstance(entry.get(key), str):
+            entry[key] = ast.literal_eval(entry[key]) if key == "model_hidden_sizes" else eval(entry[key])
+    return entry
+
+
+def study_env_kwargs(env_id: str) -> dict[str, Any]:
+    """
+    The env options of ``pomp.yml`` for ``env_id`` (e.g. MBPO's truncated Ant/Humanoid observations), applied
+    to every arm's training and evaluation envs so that all arms learn the same task.
+    """
+    return dict(pomp_hyperparams(env_id).get("env_kwargs") or {})
+
+
+def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BUFFER_SIZE, **overrides: Any) -> Any:
+    """A fresh agent of ``arm`` on ``env`` (see the module docstring); ``overrides`` go to POMP (e.g. compile)."""
+    if overrides and arm not in POMP_ARMS:
+        raise ValueError(f"overrides {sorted(overrides)} apply to the POMP arms {sorted(POMP_ARMS)} only, not {arm!r}")
+    if arm in POMP_ARMS:
+        from sb3_pomp import POMP
+
+        kwargs = {**pomp_hyperparams(env_id), **ARM_KWARGS.get(arm, {}), **overrides}
+        planner_change = POMP_ARMS[arm]
+        if planner_change is None:
+            kwargs["planner"], kwargs["planner_kwargs"] = None, None
+        else:
+            kwargs["planner_kwargs"] = {**(kwargs.get("planner_kwargs") or {}), **planner_change}
+        kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None)
+        policy = kwargs.pop("policy", "MlpPolicy")
+        return POMP(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
+    if arm in ("sac", "crossq"):
+        if arm == "sac":
+            from stable_baselines3 import SAC as cls  # noqa: N813
+        else:
+            from sb3_contrib import CrossQ as cls  # noqa: N813
+        kwargs = _zoo_hyperparams(arm, env_id)
+        kwargs.pop("n_timesteps", None)
+        unsupported = sorted(set(kwargs) & {"normalize", "env_wrapper", "n_envs", "frame_stack", "callback"})
+        if unsupported:
+            raise ValueError(f"the zoo's {arm} entry for {env_id} sets {unsupported}, which this runner does not apply")
+        policy = kwargs.pop("policy", "MlpPolicy")
+        return cls(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
+    raise ValueError(f"unknown arm {arm!r}; choose from {ARMS}")
+
+
+def agent_class(arm: str) -> Any:
+    """The algorithm class an arm's agents (and snapshots) are: POMP for the POMP arms, else SAC or CrossQ."""
+    if arm in POMP_ARMS:
+        from sb3_pomp import POMP
+
+        return POMP
+    if arm == "sac":
+        from stable_baselines3 import SAC
+
+        return SAC
+    from sb3_contrib import CrossQ
+
+    return CrossQ
+
+
+#: The values of a study's ``compile_updates``.
+COMPILE_CHOICES = ("off", "auto")
+
+
+def resolve_compile_updates(choice: str, environ: dict[str, str] | None = None) -> tuple[bool | str, str]:
+    """
+    The ``compile_updates`` a POMP/MAAC run uses on this machine, and a line for its log.
+
+    :param choice: ``"off"`` (eager) or ``"auto"``: the whole update as one ``torch.compile`` graph
+        (``"update"``) when a C++ compiler is on the ``PATH``, eager otherwise (said in the line). Compiled and
+        eager updates agree up to float rounding (``tests/test_compile.py``), so a run may go on either way.
+    :param environ: The environment to look for the compiler in (default: ``os.environ``).
+    """
+    from sb3_pomp.torch_compile import find_cpp_compiler
+
+    if choice not in COMPILE_CHOICES:
+        raise ValueError(f"compile_updates must be one of {COMPILE_CHOICES}, got {choice!r}")
+    if choice == "off":
+        return False, "compile_updates: eager (the study's 'off')"
+    found = find_cpp_compiler(environ)
+    if found is None:
+        return False, "compile_updates: eager (the study asks for 'auto', but no C++ compiler is on the PATH)"
+    return "update", f"compile_updates: 'update' (each update one torch.compile graph; C++ compiler {found})"
