@@ -12,7 +12,17 @@ from typing import Any
 
 from benchmarks.common import CHECKOUT as REPO
 
-ARMS = ("pomp", "maac", "sac", "crossq", "pomp-nobonus", "maac-mbpo", "maac-mbpo-ent1", "maac-mbpo-np20")
+ARMS = (
+    "pomp",
+    "maac",
+    "sac",
+    "crossq",
+    "pomp-nobonus",
+    "maac-mbpo",
+    "maac-mbpo-ent1",
+    "maac-mbpo-np20",
+    "maac-mbpo-ret1",
+)
 #: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
 POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "pomp": {},
@@ -24,12 +34,16 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo": None,
     "maac-mbpo-ent1": None,
     "maac-mbpo-np20": None,
+    "maac-mbpo-ret1": None,
 }
-#: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's target entropy (-1 on Hopper) and MBPO's
-#: 20 policy updates per env step.
+#: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's target entropy (-1 on Hopper), MBPO's
+#: 20 policy updates per env step, a model buffer of one refit's rollouts.
 ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo-ent1": {"target_entropy": -1.0},
     "maac-mbpo-np20": {"target_entropy": -1.0, "n_policy_updates": 20},
+    # MBPO's refit rule with the model buffer of one refit (the first studies' size): which of the two fixes
+    # makes the critic overrate the policy (docs/results.md, issue 31's critic bias).
+    "maac-mbpo-ret1": {"model_buffer_retain": 1},
 }
 #: The arms evaluated with their planner too.
 PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)

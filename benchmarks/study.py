@@ -161,6 +161,14 @@ STUDIES = {
         tuple(RunSpec(arm, seed, 20_000) for seed in (0, 1) for arm in ("maac-mbpo", "maac-mbpo-ent1")),
         compile_updates="auto",
     ),
+    # Its sequel: MBPO's refit rule with a one-refit model buffer (maac-mbpo-ret1), which with maac (the old refit
+    # rule, one refit) and maac-mbpo (MBPO's rule, four refits) splits the two fixes; seeds 0 and 1 side by side.
+    "hopper_ab2": Study(
+        "hopper_ab2",
+        "Hopper-v5",
+        tuple(RunSpec("maac-mbpo-ret1", seed, 20_000) for seed in (0, 1)),
+        compile_updates="auto",
+    ),
 }
 
 
