@@ -23,8 +23,8 @@ RESULTS = Path(os.environ.get("SB3_POMP_RESULTS", Path(__file__).resolve().paren
 CHECKOUT = Path(__file__).resolve().parent.parent
 
 
-#: Small but real POMP settings for smoke runs and behaviour checks (the values of the tests' ``TINY_POMP_KWARGS``
-#: in ``tests/settings.py``, written out here: the experiments import nothing from tests/).
+#: Small but real POMP settings for smoke runs, behaviour checks and the tests (``tests/settings.py``'s
+#: ``TINY_POMP_KWARGS``): refits at steps 101, 151, 201, ... of a run.
 TINY_POMP_SETTINGS: dict[str, Any] = dict(
     learning_starts=100,
     batch_size=32,

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import json
 import sys
 import tempfile
@@ -41,22 +42,19 @@ import torch as th
 
 from sb3_pomp import POMP
 
-#: The tiny POMP settings of ``benchmarks.common.TINY_POMP_SETTINGS``, written out here because this file runs
-#: against older trees too (whose ``benchmarks/common.py`` may lack them).
-TINY_POMP_SETTINGS = dict(
-    learning_starts=100,
-    batch_size=32,
-    n_policy_updates=2,
-    horizon=3,
-    model_train_freq=50,
-    n_ensemble=3,
-    n_elites=2,
-    model_hidden_sizes=(32, 32),
-    model_max_epochs=3,
-    rollout_batch_size=200,
-    buffer_size=5000,
-    policy_kwargs=dict(net_arch=[32, 32]),
-)
+
+def _tiny_settings() -> dict:
+    """``TINY_POMP_SETTINGS`` of the ``common.py`` beside this file: the older tree this check may run against
+    (``PYTHONPATH``) may have no such settings in its own ``benchmarks/common.py``."""
+    spec = importlib.util.spec_from_file_location("_refactor_check_common", Path(__file__).with_name("common.py"))
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return dict(module.TINY_POMP_SETTINGS)
+
+
+TINY_POMP_SETTINGS = _tiny_settings()
 
 
 def _hopper_states(agent, n: int = 64, seed: int = 0) -> np.ndarray:

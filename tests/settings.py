@@ -5,6 +5,7 @@ from collections.abc import Callable
 import torch as th
 from torch import nn
 
+from benchmarks.common import TINY_POMP_SETTINGS
 from sb3_pomp import POMP
 from sb3_pomp.buffers import TransitionBatch
 from sb3_pomp.dynamics import ProbabilisticEnsemble
@@ -13,21 +14,9 @@ from sb3_pomp.pomp.learner import UpdateFn
 from sb3_pomp.pomp.safety import TensorSnapshot
 from sb3_pomp.pomp.update import UpdateLosses
 
-#: Small but real POMP settings so that agent-level tests run in seconds (refits at steps 101, 151, 201, ...).
-TINY_POMP_KWARGS = dict(
-    learning_starts=100,
-    batch_size=32,
-    n_policy_updates=2,
-    horizon=3,
-    model_train_freq=50,
-    n_ensemble=3,
-    n_elites=2,
-    model_hidden_sizes=(32, 32),
-    model_max_epochs=3,
-    rollout_batch_size=200,
-    buffer_size=5000,
-    policy_kwargs=dict(net_arch=[32, 32]),
-)
+#: Small but real POMP settings so that agent-level tests run in seconds (refits at steps 101, 151, 201, ...):
+#: the experiments' smoke settings, one definition for both.
+TINY_POMP_KWARGS = TINY_POMP_SETTINGS
 
 
 def predict_members(
