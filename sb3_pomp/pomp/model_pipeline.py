@@ -180,14 +180,12 @@ class RolloutSettings:
     :param rollout_length: The rollout-length schedule (:func:`rollout_length_at`).
     :param batch_size: Critic batch size.
     :param real_ratio: Fraction of real transitions in a critic batch.
-    :param horizon: The MAAC horizon (for the held-out error logged at a refit).
     """
 
     rollout_batch_size: int
     rollout_length: RolloutLength
     batch_size: int
     real_ratio: float
-    horizon: int
 
 
 class ModelPipeline:

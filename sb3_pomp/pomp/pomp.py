@@ -433,11 +433,12 @@ class POMP(OffPolicyAlgorithm):
             self._update_learning_rate(self.learner.optimizers())
             # POMP's mode: N_p updates per env step collected; SB3's gradient_steps mode: as given.
             n_updates = int(gradient_steps) * (1 if self.n_policy_updates is None else int(self.n_policy_updates))
+            real = self._real_view()
             critic_batches = self.model_pipeline.critic_batches(
-                self._real_view(), self._rollout_settings(), n_updates, normalization
+                real, self._rollout_settings(), n_updates, normalization
             )
             actor_batch = int(self.actor_batch_size or self.batch_size)
-            actor_starts = self._real_view().sample(actor_batch * n_updates).observations.split(actor_batch)
+            actor_starts = real.sample(actor_batch * n_updates).observations.split(actor_batch)
             with self.dynamics.frozen_elites():
                 update = self.learner.update_function(
                     self.dynamics,
@@ -472,21 +473,18 @@ class POMP(OffPolicyAlgorithm):
 
     def _rollout_settings(self) -> RolloutSettings:
         return RolloutSettings(
-            int(self.rollout_batch_size),
-            self.rollout_length,
-            int(self.batch_size),
-            float(self.real_ratio),
-            int(self.horizon),
+            int(self.rollout_batch_size), self.rollout_length, int(self.batch_size), float(self.real_ratio)
         )
 
     def _update_settings(self) -> UpdateSettings:
-        return UpdateSettings.of(
-            gamma=self.gamma,
-            horizon=self.horizon,
-            tau=self.tau,
-            target_entropy=self.target_entropy,
-            actor_grad_clip_value=self.actor_grad_clip_value,
-            actor_max_grad_norm=self.actor_max_grad_norm,
+        clip, max_norm = self.actor_grad_clip_value, self.actor_max_grad_norm
+        return UpdateSettings(
+            gamma=float(self.gamma),
+            horizon=int(self.horizon),
+            tau=float(self.tau),
+            target_entropy=float(self.target_entropy),
+            actor_grad_clip_value=None if clip is None else float(clip),
+            actor_max_grad_norm=None if max_norm is None else float(max_norm),
         )
 
     def _log_train_call(self, losses: TrainCallLosses | None) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch as th
 
 
@@ -46,7 +45,7 @@ class Temperature:
         device: th.device,
     ) -> None:
         if target_entropy == "auto":
-            self.target_entropy = float(-np.prod((action_dim,)).astype(np.float32))
+            self.target_entropy = -float(action_dim)
         else:
             self.target_entropy = float(target_entropy)
         #: ``log alpha`` (learned) and its optimiser; ``None`` with a fixed temperature.

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch as th
 from stable_baselines3.sac.policies import Actor
@@ -172,19 +172,6 @@ class UpdateSettings:
     target_entropy: float
     actor_grad_clip_value: float | None
     actor_max_grad_norm: float | None
-
-    @classmethod
-    def of(cls, **values: Any) -> UpdateSettings:
-        """The settings from an agent's attribute values (``None`` clips kept, numbers converted)."""
-        clip, norm = values.pop("actor_grad_clip_value"), values.pop("actor_max_grad_norm")
-        return cls(
-            gamma=float(values["gamma"]),
-            horizon=int(values["horizon"]),
-            tau=float(values["tau"]),
-            target_entropy=float(values["target_entropy"]),
-            actor_grad_clip_value=None if clip is None else float(clip),
-            actor_max_grad_norm=None if norm is None else float(norm),
-        )
 
 
 def gradients(loss: th.Tensor, params: list[th.Tensor]) -> list[th.Tensor | None]:
