@@ -21,7 +21,7 @@ ARMS = (
     "maac-mbpo",
     "maac-mbpo-ent1",
     "maac-mbpo-np20",
-    "maac-mbpo-ret1",
+    "maac-mbpo-nll",
 )
 #: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
 POMP_ARMS: dict[str, dict[str, Any] | None] = {
@@ -30,20 +30,20 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "pomp-nobonus": {"entropy_bonus": "never"},
     # Issue 31's A/B on the learner (MAAC: the planner off). The ``-mbpo`` arms run code with MBPO's model data
     # (a refit keeps its first epoch on the new data; the model buffer is FIFO over 4 refits), which the plain
-    # ``pomp``/``maac`` runs of the first studies predate; their names keep those runs' files apart.
+    # ``pomp``/``maac`` runs of the first studies predate; their names keep those runs' files apart. maac-mbpo,
+    # -ent1 and -np20 score the refits' holdout by MSE (MBPO's), maac-mbpo-nll by NLL (today's default).
     "maac-mbpo": None,
     "maac-mbpo-ent1": None,
     "maac-mbpo-np20": None,
-    "maac-mbpo-ret1": None,
+    "maac-mbpo-nll": None,
 }
-#: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's target entropy (-1 on Hopper), MBPO's
-#: 20 policy updates per env step, a model buffer of one refit's rollouts.
+#: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's MSE-scored refits (the rule the hopper_ab
+#: runs had), MBPO's target entropy (-1 on Hopper), MBPO's 20 policy updates per env step.
+_MSE_REFITS = {"model_kwargs": {"holdout_metric": "mse"}}
 ARM_KWARGS: dict[str, dict[str, Any]] = {
-    "maac-mbpo-ent1": {"target_entropy": -1.0},
-    "maac-mbpo-np20": {"target_entropy": -1.0, "n_policy_updates": 20},
-    # MBPO's refit rule with the model buffer of one refit (the first studies' size): which of the two fixes
-    # makes the critic overrate the policy (docs/results.md, issue 31's critic bias).
-    "maac-mbpo-ret1": {"model_buffer_retain": 1},
+    "maac-mbpo": _MSE_REFITS,
+    "maac-mbpo-ent1": {**_MSE_REFITS, "target_entropy": -1.0},
+    "maac-mbpo-np20": {**_MSE_REFITS, "target_entropy": -1.0, "n_policy_updates": 20},
 }
 #: The arms evaluated with their planner too.
 PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)

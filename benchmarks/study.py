@@ -161,12 +161,12 @@ STUDIES = {
         tuple(RunSpec(arm, seed, 20_000) for seed in (0, 1) for arm in ("maac-mbpo", "maac-mbpo-ent1")),
         compile_updates="auto",
     ),
-    # Its sequel: MBPO's refit rule with a one-refit model buffer (maac-mbpo-ret1), which with maac (the old refit
-    # rule, one refit) and maac-mbpo (MBPO's rule, four refits) splits the two fixes; seeds 0 and 1 side by side.
+    # Its sequel: MBPO's model data with the refits' holdout scored by NLL (maac-mbpo-nll, today's default) against
+    # maac-mbpo (scored by MSE, MBPO's), which left the variance untrained on small data; seeds 0 and 1.
     "hopper_ab2": Study(
         "hopper_ab2",
         "Hopper-v5",
-        tuple(RunSpec("maac-mbpo-ret1", seed, 20_000) for seed in (0, 1)),
+        tuple(RunSpec("maac-mbpo-nll", seed, 20_000) for seed in (0, 1)),
         compile_updates="auto",
     ),
 }

@@ -174,3 +174,45 @@ default:
   planner: d3p
   planner_kwargs:  # sb3_pomp's fast D3P default (3 iterations x 4 step sizes, clip 0.25 / 3)
     max_improvement: 20.0
+
+# The DeepMind Control Suite (extra `[dmc]`: `pip install "sb3_pomp[dmc]"`): the suite's tasks through shimmy,
+# `--env dm_control/<domain>-<task>-v0`, observations flattened (the suite returns a dict of named arrays).
+# Episodes are 1000 steps and never terminate (rewards in [0, 1] per step, returns up to 1000), no action repeat.
+# Not from the paper (which has no DMC task): Table 1's shared settings, MBPO's model data, rollouts of length 1,
+# sb3_pomp's fast D3P default, target entropy -|A| as for the MuJoCo tasks.
+dm_control/cheetah-run-v0: &dm_control
+  n_timesteps: !!float 1e5
+  policy: MlpPolicy
+  env_wrapper: gymnasium.wrappers.FlattenObservation
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  horizon: 4
+  n_policy_updates: 10
+  model_train_freq: 250
+  n_ensemble: 7
+  n_elites: 5
+  rollout_length: 1
+  planner: d3p
+  planner_kwargs:
+    max_improvement: 20.0
+dm_control/walker-stand-v0: *dm_control
+dm_control/walker-walk-v0: *dm_control
+dm_control/walker-run-v0: *dm_control
+dm_control/hopper-stand-v0: *dm_control
+dm_control/hopper-hop-v0: *dm_control
+dm_control/quadruped-walk-v0: *dm_control
+dm_control/quadruped-run-v0: *dm_control
+dm_control/humanoid-stand-v0: *dm_control
+dm_control/humanoid-walk-v0: *dm_control
+dm_control/humanoid-run-v0: *dm_control
+dm_control/cartpole-balance-v0: *dm_control
+dm_control/cartpole-swingup-v0: *dm_control
+dm_control/pendulum-swingup-v0: *dm_control
+dm_control/acrobot-swingup-v0: *dm_control
+dm_control/finger-spin-v0: *dm_control
+dm_control/finger-turn_easy-v0: *dm_control
+dm_control/finger-turn_hard-v0: *dm_control
+dm_control/reacher-easy-v0: *dm_control
+dm_control/reacher-hard-v0: *dm_control
+dm_control/ball_in_cup-catch-v0: *dm_control
+dm_control/fish-swim-v0: *dm_control

@@ -176,9 +176,9 @@ def episodes_from_buffer(
 
 def play_episodes(agent: Any, env_id: str, n_episodes: int, seed: int = 0, deterministic: bool = True) -> list[Episode]:
     """``n_episodes`` fresh episodes of ``agent``'s own decision rule (``predict``) in ``env_id``."""
-    import gymnasium as gym
+    from sb3_pomp.dmc import make_env
 
-    env = gym.make(env_id)
+    env = make_env(env_id, render_mode=None)
     episodes = []
     low, high = env.action_space.low, env.action_space.high
     for i in range(n_episodes):

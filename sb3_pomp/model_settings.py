@@ -35,12 +35,14 @@ class ModelSettings:
     :param max_holdout: Cap on the holdout size.
     :param max_epochs_since_update: Early-stopping patience (MBPO's rule: more than this many epochs without
         progress).
-    :param improvement_threshold: Relative holdout-MSE gain that counts as progress.
+    :param improvement_threshold: Relative holdout gain that counts as progress.
     :param max_epochs: Cap on epochs per fit (``None``: none).
     :param weight_decays: One L2 coefficient per layer (``None``: the authors' values).
     :param logvar_bound_coef: Weight of the penalty on the learned log-variance bounds.
     :param steps_per_fit: A fixed budget of gradient steps per refit of a fitted model (``None``: MBPO's epochs).
     :param holdout_every: Gradient steps between holdout checks with ``steps_per_fit``.
+    :param holdout_metric: The holdout score of the stopping rule: ``"nll"`` (default, our departure) or ``"mse"``
+        (MBPO's); see :class:`~sb3_pomp.model_trainer.EnsembleTrainer`.
     """
 
     n_members: int = 7
@@ -58,6 +60,7 @@ class ModelSettings:
     logvar_bound_coef: float = 0.01
     steps_per_fit: int | None = None
     holdout_every: int = 100
+    holdout_metric: str = "nll"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(int(size) for size in self.hidden_sizes))
@@ -104,4 +107,5 @@ class ModelSettings:
             logvar_bound_coef=float(self.logvar_bound_coef),
             steps_per_fit=self.steps_per_fit,
             holdout_every=int(self.holdout_every),
+            holdout_metric=str(self.holdout_metric),
         )

@@ -6,8 +6,10 @@ Paper / authors' code facts matched here (see ``docs/design.md``): Gaussian NLL 
 log-variance bounds, per-layer weight decay (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4), Adam with lr 1e-3, batch
 256, inputs and targets standardised with statistics refit at each retrain, 20% holdout capped at 5000, MBPO
 early stopping (every member's best starts at infinity at each refit, so the first epoch on new data is always
-kept; a snapshot is replaced on a >1% relative holdout-MSE improvement; stop after more than 5 epochs without one
-in any member; restore each member's best snapshot) and elites chosen by holdout MSE. Optionally
+kept; a snapshot is replaced on a >1% relative holdout improvement; stop after more than 5 epochs without one
+in any member; restore each member's best snapshot) and elites chosen by holdout MSE. Our departure: the holdout
+score of the stopping rule is the Gaussian NLL by default, MBPO's is the MSE of the mean (``holdout_metric``;
+``docs/design.md``). Optionally
 (``steps_per_fit``, our departure, see ``docs/design.md``) a refit of a fitted model takes a fixed number of
 gradient steps on minibatches drawn from the whole buffer, so that its cost does not grow with the buffer.
 """
@@ -33,6 +35,8 @@ __all__ = ["EnsembleFitInfo", "EnsembleTrainer", "gaussian_nll"]
 logger = logging.getLogger(__name__)
 
 DEFAULT_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+#: The holdout scores MBPO's stopping rule can use: the Gaussian NLL (default) or the MSE of the mean (MBPO's).
+HOLDOUT_METRICS = ("nll", "mse")
 
 EpochCallback = Callable[[int, float], None]
 
@@ -94,7 +98,13 @@ class EnsembleTrainer:
     :param max_holdout: Cap on the holdout size (MBPO: 5000).
     :param max_epochs_since_update: Early stopping patience: MBPO's rule stops after more than this many epochs in
         a row without progress (MBPO: 5), the flat rule after this many holdout checks.
-    :param improvement_threshold: Relative holdout-MSE improvement that counts as progress (MBPO: 1%).
+    :param improvement_threshold: Relative holdout improvement that counts as progress (MBPO: 1%).
+    :param holdout_metric: The holdout score of MBPO's stopping rule and snapshots: ``"nll"`` (default, our
+        departure), the Gaussian negative log-likelihood, which judges the predicted variance that the model
+        rollouts sample from as well as the mean; or ``"mse"`` (MBPO's), the mean's squared error, which stops
+        while the variance is still far from trained when an epoch is a few minibatches (hundreds of
+        transitions). Elites are chosen by holdout MSE either way. The flat rule (``steps_per_fit``) always uses
+        the NLL.
     :param max_epochs: Hard cap on epochs per fit (``None``: no cap).
     :param steps_per_fit: A fixed budget of gradient steps for every fit of an already fitted model, instead of
         MBPO's epochs over the whole data: each step trains every member on its own minibatch drawn uniformly
@@ -124,6 +134,7 @@ class EnsembleTrainer:
         logvar_bound_coef: float = 0.01,
         steps_per_fit: int | None = None,
         holdout_every: int = 100,
+        holdout_metric: str = "nll",
     ) -> None:
         if not 0.0 < holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {holdout_ratio}.")
@@ -133,6 +144,8 @@ class EnsembleTrainer:
             raise ValueError(f"steps_per_fit must be >= 1 or None (MBPO's epoch rule), got {steps_per_fit}.")
         if int(holdout_every) < 1:
             raise ValueError(f"holdout_every must be >= 1, got {holdout_every}.")
+        if holdout_metric not in HOLDOUT_METRICS:
+            raise ValueError(f"holdout_metric must be one of {HOLDOUT_METRICS}, got {holdout_metric!r}.")
         n_layers = len(ensemble.hidden_layers) + 1
         if weight_decays is None:
             weight_decays = default_weight_decays(n_layers)
@@ -153,6 +166,7 @@ class EnsembleTrainer:
         self.logvar_bound_coef = logvar_bound_coef
         self.steps_per_fit = None if steps_per_fit is None else int(steps_per_fit)
         self.holdout_every = int(holdout_every)
+        self.holdout_metric = holdout_metric
         self.optimizer = th.optim.Adam(ensemble.parameters(), lr=learning_rate, fused=True)
 
     def config(self) -> dict[str, Any]:
@@ -404,8 +418,9 @@ class EnsembleTrainer:
 
         MBPO's rule (epochs, ``bnn.py``'s ``train``): every member's best starts at infinity, so the first epoch on
         the new data is always kept and a refit never returns to its pre-refit weights; a member's snapshot is
-        replaced when its holdout MSE improves by more than ``improvement_threshold`` relative to its snapshot;
-        the fit stops when more than ``max_epochs_since_update`` epochs in a row improved no member.
+        replaced when its holdout score (``holdout_metric``: NLL, or MBPO's MSE) improves by more than
+        ``improvement_threshold`` relative to its snapshot's; the fit stops when more than
+        ``max_epochs_since_update`` epochs in a row improved no member.
 
         The flat rule (``steps_per_fit``): a member's best starts at its holdout NLL before the refit and every
         improvement is kept (a small budget's gains, each below the threshold, would otherwise be lost), so a
@@ -433,7 +448,7 @@ class EnsembleTrainer:
             if not bool(th.isfinite(hold_nll).all() and th.isfinite(hold_round_mse).all()):
                 self._recover_from_nonfinite(n_rounds, any_improved, best, optimizer_before, info)
                 break
-            hold_loss = hold_nll if flat else hold_round_mse
+            hold_loss = hold_round_mse if self.holdout_metric == "mse" and not flat else hold_nll
             gain = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8)
             # MBPO's test, for the patience; against a best of infinity (MBPO's 1e10) every finite loss is progress.
             progress = (gain > self.improvement_threshold) | th.isinf(best_loss)

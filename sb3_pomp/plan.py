@@ -92,9 +92,9 @@ def episode_return(
     predict: Callable[[np.ndarray], np.ndarray], env_id: str, seed: int, env_kwargs: dict | None = None
 ) -> float:
     """The undiscounted return of one full episode of ``predict`` (deterministic) from ``reset(seed=seed)``."""
-    import gymnasium as gym
+    from sb3_pomp.dmc import make_env
 
-    env = gym.make(env_id, **(env_kwargs or {}))
+    env = make_env(env_id, render_mode=None, **(env_kwargs or {}))
     try:
         obs, _ = env.reset(seed=seed)
         total, done = 0.0, False

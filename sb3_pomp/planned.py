@@ -313,8 +313,7 @@ class PlannedAgent:
         return self.termination_model
 
     def _lookup_termination(self, env: Any) -> Callable | None:
-        import gymnasium as gym
-
+        from sb3_pomp.dmc import make_env
         from sb3_pomp.termination_lookup import termination_fn_for_env
 
         source = env if env is not None else self.agent.get_env()
@@ -326,7 +325,7 @@ class PlannedAgent:
         made = isinstance(source, str)
         if made:
             self.env_id = source
-            source = gym.make(source)
+            source = make_env(source, render_mode=None)
         else:
             self.env_id = _env_id_of(source)
         try:
@@ -639,7 +638,9 @@ class PlannedAgent:
         config = dict(settings["ensemble"])
         obs_dim, action_dim = config.pop("obs_dim"), config.pop("action_dim")
         # Files saved before issue 14 hold the training arguments in the ensemble's config, later ones apart.
-        model = ModelSettings().replace({**config, **settings.get("trainer", {})})
+        # Trainer configs saved before holdout_metric existed were refit by the MSE-scored rule: they keep it.
+        trainer = {"holdout_metric": "mse", **settings.get("trainer", {})}
+        model = ModelSettings().replace({**config, **trainer})
         ensemble = model.ensemble(obs_dim, action_dim)
         ensemble.load_state_dict(state)
         options = {

@@ -6,7 +6,8 @@ spec, reads its actual configuration from the unwrapped env (``healthy_z_range``
 ``exclude_current_positions_from_observation``...) and builds the matching rule of :mod:`sb3_pomp.termination`
 with the observation indices and ranges that configuration implies, so non-default env kwargs are honoured.
 Options, versions, models or wrappers that cannot be honoured raise a ``ValueError`` asking for an explicit
-``termination_fn=``; unknown envs get ``None``, never another env's rule.
+``termination_fn=``; unknown envs get ``None``, never another env's rule. The DeepMind Control Suite's tasks
+(``dm_control/<domain>-<task>-v0``, :mod:`sb3_pomp.dmc`) never terminate, ``lqr``'s aside.
 
 The per-env factories (``make_*_termination``) are kept in :data:`TERMINATION_FNS` and can be called directly
 with an :class:`EnvConfig`. The versions whose layouts were checked are in :data:`SUPPORTED_VERSIONS`; the rules
@@ -22,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecNormalize
 
+from sb3_pomp.dmc import TERMINATING_DOMAINS, suite_task_of
 from sb3_pomp.termination import (
     TERMINATION_FN_HINT,
     AntTermination,
@@ -479,6 +481,11 @@ def termination_fn_for_env(env: gym.Env | VecEnv, allow_vec_normalize: bool = Fa
         spec = env.unwrapped.spec or env.spec or _spec_from_class(type(env.unwrapped))
     else:
         raise TypeError(f"Expected a gymnasium.Env or a stable_baselines3 VecEnv, got {type(env).__name__}")
+    suite_task = suite_task_of(spec)
+    if suite_task is not None:
+        # The DeepMind Control Suite ends episodes by a time limit (a truncation), lqr's aside: its "never" rule
+        # holds for any observation layout, so the flattening wrapper needs no check.
+        return None if suite_task[0] in TERMINATING_DOMAINS else never_terminates
     if spec is None or spec.name not in TERMINATION_FNS:
         return None
 

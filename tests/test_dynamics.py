@@ -135,6 +135,30 @@ def test_bad_arguments():
     assert EnsembleTrainer(ProbabilisticEnsemble(3, 1)).weight_decays == (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 
 
+def _fit_small_deterministic(holdout_metric: str | None):
+    """A fresh ensemble fitted on 500 near-deterministic transitions (MuJoCo-like), as at the first refit of a
+    short run; ``None``: the trainer's default stopping rule."""
+    th.manual_seed(0)
+    model = ProbabilisticEnsemble(3, 1, n_members=5, n_elites=3, hidden_sizes=(64, 64))
+    obs, act, rew, next_obs, _ = _toy_data(500, noise=0.002)
+    kwargs = {} if holdout_metric is None else {"holdout_metric": holdout_metric}
+    info = EnsembleTrainer(model, **kwargs).fit(obs, act, rew, next_obs, generator=th.Generator().manual_seed(0))
+    return model, info
+
+
+def test_default_stopping_rule_scores_the_holdout_by_nll_and_trains_the_variance_on_small_data():
+    """With epochs of two minibatches, MBPO's MSE-scored rule stops when the mean is learnt and the predicted
+    variance (which the model rollouts sample from) is not: the InvertedPendulum demo stopped learning under it
+    (docs/results.md). The default rule scores the NLL: it trains on and ends with a far better holdout NLL."""
+    default_model, default = _fit_small_deterministic(None)
+    _, mbpo = _fit_small_deterministic("mse")
+    assert EnsembleTrainer(default_model).holdout_metric == "nll"
+    assert default.epochs > mbpo.epochs
+    assert default.holdout_loss < mbpo.holdout_loss - 2.0, (default.holdout_loss, mbpo.holdout_loss)
+    with pytest.raises(ValueError, match="holdout_metric must be one of"):
+        EnsembleTrainer(default_model, holdout_metric="mae")
+
+
 def test_model_settings_build_the_ensemble_and_trainer_and_refuse_unknown_names():
     settings = ModelSettings().replace(
         dict(n_members=3, n_elites=2, hidden_sizes=[8], activation_fn=th.nn.ReLU, max_epochs=2, learning_rate=0.1)

@@ -84,6 +84,7 @@ def test_a_planned_agent_file_with_the_training_arguments_in_the_ensemble_config
     trainer = planned.dynamics_trainer
     assert trainer.ensemble is planned.dynamics and trainer.max_epochs == 2 and trainer.batch_size == 256
     assert trainer.weight_decays == pytest.approx((2.5e-5, 6.25e-5, 1e-4))
+    assert trainer.holdout_metric == "mse"  # saved before the NLL-scored default: it keeps its rule
     # Saved by this code: the ensemble's config without training arguments, the trainer's apart; same actions.
     planned.save(tmp_path / "again.zip")
     with zipfile.ZipFile(tmp_path / "again.zip") as archive:
@@ -114,6 +115,7 @@ def test_a_zip_with_the_counters_on_the_agent_loads_acts_and_keeps_its_learned_t
     assert pipeline.last_termination_fit_info.trained == reference["termination_trained"]
     assert len(pipeline.termination_trainer.optimizer.state) == reference["termination_optimizer_steps"] > 0
     assert pipeline.trainer.optimizer.state and model.termination_fn is model.policy.termination_model
+    assert pipeline.trainer.holdout_metric == "mse"  # format 1 keeps the MSE-scored rule it was last refit with
     np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["planner_actions"], atol=1e-5)
     model.set_planner(None)
     np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["policy_actions"], atol=1e-6)
@@ -127,6 +129,27 @@ def test_a_zip_with_the_counters_on_the_agent_loads_acts_and_keeps_its_learned_t
     again = POMP.load(tmp_path / "after.zip", device="cpu")
     assert again.model_pipeline.n_fits == pipeline.n_fits
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])
+
+
+def test_a_zip_refit_by_the_mse_scored_rule_keeps_it_acts_as_recorded_and_trains_on(tmp_path):
+    """A zip of commit 54966d9 (save format 2): its refits scored the holdout by MSE, which was the only rule then;
+    it keeps that rule (today's default is the NLL), also after a save by today's code."""
+    reference = json.loads((DATA / "pomp_mse_refits.json").read_text())
+    obs = np.asarray(reference["observations"], dtype=np.float32)
+    model = POMP.load(DATA / "pomp_mse_refits.zip", device="cpu")
+    assert model.model_kwargs["holdout_metric"] == "mse" and model.model_pipeline.trainer.holdout_metric == "mse"
+    assert model.model_pipeline.n_fits == reference["n_model_fits"]
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["planner_actions"], atol=1e-5)
+    model.set_planner(None)
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["policy_actions"], atol=1e-6)
+    model.set_env(make_vec_env("Pendulum-v1", n_envs=1, seed=1))
+    model.learn(150)  # warm-up again (no replay buffer saved), then a refit by its MSE rule
+    assert model.model_pipeline.n_fits > reference["n_model_fits"]
+    model.save(tmp_path / "after.zip")
+    again = POMP.load(tmp_path / "after.zip", device="cpu")
+    assert again.model_pipeline.trainer.holdout_metric == "mse"
+    fresh = POMP("MlpPolicy", "Pendulum-v1", device="cpu", learning_starts=10, n_ensemble=2, n_elites=1)
+    assert fresh.model_pipeline.trainer.holdout_metric == "nll"
 
 
 def test_a_zip_says_its_format_and_a_newer_format_is_refused(tmp_path, monkeypatch):

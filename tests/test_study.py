@@ -788,21 +788,25 @@ def test_make_agent_builds_each_arm():
 
 
 def test_the_learner_ab_arms_change_only_what_they_name():
-    """Issue 31's arms: maac-mbpo is maac (on code with MBPO's model data), -ent1 adds MBPO's target entropy -1,
-    -np20 also MBPO's 20 updates per env step, -ret1 keeps one refit's rollouts in the model buffer."""
+    """Issue 31's arms: maac-mbpo is maac (on code with MBPO's model data) with MBPO's MSE-scored refits, -ent1 adds
+    MBPO's target entropy -1, -np20 also MBPO's 20 updates per env step; maac-mbpo-nll is maac (today's default,
+    the NLL-scored refits)."""
     env = make_vec_env(ENV, n_envs=1, seed=0)
-    arms = ("maac", "maac-mbpo", "maac-mbpo-ent1", "maac-mbpo-np20", "maac-mbpo-ret1")
-    maac, mbpo, ent1, np20, ret1 = (study.make_agent(arm, ENV, env, 0) for arm in arms)
-    assert all(m.planner is None and m.policy.planner is None for m in (mbpo, ent1, np20, ret1))
-    assert hyperparameters(mbpo) == hyperparameters(maac) and maac.target_entropy == -3.0
-    changed = {k: v for k, v in hyperparameters(ent1).items() if hyperparameters(maac).get(k) != v}
+    arms = ("maac", "maac-mbpo", "maac-mbpo-ent1", "maac-mbpo-np20", "maac-mbpo-nll")
+    maac, mbpo, ent1, np20, nll = (study.make_agent(arm, ENV, env, 0) for arm in arms)
+    assert all(m.planner is None and m.policy.planner is None for m in (mbpo, ent1, np20, nll))
+    assert hyperparameters(nll) == hyperparameters(maac) and maac.target_entropy == -3.0
+    assert nll.model_pipeline.trainer.holdout_metric == "nll"
+    changed = {k: v for k, v in hyperparameters(mbpo).items() if hyperparameters(maac).get(k) != v}
+    mse_settings = maac.policy_kwargs["model_settings"].replace({"holdout_metric": "mse"})
+    assert changed.pop("policy_kwargs") == {**maac.policy_kwargs, "model_settings": mse_settings}
+    assert changed == {"model_kwargs": {"holdout_metric": "mse"}}
+    assert mbpo.model_pipeline.trainer.holdout_metric == "mse"
+    changed = {k: v for k, v in hyperparameters(ent1).items() if hyperparameters(mbpo).get(k) != v}
     assert changed == {"target_entropy": -1.0}
-    changed = {k: v for k, v in hyperparameters(np20).items() if hyperparameters(maac).get(k) != v}
+    changed = {k: v for k, v in hyperparameters(np20).items() if hyperparameters(mbpo).get(k) != v}
     assert changed == {"target_entropy": -1.0, "n_policy_updates": 20}
-    changed = {k: v for k, v in hyperparameters(ret1).items() if hyperparameters(maac).get(k) != v}
-    assert changed == {"model_buffer_retain": 1} and ret1.model_buffer.retain == 1
-    assert ret1.model_buffer.capacity * 4 == mbpo.model_buffer.capacity
-    assert [s.name for s in study.STUDIES["hopper_ab2"].runs] == ["maac-mbpo-ret1_0", "maac-mbpo-ret1_1"]
+    assert [s.name for s in study.STUDIES["hopper_ab2"].runs] == ["maac-mbpo-nll_0", "maac-mbpo-nll_1"]
     assert [s.name for s in study.STUDIES["hopper_ab"].runs] == [
         "maac-mbpo_0",
         "maac-mbpo-ent1_0",

@@ -30,6 +30,8 @@ import yaml
 import sb3_pomp.zoo
 from sb3_pomp import POMP
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS
+from sb3_pomp.dmc import register_dm_control
+from sb3_pomp.termination import never_terminates
 from sb3_pomp.zoo import hub, pomp_config_path
 from sb3_pomp.zoo.experiment import check_pomp_hyperparams
 
@@ -334,13 +336,18 @@ OBS_DIMS = {"Ant-v5": 27, "Humanoid-v5": 45}
 
 
 def test_every_yaml_entry_builds_its_agent() -> None:
+    from rl_zoo3.utils import get_wrapper_class
+
+    register_dm_control()
     entries = yaml.safe_load(pomp_config_path().read_text())
     assert set(TABLE_1) | {"Pendulum-v1", "default"} <= set(entries)
     for env_id, entry in entries.items():
         check_pomp_hyperparams(entry, f"pomp.yml[{env_id}]")
         kwargs = dict(entry)
         n_timesteps = int(kwargs.pop("n_timesteps"))
+        wrapper = get_wrapper_class({"env_wrapper": kwargs.pop("env_wrapper")}) if "env_wrapper" in kwargs else None
         env = gym.make("Swimmer-v5" if env_id == "default" else env_id, **kwargs.pop("env_kwargs", {}))
+        env = env if wrapper is None else wrapper(env)
         model = POMP(env=env, device="cpu", **kwargs)
         assert model.policy.planner is not None
         if env_id in TABLE_1:
@@ -355,6 +362,8 @@ def test_every_yaml_entry_builds_its_agent() -> None:
             if env_id in OBS_DIMS:
                 assert model.observation_space.shape == (OBS_DIMS[env_id],), env_id
             assert model.termination_fn is not None or env_id == "HalfCheetah-v5"
+        if env_id.startswith("dm_control/"):  # flattened, and the suite's rule: never terminates
+            assert len(model.observation_space.shape) == 1 and model.termination_fn is never_terminates, env_id
         env.close()
         del model
 

@@ -26,10 +26,12 @@ from sb3_pomp.pomp.safety import atomic_write, capture_rng_state
 logger = logging.getLogger(__name__)
 
 #: The version of what a POMP zip's data holds: 2 since issue 32 (the parts' counters under
-#: ``_model_pipeline_state`` and ``_learner_state``, the trainers' optimisers under ``model_pipeline.``). Zips
-#: without the key are version 1 (every earlier one), converted by :func:`upgrade_saved_data` and
-#: :func:`upgrade_params`, each recorded in ``tests/data`` and loaded by a test.
-SAVE_FORMAT = 2
+#: ``_model_pipeline_state`` and ``_learner_state``, the trainers' optimisers under ``model_pipeline.``); 3 since
+#: the refits' stopping rule scores the holdout by NLL by default (zips of versions 1 and 2 keep the MSE that they
+#: were refit with: ``model_kwargs["holdout_metric"] = "mse"``). Zips without the key are version 1 (every
+#: earlier one). Older versions are converted by :func:`upgrade_saved_data` and :func:`upgrade_params`, each
+#: recorded in ``tests/data`` and loaded by a test.
+SAVE_FORMAT = 3
 
 #: Attributes of a POMP agent that the zip's data does not hold: rebuilt by ``_setup_model`` from the saved
 #: settings, saved by SB3 as state dicts, or added by :func:`saved_extras` under other names.
@@ -114,6 +116,9 @@ def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, 
         pipeline = {new: data.pop(old) for old, new in _LEGACY_PIPELINE_KEYS.items() if old in data}
         skipped = data.pop("_n_skipped_train_calls", None)
         learner = {} if skipped is None else {"n_skipped_calls": skipped}
+    if version < 3 and "model_kwargs" in data:
+        # Refit by the MSE-scored stopping rule (issue 31's first fix) or by the older rule: keep the MSE.
+        data["model_kwargs"] = {"holdout_metric": "mse", **data["model_kwargs"]}
     if "dynamics_kwargs" in data.get("policy_kwargs", {}):  # before the model settings were typed (issue 32)
         data["policy_kwargs"] = {k: v for k, v in data["policy_kwargs"].items() if k != "dynamics_kwargs"}
     if "entropy_bonus" not in data.get("planner_kwargs", {"entropy_bonus": None}):

@@ -23,6 +23,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, DecisionRule, DecisionSettings
+from sb3_pomp.dmc import make_env
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.normalization import Normalization, agent_normalization, check_vec_normalize, refreshed_stats
 from sb3_pomp.planning import make_planner
@@ -67,7 +68,8 @@ class POMP(OffPolicyAlgorithm):
     over ``horizon`` steps, and decisions are refined by a planner (D3P by default) at decision time.
 
     :param policy: The policy model to use (``"MlpPolicy"`` or a :class:`POMPPolicy` subclass).
-    :param env: The environment to learn from (Box actions, flat Box observations).
+    :param env: The environment to learn from (Box actions, flat Box observations), or its gymnasium id (``Dict``
+        observations of Boxes are then flattened, and ``dm_control/`` ids work with the ``[dmc]`` extra).
     :param learning_rate: Actor, critic and temperature learning rate (3e-4 in the paper).
     :param buffer_size: Real replay buffer size.
     :param learning_starts: Random-action steps before the first model fit and update (5000, authors' code).
@@ -203,6 +205,8 @@ class POMP(OffPolicyAlgorithm):
             optimize_memory_usage, n_steps, use_sde, replay_buffer_class, sde_sample_freq, use_sde_at_warmup
         )
         sb3_gradient_steps, n_policy_updates = resolve_update_rate(gradient_steps, n_policy_updates)
+        if isinstance(env, str):  # SB3's gym.make, plus dm_control/ ids and flattened Dict observations
+            env = make_env(env)
         super().__init__(
             policy,
             env,

@@ -19,7 +19,9 @@ What :func:`register` does (each step is idempotent):
 - patches ``ExperimentManager`` for ``--algo pomp`` only (:mod:`sb3_pomp.zoo.experiment`): the default
   config is the plugin's ``pomp.yml`` (see :func:`pomp_config_path`), unknown hyper-parameter keys raise an
   error that names them, YAML ``env_kwargs`` also reach the evaluation env and ``args.yml``;
-- shims for the current Hub tools (:mod:`sb3_pomp.zoo.hub`).
+- shims for the current Hub tools (:mod:`sb3_pomp.zoo.hub`);
+- when the command line names a ``dm_control/`` env, registers the DeepMind Control Suite (:mod:`sb3_pomp.dmc`,
+  extra ``[dmc]``), so that ``--env dm_control/walker-walk-v0`` needs no ``--gym-packages shimmy``.
 """
 
 from __future__ import annotations
@@ -110,6 +112,10 @@ def _loaded(name: str, attribute: str) -> bool:
 def _apply_once() -> None:
     if not _loaded("rl_zoo3.utils", "ALGOS"):
         return
+    from sb3_pomp import dmc
+
+    # rl_zoo3's scripts check --env against gymnasium's registry before anything else runs.
+    dmc.register_if_requested(sys.argv)
     from sb3_pomp.zoo import hub
 
     hub.install_shims()
