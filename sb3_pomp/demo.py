@@ -54,6 +54,49 @@ def resolve_compile(choice: str, environ: dict[str, str] | None = None) -> tuple
     )
 
 
+def demo_agent(
+    env_id: str = "InvertedPendulum-v5",
+    seed: int = 0,
+    learning_starts: int = 500,
+    updates: int = 10,
+    horizon: int = 4,
+    net: tuple[int, ...] = (64, 64),
+    model_net: tuple[int, ...] = (64, 64, 64, 64),
+    compile_updates: bool = False,
+    device: str = "auto",
+    **kwargs: object,
+) -> POMP:
+    """
+    The demo's agent (the paper's schedule with networks sized for a small task).
+
+    :param env_id: The env.
+    :param seed: Its seed.
+    :param learning_starts: Random-action steps before the first refit and update.
+    :param updates: N_p, critic and actor updates per step.
+    :param horizon: H of the MAAC loss and of the planner.
+    :param net: Actor and critic hidden sizes.
+    :param model_net: Ensemble member hidden sizes.
+    :param compile_updates: Compile each whole update (``compile_updates="update"``).
+    :param device: The torch device.
+    :param kwargs: Further POMP arguments (e.g. ``model_fit_steps``, ``model_kwargs``).
+    """
+    return POMP(
+        "MlpPolicy",
+        env_id,
+        learning_starts=learning_starts,
+        n_policy_updates=updates,
+        horizon=horizon,
+        compile_updates="update" if compile_updates else False,
+        policy_kwargs={"net_arch": list(net)},
+        model_hidden_sizes=tuple(model_net),
+        rollout_batch_size=20_000,
+        seed=seed,
+        device=device,
+        verbose=0,
+        **kwargs,
+    )
+
+
 def evaluate_planner_vs_policy(
     model: POMP, env_id: str, n_episodes: int, seed: int, max_steps: int
 ) -> dict[str, tuple[float, float, float]]:
@@ -98,20 +141,17 @@ def main() -> None:
     args = parser.parse_args()
 
     compile_updates, compile_message = resolve_compile(args.compile)
-    model = POMP(
-        "MlpPolicy",
+    model = demo_agent(
         args.env,
+        args.seed,
         learning_starts=args.learning_starts,
-        n_policy_updates=args.updates,
+        updates=args.updates,
         horizon=args.horizon,
-        model_fit_steps=args.fit_steps,
-        compile_updates="update" if compile_updates else False,
-        policy_kwargs={"net_arch": args.net},
-        model_hidden_sizes=tuple(args.model_net),
-        rollout_batch_size=20_000,
-        seed=args.seed,
+        net=tuple(args.net),
+        model_net=tuple(args.model_net),
+        compile_updates=compile_updates,
         device=args.device,
-        verbose=0,
+        model_fit_steps=args.fit_steps,
     )
     print(f"Training POMP (D3P planner) on {args.env} for {args.steps} steps on {model.device}: {compile_message} ...")
     start = time.perf_counter()

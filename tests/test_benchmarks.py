@@ -119,3 +119,13 @@ def test_machine_info_names_the_commit_the_process_loaded_after_the_checkout_mov
     second = subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=repo, text=True).strip()
     assert second != first
     assert info["commit"] == first and info["checkout_commit_when_written"] == second
+
+
+def test_refit_score_runs_the_demo_agent_with_the_asked_score_and_logs_each_refit():
+    from benchmarks import refit_score
+
+    row, refits = refit_score.run_one("mse", seed=0, steps=560, n_episodes=1, compile_updates=False)
+    assert row["metric"] == "mse" and row["n_refits"] == len(refits) == 1 and refits[0]["timestep"] == 502
+    # MBPO's patience: more than 5 epochs without progress, so at least 7 epochs; the values are the refit's own.
+    assert refits[0]["model/epochs"] >= 7 and refits[0]["model/holdout_loss"] == row["first_refit_holdout_nll"]
+    assert 0 <= row["policy_mean"] <= 300
