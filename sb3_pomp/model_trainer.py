@@ -86,6 +86,68 @@ class _FitRollback(Exception):
     """Raised inside a fit that must keep the previous model whole; carries the message for the fit info."""
 
 
+class _BestMembers:
+    """
+    One fit's early-stopping state: each member's best holdout score and weights so far, and the epochs (or
+    holdout checks) since any member made progress.
+
+    :param ensemble: The model being fitted.
+    :param best_score: Each member's score to beat, ``[E]`` (infinity: the first round always counts).
+    :param threshold: Relative gain that counts as progress.
+    :param keep_any_gain: Keep a member's weights on any gain (the flat rule), not only on progress (MBPO's).
+    """
+
+    def __init__(
+        self, ensemble: ProbabilisticEnsemble, best_score: th.Tensor, threshold: float, keep_any_gain: bool
+    ) -> None:
+        self.ensemble = ensemble
+        self.score = best_score
+        self.threshold = threshold
+        self.keep_any_gain = keep_any_gain
+        self.weights = self._current()
+        self.rounds_without_progress = 0
+        self.any_kept = False
+
+    def _current(self) -> dict[str, th.Tensor]:
+        return {k: v.detach().clone() for k, v in self.ensemble.named_parameters()}
+
+    def _is_per_member(self, tensor: th.Tensor) -> bool:
+        return tensor.shape[0] == self.ensemble.n_members
+
+    def observe(self, score: th.Tensor) -> None:
+        """A round's holdout score ``[E]``: keep the improved members' weights, count the rounds without progress."""
+        gain = (self.score - score) / self.score.abs().clamp_min(1e-8)
+        # MBPO's test, for the patience; against a best of infinity (MBPO's 1e10) every finite score is progress.
+        progress = (gain > self.threshold) | th.isinf(self.score)
+        keep = (gain > 0) | th.isinf(self.score) if self.keep_any_gain else progress
+        if bool(keep.any()):
+            self.any_kept = True
+            self.score = th.where(keep, score, self.score)
+            self._merge(keep)
+        self.rounds_without_progress = 0 if bool(progress.any()) else self.rounds_without_progress + 1
+
+    def _merge(self, improved: th.Tensor) -> None:
+        """The improved members' current weights (and the current shared weights) become the best."""
+        fresh = self._current()
+        self.weights = {
+            k: th.where(improved.view(-1, *([1] * (v.dim() - 1))), fresh[k], v) if self._is_per_member(v) else fresh[k]
+            for k, v in self.weights.items()
+        }
+
+    @th.no_grad()
+    def restore_members(self) -> None:
+        """Copy each member's best weights back into the model (the shared log-variance bounds stay)."""
+        for name, param in self.ensemble.named_parameters():
+            if self._is_per_member(param):
+                param.copy_(self.weights[name])
+
+    @th.no_grad()
+    def restore_all(self) -> None:
+        """Copy the best weights back, the shared ones included."""
+        for name, param in self.ensemble.named_parameters():
+            param.copy_(self.weights[name])
+
+
 class EnsembleTrainer:
     """
     Fits a :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble` on real transitions until MBPO's early-stopping
@@ -212,33 +274,6 @@ class EnsembleTrainer:
         mean, logvar = self.ensemble(x)
         target = targets.unsqueeze(0)
         return gaussian_nll(mean, logvar, target), ((mean - target) ** 2).mean(dim=(1, 2))
-
-    # ------------------------------------------------------------------ snapshots
-    def _snapshot(self) -> dict[str, th.Tensor]:
-        return {k: v.detach().clone() for k, v in self.ensemble.named_parameters()}
-
-    def _is_per_member(self, tensor: th.Tensor) -> bool:
-        return tensor.shape[0] == self.ensemble.n_members
-
-    @th.no_grad()
-    def _restore_per_member(self, snapshot: dict[str, th.Tensor]) -> None:
-        """Copy the snapshot's per-member weights back into the model (the shared log-variance bounds stay)."""
-        for name, param in self.ensemble.named_parameters():
-            if self._is_per_member(param):
-                param.copy_(snapshot[name])
-
-    @th.no_grad()
-    def _restore_all(self, snapshot: dict[str, th.Tensor]) -> None:
-        for name, param in self.ensemble.named_parameters():
-            param.copy_(snapshot[name])
-
-    def _merge_snapshot(self, best: dict[str, th.Tensor], improved: th.Tensor) -> dict[str, th.Tensor]:
-        """``best`` with the current weights of the improved members (and the current shared weights)."""
-        fresh = self._snapshot()
-        return {
-            k: th.where(improved.view(-1, *([1] * (v.dim() - 1))), fresh[k], v) if self._is_per_member(v) else fresh[k]
-            for k, v in best.items()
-        }
 
     def _restore_state(self, model_state: dict[str, th.Tensor], optimizer_state: dict) -> None:
         self.ensemble.load_state_dict(model_state)
@@ -431,12 +466,12 @@ class EnsembleTrainer:
             round's training loss (with the weight decay term).
         """
         if flat:
-            best_loss, _ = self.holdout_errors(split.hold_in, split.hold_tg)
-            best_loss = th.where(th.isfinite(best_loss), best_loss, th.full_like(best_loss, float("inf")))
+            start, _ = self.holdout_errors(split.hold_in, split.hold_tg)
+            start = th.where(th.isfinite(start), start, th.full_like(start, float("inf")))
         else:
-            best_loss = th.full((self.ensemble.n_members,), float("inf"), device=split.train_in.device)
-        best = self._snapshot()
-        epochs_since_update, n_rounds, n_steps, any_improved = 0, 0, 0, False
+            start = th.full((self.ensemble.n_members,), float("inf"), device=split.train_in.device)
+        best = _BestMembers(self.ensemble, start, self.improvement_threshold, keep_any_gain=flat)
+        n_rounds, n_steps = 0, 0
         train_loss = th.full((), float("nan"), device=split.train_in.device)
         for round_ in self._rounds(split, generator, flat):
             train_loss = round_.loss + self.weight_decay_loss()
@@ -446,37 +481,20 @@ class EnsembleTrainer:
             if epoch_callback is not None:
                 epoch_callback(n_rounds, float(hold_round_mse.mean()))
             if not bool(th.isfinite(hold_nll).all() and th.isfinite(hold_round_mse).all()):
-                self._recover_from_nonfinite(n_rounds, any_improved, best, optimizer_before, info)
+                self._recover_from_nonfinite(n_rounds, best, optimizer_before, info)
                 break
-            hold_loss = hold_round_mse if self.holdout_metric == "mse" and not flat else hold_nll
-            gain = (best_loss - hold_loss) / best_loss.abs().clamp_min(1e-8)
-            # MBPO's test, for the patience; against a best of infinity (MBPO's 1e10) every finite loss is progress.
-            progress = (gain > self.improvement_threshold) | th.isinf(best_loss)
-            keep = (gain > 0) | th.isinf(best_loss) if flat else progress
-            if bool(keep.any()):
-                any_improved = True
-                best_loss = th.where(keep, hold_loss, best_loss)
-                best = self._merge_snapshot(best, keep)
-            if bool(progress.any()):
-                epochs_since_update = 0
-            else:
-                epochs_since_update += 1
+            best.observe(hold_round_mse if self.holdout_metric == "mse" and not flat else hold_nll)
             # MBPO stops after more than max_epochs_since_update epochs without progress; the flat rule at as many.
-            if epochs_since_update > self.max_epochs_since_update - int(flat):
+            if best.rounds_without_progress > self.max_epochs_since_update - int(flat):
                 break
-        self._restore_per_member(best)
+        best.restore_members()
         return n_rounds, n_steps, train_loss
 
     def _recover_from_nonfinite(
-        self,
-        epoch: int,
-        any_improved: bool,
-        best: dict[str, th.Tensor],
-        optimizer_before: dict,
-        info: EnsembleFitInfo,
+        self, epoch: int, best: _BestMembers, optimizer_before: dict, info: EnsembleFitInfo
     ) -> None:
         """A non-finite holdout loss: back to the best snapshot, or (nothing learnt yet) to the previous model."""
-        if not any_improved:
+        if not best.any_kept:
             # Nothing learnt in this fit: the old weights under the new normalisers would be a model
             # that nobody trained. Keep the previous model whole (weights, normalisers, elites, Adam).
             message = (
@@ -485,7 +503,7 @@ class EnsembleTrainer:
             )
             logger.warning("Ensemble fit: %s. Check the data for huge values and the model lr.", message)
             raise _FitRollback(message)
-        self._restore_all(best)
+        best.restore_all()
         # The Adam moments may hold NaN/inf now: keep the ones from before this fit.
         self.optimizer.load_state_dict(copy.deepcopy(optimizer_before))
         info.message = "non-finite holdout loss during model training: restored the best snapshot"

@@ -11,12 +11,8 @@ replay buffer. ``predict`` has SB3's signature, so ``evaluate_policy`` and zoo-s
 from __future__ import annotations
 
 import dataclasses
-import io
-import json
 import logging
 import pathlib
-import tempfile
-import zipfile
 from collections.abc import Callable
 from typing import Any
 
@@ -26,12 +22,14 @@ from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from sb3_pomp import planned_files
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, AgentParts, DecisionRule, DecisionSettings
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.learned_termination import LearnedTermination, TerminationFitInfo, TerminationTrainer
 from sb3_pomp.model_settings import ModelSettings
 from sb3_pomp.model_trainer import EnsembleFitInfo, EnsembleTrainer
+from sb3_pomp.planned_files import SAVE_FORMAT
 from sb3_pomp.planning import D3P_PAPER_SETTINGS, BasePlanner, PlanningProblem, PlanResult, make_planner
 from sb3_pomp.pomp.losses import min_q
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
@@ -41,8 +39,6 @@ logger = logging.getLogger(__name__)
 
 #: Fewest valid transitions an ensemble is fitted on (a holdout of 20% must still mean something).
 MIN_TRANSITIONS = 1000
-#: Format version of :meth:`PlannedAgent.save` files.
-SAVE_FORMAT = 1
 
 #: D3P's settings in a :class:`PlannedAgent` unless ``planner_kwargs`` sets them: the paper's 10 iterations x 64
 #: step sizes x 0.025 clip. On fixed SAC policies with models fitted on their earlier data (docs/results.md,
@@ -53,8 +49,6 @@ PLANNED_D3P_DEFAULTS: dict[str, Any] = dict(D3P_PAPER_SETTINGS)
 #: What D3P ran with in files saved before :data:`PLANNED_D3P_DEFAULTS` (the constructor's defaults then), for
 #: the keys their ``planner_kwargs`` did not set: an old file plans as it did (and benchmark rows recorded then).
 PLANNED_D3P_DEFAULTS_BEFORE = {"n_iterations": 3, "n_step_sizes": 4, "step_clip": 0.25 / 3}
-#: The ensemble's constructor arguments saved with its state dict (its trainer's go under ``"trainer"``).
-_ENSEMBLE_FIELDS = ("obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes")
 
 
 def _agent_kind(agent: BaseAlgorithm) -> str:
@@ -116,15 +110,6 @@ def _env_id_of(env: Any) -> str | None:
     return getattr(spec, "id", None)
 
 
-def _ensemble_config(ensemble: ProbabilisticEnsemble) -> dict[str, Any]:
-    """The constructor arguments of ``ensemble`` (for saving it with its state dict)."""
-    if type(ensemble.activation) is not th.nn.SiLU:
-        raise ValueError("PlannedAgent.save: only ensembles with the default SiLU activation can be saved.")
-    config = {name: getattr(ensemble, name) for name in _ENSEMBLE_FIELDS}
-    config["hidden_sizes"] = list(config["hidden_sizes"])
-    return config
-
-
 def transitions_from_buffer(
     buffer: ReplayBuffer, device: th.device | str = "cpu", n_transitions: int | None = None
 ) -> TransitionBatch:
@@ -145,6 +130,111 @@ def transitions_from_buffer(
     if n_transitions is not None:
         data = TransitionBatch(*(t[:n_transitions] for t in data))
     return data
+
+
+def _lookup_termination(agent: BaseAlgorithm, env: Any) -> tuple[Callable | None, str | None]:
+    """The written rule of ``env`` (or of the agent's env) and the env's id."""
+    from sb3_pomp.dmc import make_env
+    from sb3_pomp.termination_lookup import termination_fn_for_env
+
+    source = env if env is not None else agent.get_env()
+    if source is None:
+        raise ValueError(
+            "PlannedAgent needs the env (or its id) to look up the termination function of the model rollouts: "
+            "pass env='Hopper-v5' (or termination_fn=fn)."
+        )
+    if not isinstance(source, str):
+        return termination_fn_for_env(source), _env_id_of(source)
+    made = make_env(source, render_mode=None)
+    try:
+        return termination_fn_for_env(made), source
+    finally:
+        made.close()
+
+
+def _termination_rule(
+    agent: BaseAlgorithm, choice: Any, env: Any
+) -> tuple[Callable, LearnedTermination | None, str | None]:
+    """
+    A :class:`PlannedAgent`'s termination rule: the given one (checked), a learned one, a POMP agent's own, or
+    the env's written rule, else a learned one (logged).
+
+    :return: ``(the rule, the learned rule when it is learned, the env's id)``.
+    """
+    obs_dim, action_dim = int(agent.observation_space.shape[0]), int(agent.action_space.shape[0])
+    env_id = env if isinstance(env, str) else None
+    if isinstance(choice, LearnedTermination):  # a saved learned rule (load)
+        learned = choice.to(agent.device)
+        return learned, learned, env_id
+    if is_learned_termination(choice, obs_dim, action_dim):
+        learned = LearnedTermination(obs_dim, action_dim).to(agent.device)
+        return learned, learned, env_id
+    if choice is not None:
+        return choice, None, env_id
+    own = getattr(agent, "termination_fn", None)
+    if own is not None and hasattr(agent.policy, "dynamics"):  # a POMP agent plans with its own rule
+        source = env if env is not None else agent.get_env()
+        return own, None, source if isinstance(source, str) else (_env_id_of(source) if source is not None else None)
+    rule, env_id = _lookup_termination(agent, env)
+    if rule is not None:
+        return rule, None, env_id
+    logger.warning(
+        "PlannedAgent: no termination rule is known for %s: learning one from the transitions' terminations "
+        "(termination_fn='learned'; pass termination_fn=fn to use your own).",
+        env_id,
+    )
+    learned = LearnedTermination(obs_dim, action_dim).to(agent.device)
+    return learned, learned, env_id
+
+
+def agent_transitions(
+    agent: BaseAlgorithm,
+    transitions: Any,
+    n_transitions: int | None,
+    device: th.device,
+    needs_terminations: bool,
+) -> TransitionBatch:
+    """
+    The transitions a :class:`PlannedAgent` fits its model on: ``transitions`` (an SB3 ``ReplayBuffer`` or arrays
+    ``(obs, actions, rewards, next_obs[, terminated])``), or the agent's own replay buffer when ``None``.
+
+    :param agent: The agent (its spaces; its replay buffer).
+    :param transitions: What to fit on (see :class:`PlannedAgent`).
+    :param n_transitions: Keep the first ``n_transitions`` only.
+    :param device: Device of the returned tensors.
+    :param needs_terminations: A learned termination rule is fitted too: arrays must hold ``terminated``.
+    """
+    obs_dim, action_dim = int(agent.observation_space.shape[0]), int(agent.action_space.shape[0])
+    if transitions is None:
+        transitions = getattr(agent, "replay_buffer", None)
+        if transitions is None or transitions.size() == 0:
+            raise ValueError(
+                "PlannedAgent: the agent's replay buffer is empty (a loaded agent has none): load it with "
+                "agent.load_replay_buffer(path), or pass transitions= or a fitted dynamics=."
+            )
+    if isinstance(transitions, ReplayBuffer):
+        return transitions_from_buffer(transitions, device, n_transitions)
+    if len(transitions) == 4 and needs_terminations:
+        raise ValueError(
+            "PlannedAgent: a learned termination rule needs the terminations: pass transitions=(obs, actions, "
+            "rewards, next_obs, terminated) (true terminations, not time-limit truncations), a ReplayBuffer, "
+            "or termination_fn=fn."
+        )
+    obs, actions, rewards, next_obs = (th.as_tensor(np.asarray(x), dtype=th.float32) for x in transitions[:4])
+    terminated = (
+        th.as_tensor(np.asarray(transitions[4]), dtype=th.float32).reshape(-1)
+        if len(transitions) > 4
+        else th.zeros(obs.shape[0])
+    )
+    if obs.shape[-1] != obs_dim or actions.shape[-1] != action_dim:
+        raise ValueError(
+            f"PlannedAgent: transitions hold {obs.shape[-1]}-dim observations and {actions.shape[-1]}-dim "
+            f"actions, the agent has {obs_dim} and {action_dim}."
+        )
+    batch = TransitionBatch(obs, actions, rewards.reshape(-1), next_obs, terminated)
+    if n_transitions is not None:
+        batch = TransitionBatch(*(t[:n_transitions] for t in batch))
+    return TransitionBatch(*(t.to(device) for t in batch))
 
 
 class PlannedAgent:
@@ -242,10 +332,9 @@ class PlannedAgent:
                 type(agent).__name__,
             )
             settings = dataclasses.replace(settings, conservative_coef=0.0, entropy_bonus="never")
-        self.env_id = env if isinstance(env, str) else None
-        #: The learned termination rule, when the rule is learned (fitted with the model by :meth:`fit_dynamics`).
-        self.termination_model: LearnedTermination | None = None
-        self.termination_fn = self._termination(termination_fn, env)
+        #: The termination rule, and the learned one when it is learned (fitted with the model by
+        #: :meth:`fit_dynamics`).
+        self.termination_fn, self.termination_model, self.env_id = _termination_rule(agent, termination_fn, env)
         self.rule = DecisionRule(settings, float(agent.gamma), self.termination_fn, temperature=self._temperature)
         self.planner: BasePlanner = make_planner(planner, **{"horizon": self.horizon, **self.planner_kwargs})
         self.fit_info: EnsembleFitInfo | None = None
@@ -260,7 +349,7 @@ class PlannedAgent:
         else:
             self._set_dynamics(dynamics)
             if self.termination_model is not None and not bool(self.termination_model.active):
-                self.fit_termination(self._transitions(transitions, n_transitions))
+                self.fit_termination(self._fit_data(transitions, n_transitions))
 
     @property
     def settings(self) -> DecisionSettings:
@@ -284,57 +373,6 @@ class PlannedAgent:
         return self.settings.terminal_action
 
     # ------------------------------------------------------------------ set-up
-    def _termination(self, choice: Any, env: Any) -> Callable:
-        """The termination rule: the given one (checked), a learned one, a POMP agent's own, or the env's."""
-        if isinstance(choice, LearnedTermination):  # a saved learned rule (load)
-            self.termination_model = choice.to(self.device)
-            return self.termination_model
-        if is_learned_termination(choice, self.obs_dim, self.action_dim):
-            return self._new_termination_model()
-        if choice is not None:
-            return choice
-        own = getattr(self.agent, "termination_fn", None)
-        if own is not None and hasattr(self.agent.policy, "dynamics"):  # a POMP agent plans with its own rule
-            source = env if env is not None else self.agent.get_env()
-            self.env_id = source if isinstance(source, str) else (_env_id_of(source) if source is not None else None)
-            return own
-        rule = self._lookup_termination(env)
-        if rule is not None:
-            return rule
-        logger.warning(
-            "PlannedAgent: no termination rule is known for %s: learning one from the transitions' terminations "
-            "(termination_fn='learned'; pass termination_fn=fn to use your own).",
-            self.env_id,
-        )
-        return self._new_termination_model()
-
-    def _new_termination_model(self) -> LearnedTermination:
-        self.termination_model = LearnedTermination(self.obs_dim, self.action_dim).to(self.device)
-        return self.termination_model
-
-    def _lookup_termination(self, env: Any) -> Callable | None:
-        from sb3_pomp.dmc import make_env
-        from sb3_pomp.termination_lookup import termination_fn_for_env
-
-        source = env if env is not None else self.agent.get_env()
-        if source is None:
-            raise ValueError(
-                "PlannedAgent needs the env (or its id) to look up the termination function of the model rollouts: "
-                "pass env='Hopper-v5' (or termination_fn=fn)."
-            )
-        made = isinstance(source, str)
-        if made:
-            self.env_id = source
-            source = make_env(source, render_mode=None)
-        else:
-            self.env_id = _env_id_of(source)
-        try:
-            fn = termination_fn_for_env(source)
-        finally:
-            if made:
-                source.close()
-        return fn
-
     def _new_ensemble(self) -> ProbabilisticEnsemble:
         return self.model_settings.ensemble(self.obs_dim, self.action_dim).to(self.device)
 
@@ -372,7 +410,7 @@ class PlannedAgent:
 
         :return: What the fit did (epochs, holdout MSE, elites, seconds).
         """
-        data = self._transitions(transitions, n_transitions)
+        data = self._fit_data(transitions, n_transitions)
         n = int(data.observations.shape[0])
         if n < min_transitions:
             raise ValueError(
@@ -422,37 +460,10 @@ class PlannedAgent:
         self.termination_fit_info = info
         return info
 
-    def _transitions(self, transitions: Any, n_transitions: int | None) -> TransitionBatch:
-        if transitions is None:
-            transitions = getattr(self.agent, "replay_buffer", None)
-            if transitions is None or transitions.size() == 0:
-                raise ValueError(
-                    "PlannedAgent: the agent's replay buffer is empty (a loaded agent has none): load it with "
-                    "agent.load_replay_buffer(path), or pass transitions= or a fitted dynamics=."
-                )
-        if isinstance(transitions, ReplayBuffer):
-            return transitions_from_buffer(transitions, self.device, n_transitions)
-        if len(transitions) == 4 and self.termination_model is not None:
-            raise ValueError(
-                "PlannedAgent: a learned termination rule needs the terminations: pass transitions=(obs, actions, "
-                "rewards, next_obs, terminated) (true terminations, not time-limit truncations), a ReplayBuffer, "
-                "or termination_fn=fn."
-            )
-        obs, actions, rewards, next_obs = (th.as_tensor(np.asarray(x), dtype=th.float32) for x in transitions[:4])
-        terminated = (
-            th.as_tensor(np.asarray(transitions[4]), dtype=th.float32).reshape(-1)
-            if len(transitions) > 4
-            else th.zeros(obs.shape[0])
+    def _fit_data(self, transitions: Any, n_transitions: int | None) -> TransitionBatch:
+        return agent_transitions(
+            self.agent, transitions, n_transitions, self.device, self.termination_model is not None
         )
-        if obs.shape[-1] != self.obs_dim or actions.shape[-1] != self.action_dim:
-            raise ValueError(
-                f"PlannedAgent: transitions hold {obs.shape[-1]}-dim observations and {actions.shape[-1]}-dim "
-                f"actions, the agent has {self.obs_dim} and {self.action_dim}."
-            )
-        batch = TransitionBatch(obs, actions, rewards.reshape(-1), next_obs, terminated)
-        if n_transitions is not None:
-            batch = TransitionBatch(*(t[:n_transitions] for t in batch))
-        return TransitionBatch(*(t.to(self.device) for t in batch))
 
     # ------------------------------------------------------------------ the planning problem
     def _temperature(self) -> float:
@@ -555,7 +566,7 @@ class PlannedAgent:
             "uncertainty_coef": self.uncertainty_coef,
             "terminal_action": self.terminal_action,
             "env_id": self.env_id,
-            "ensemble": _ensemble_config(self.dynamics),
+            "ensemble": planned_files.ensemble_config(self.dynamics),
             "learned_termination": None if self.termination_model is None else self.termination_model.config(),
             "trainer": self._trainer_for(self.dynamics).config(),
         }
@@ -576,22 +587,8 @@ class PlannedAgent:
             path = path.with_suffix(".zip")
         if agent_path is not None:
             self.agent_path = str(pathlib.Path(agent_path).resolve())
-        settings = self._settings()
-        model = io.BytesIO()
-        th.save({k: v.cpu() for k, v in self.dynamics.state_dict().items()}, model)
-        tmp = path.with_name(path.name + ".tmp")
-        with zipfile.ZipFile(tmp, "w") as archive:
-            archive.writestr("planned_agent.json", json.dumps(settings, indent=1))
-            archive.writestr("dynamics.pth", model.getvalue())
-            if self.termination_model is not None:
-                learned = io.BytesIO()
-                th.save({k: v.cpu() for k, v in self.termination_model.state_dict().items()}, learned)
-                archive.writestr("termination.pth", learned.getvalue())
-            if self.agent_path is None:
-                agent_zip = io.BytesIO()
-                self.agent.save(agent_zip)
-                archive.writestr("agent.zip", agent_zip.getvalue())
-        tmp.replace(path)
+        embedded = self.agent if self.agent_path is None else None
+        planned_files.write(path, self._settings(), self.dynamics, self.termination_model, embedded)
 
     @classmethod
     def load(
@@ -607,42 +604,11 @@ class PlannedAgent:
 
         :param kwargs: Overrides of the saved settings (e.g. ``planner_kwargs``, ``termination_fn``, ``env``).
         """
-        import importlib
-
-        with zipfile.ZipFile(path) as archive:
-            settings = json.loads(archive.read("planned_agent.json"))
-            state = th.load(io.BytesIO(archive.read("dynamics.pth")), weights_only=True)
-            learned_state = (
-                th.load(io.BytesIO(archive.read("termination.pth")), weights_only=True)
-                if "termination.pth" in archive.namelist()
-                else None
-            )
-            embedded = archive.read("agent.zip") if "agent.zip" in archive.namelist() else None
-        if settings.get("format") != SAVE_FORMAT:
-            raise ValueError(f"PlannedAgent.load: {path} has format {settings.get('format')}, expected {SAVE_FORMAT}.")
-        agent_path = settings["agent_path"]
+        file = planned_files.read(path)
+        settings = file.settings
         if agent is None:
-            module, _, name = settings["agent_class"].partition(":")
-            agent_cls = getattr(importlib.import_module(module), name)
-            if embedded is not None:
-                with tempfile.TemporaryDirectory() as tmp:
-                    file = pathlib.Path(tmp) / "agent.zip"
-                    file.write_bytes(embedded)
-                    agent = agent_cls.load(file, device=device)
-            elif agent_path is not None and pathlib.Path(agent_path).exists():
-                agent = agent_cls.load(agent_path, device=device)
-            else:
-                raise FileNotFoundError(
-                    f"PlannedAgent.load: the agent zip {agent_path} referenced by {path} is missing; pass agent=."
-                )
-        config = dict(settings["ensemble"])
-        obs_dim, action_dim = config.pop("obs_dim"), config.pop("action_dim")
-        # Files saved before issue 14 hold the training arguments in the ensemble's config, later ones apart.
-        # Trainer configs saved before holdout_metric existed were refit by the MSE-scored rule: they keep it.
-        trainer = {"holdout_metric": "mse", **settings.get("trainer", {})}
-        model = ModelSettings().replace({**config, **trainer})
-        ensemble = model.ensemble(obs_dim, action_dim)
-        ensemble.load_state_dict(state)
+            agent = planned_files.load_agent(file, path, device)
+        ensemble, model = planned_files.saved_model(file)
         options = {
             key: settings[key]
             for key in ("planner", "planner_kwargs", "model_kwargs", "horizon", "conservative_coef")
@@ -650,16 +616,16 @@ class PlannedAgent:
             if key in settings
         }
         options["env"] = settings["env_id"]
-        if settings.get("learned_termination") is not None and learned_state is not None:
+        if settings.get("learned_termination") is not None and file.termination_state is not None:
             learned = LearnedTermination(**settings["learned_termination"])
-            learned.load_state_dict(learned_state)
+            learned.load_state_dict(file.termination_state)
             options["termination_fn"] = learned
         if options.get("planner", "d3p") == "d3p" and "planner_defaults" not in settings:
             # Saved before PLANNED_D3P_DEFAULTS: D3P as it ran then.
             options["planner_kwargs"] = {**PLANNED_D3P_DEFAULTS_BEFORE, **options.get("planner_kwargs", {})}
         options.update(kwargs)
         planned = cls(agent, ensemble.to(agent.device), **options)
-        planned.agent_path = agent_path
+        planned.agent_path = settings["agent_path"]
         planned.dynamics_trainer = model.trainer(planned.dynamics)
         return planned
 
