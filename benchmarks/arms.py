@@ -7,6 +7,7 @@ study runner (:mod:`benchmarks.study`) and the scripts that load its runs and sn
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -85,7 +86,7 @@ def _zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     if found is None or not found.submodule_search_locations:
         raise ModuleNotFoundError("rl_zoo3 is needed for the zoo's hyper-parameters: pip install -e '.[zoo]'")
     zoo_dir = Path(list(found.submodule_search_locations)[0])
-    entry = _yaml_entry(zoo_dir / "hyperparams" / f"{algo}.yml", env_id)
+    entry = _yaml_entry(zoo_dir / "hyperparams" / f"{algo}.yml", ZOO_STAND_INS.get(env_id, env_id))
     if isinstance(entry.get("policy_kwargs"), str):
         entry["policy_kwargs"] = eval(entry["policy_kwargs"], {"dict": dict})  # the zoo's own convention
     return entry
@@ -100,6 +101,22 @@ def pomp_hyperparams(env_id: str) -> dict[str, Any]:
         if isinstance(entry.get(key), str):
             entry[key] = ast.literal_eval(entry[key]) if key == "model_hidden_sizes" else eval(entry[key])
     return entry
+
+
+#: Tasks the RL Zoo has no SAC / CrossQ entry for, and the entry that stands in: the DeepMind Control Suite's
+#: cheetah takes HalfCheetah-v4's (its MuJoCo counterpart, the same kind of body and reward for running forward).
+ZOO_STAND_INS = {"dm_control/cheetah-run-v0": "HalfCheetah-v4"}
+
+
+def study_env_maker(env_id: str) -> Any:
+    """
+    What ``make_vec_env`` builds every arm's envs from: the id itself for gymnasium's tasks (``gym.make``, as the
+    zoo does), or for ``dm_control/`` ids :func:`sb3_pomp.dmc.make_env` (the suite registered through shimmy, its
+    dict observations flattened), so that all arms see the same flat observations.
+    """
+    from sb3_pomp.dmc import is_dm_control_id, make_env
+
+    return functools.partial(make_env, env_id) if is_dm_control_id(env_id) else env_id
 
 
 def study_env_kwargs(env_id: str) -> dict[str, Any]:
@@ -123,7 +140,8 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BU
             kwargs["planner"], kwargs["planner_kwargs"] = None, None
         else:
             kwargs["planner_kwargs"] = {**(kwargs.get("planner_kwargs") or {}), **planner_change}
-        kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None)
+        # The runner builds the envs (study_env_maker, study_env_kwargs): the entry's env options are applied there.
+        kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None), kwargs.pop("env_wrapper", None)
         policy = kwargs.pop("policy", "MlpPolicy")
         return POMP(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
     if arm in ("sac", "crossq"):

@@ -41,6 +41,12 @@ TINY_POMP_SETTINGS: dict[str, Any] = dict(
 )
 
 
+def env_file_name(env_id: str) -> str:
+    """An env id as it appears in file names: ``/`` (a namespace, e.g. ``dm_control/``) becomes ``-``, as the RL
+    Zoo writes it; gymnasium's own ids are unchanged."""
+    return env_id.replace("/", "-")
+
+
 def default_checkpoints() -> Path:
     """Where the learning studies keep their checkpoints and logs: ``$SB3_POMP_STUDY_DIR``, else
     ``benchmarks/results/checkpoints`` (not tracked by git)."""

@@ -64,7 +64,16 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS, Episode, env_action, machine_info, policy_alone, record_episode, write_rows
+from benchmarks.common import (
+    RESULTS,
+    Episode,
+    env_action,
+    env_file_name,
+    machine_info,
+    policy_alone,
+    record_episode,
+    write_rows,
+)
 
 PLANS = ("policy", "d3p_eval", "d3p_train")
 TERMINATION_SOURCES = ("real_next_state", "model_elite_mean", "model_random_elite_sample")
@@ -72,7 +81,7 @@ TERMINATION_SOURCES = ("real_next_state", "model_elite_mean", "model_random_elit
 
 def snapshot_path(checkpoints: Path, env_id: str, run: str, step: int) -> Path:
     """The study's agent snapshot of ``run`` at ``step`` env steps."""
-    return checkpoints / f"{env_id}_{run}_{step}_steps.zip"
+    return checkpoints / f"{env_file_name(env_id)}_{run}_{step}_steps.zip"
 
 
 def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed: int) -> list[tuple]:

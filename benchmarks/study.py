@@ -87,9 +87,10 @@ from benchmarks.arms import (
     make_agent,
     resolve_compile_updates,
     study_env_kwargs,
+    study_env_maker,
 )
 from benchmarks.common import CHECKOUT as REPO
-from benchmarks.common import RESULTS, default_checkpoints
+from benchmarks.common import RESULTS, default_checkpoints, env_file_name
 from benchmarks.study_report import report
 
 CSV_COLUMNS = ["algo", "seed", "timestep", "mean_return", "std_return", "wall_s", "decision", "eval_s"]
@@ -159,6 +160,13 @@ STUDIES = {
         "hopper_ab",
         "Hopper-v5",
         tuple(RunSpec(arm, seed, 20_000) for seed in (0, 1) for arm in ("maac-mbpo", "maac-mbpo-ent1")),
+        compile_updates="auto",
+    ),
+    # Issue 33, item 4: POMP against SAC on a DeepMind Control Suite task, one seed each to 30k (SAC first: minutes).
+    "dmc_cheetah": Study(
+        "dmc_cheetah",
+        "dm_control/cheetah-run-v0",
+        (RunSpec("sac", 0, 30_000), RunSpec("pomp", 0, 30_000)),
         compile_updates="auto",
     ),
     # Its sequel: MBPO's model data with the refits' holdout scored by NLL (maac-mbpo-nll, today's default) against
@@ -265,18 +273,18 @@ class RunPaths:
 
     @property
     def stem(self) -> str:
-        return f"{self.env_id}_{self.run.name}"
+        return f"{env_file_name(self.env_id)}_{self.run.name}"
 
     @property
     def csv(self) -> Path:
         # Tagged runs are not learning-study arms: their CSVs stay out of the study's report.
         prefix = self.run.tag if self.run.tag else "learning"
-        return self.results / f"{prefix}_{self.env_id}_{self.run.arm}_{self.run.seed}.csv"
+        return self.results / f"{prefix}_{env_file_name(self.env_id)}_{self.run.arm}_{self.run.seed}.csv"
 
     @property
     def train_csv(self) -> Path:
         """The run's training log (:class:`TrainLog`): the SB3 logger's values at every dump."""
-        return self.results / f"trainlog_{self.env_id}_{self.run.name}.csv"
+        return self.results / f"trainlog_{env_file_name(self.env_id)}_{self.run.name}.csv"
 
     @property
     def meta(self) -> Path:
@@ -431,8 +439,9 @@ def run(
     results.mkdir(parents=True, exist_ok=True)
     checkpoints.mkdir(parents=True, exist_ok=True)
     env_kwargs = study_env_kwargs(env_id)
-    env = make_vec_env(env_id, n_envs=1, seed=spec.seed, env_kwargs=env_kwargs)
-    eval_env = make_vec_env(env_id, n_envs=1, seed=spec.seed + 1000, env_kwargs=env_kwargs)
+    maker = study_env_maker(env_id)
+    env = make_vec_env(maker, n_envs=1, seed=spec.seed, env_kwargs=env_kwargs)
+    eval_env = make_vec_env(maker, n_envs=1, seed=spec.seed + 1000, env_kwargs=env_kwargs)
     meta = read_meta(paths)
     overrides: dict[str, Any] = {}
     if spec.arm in POMP_ARMS:

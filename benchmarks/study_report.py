@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.arms import ARMS, PLANNER_ARMS
-from benchmarks.common import RESULTS
+from benchmarks.common import RESULTS, env_file_name
 
 #: The POMP and MAAC arms' budget in the first studies (the runs table lists their evaluations up to it).
 POMP_BUDGET = 30_000
@@ -32,8 +32,9 @@ def report(study: Any, results: Path = RESULTS, until: int = POMP_BUDGET) -> Pat
     import matplotlib.pyplot as plt
     import pandas as pd
 
+    base = f"learning_{env_file_name(study.env_id)}"  # this report's files: <base>.png, <base>_by_10k.csv, ...
     # The runs' own CSVs (learning_<env>_<arm>_<seed>.csv), not this report's outputs beside them.
-    csvs = sorted(results.glob(f"learning_{study.env_id}_*_*.csv"))
+    csvs = sorted(results.glob(f"{base}_*_*.csv"))
     frames = [pd.read_csv(p) for p in csvs if p.stem.split("_")[-2] in ARMS and p.stem.split("_")[-1].isdigit()]
     frames = [f for f in frames if "decision" in f.columns and len(f)]
     if not frames:
@@ -54,27 +55,27 @@ def report(study: Any, results: Path = RESULTS, until: int = POMP_BUDGET) -> Pat
     ax.set_title(f"{study.env_id}: mean over seeds, band = min..max")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    png = results / f"learning_{study.env_id}.png"
+    png = results / f"{base}.png"
     fig.savefig(png, dpi=120)
     at_10k = df[df["timestep"] % 10_000 == 0]
     table = at_10k.groupby(["timestep", "algo", "decision"])["mean_return"].agg(["mean", "std", "count"])
-    table.to_csv(results / f"learning_{study.env_id}_by_10k.csv", float_format="%.1f")
+    table.to_csv(results / f"{base}_by_10k.csv", float_format="%.1f")
     print(table.to_string(float_format=lambda v: f"{v:.1f}"))
-    (results / f"learning_{study.env_id}_runs.md").write_text(runs_table(df, until))
+    (results / f"{base}_runs.md").write_text(runs_table(df, until))
     comparisons = comparison_table(df)
-    comparisons.to_csv(results / f"learning_{study.env_id}_comparisons.csv", index=False, float_format="%.1f")
+    comparisons.to_csv(results / f"{base}_comparisons.csv", index=False, float_format="%.1f")
     print("\nissue 11's comparisons (means over seeds at each evaluation both arms have)")
     print(comparisons.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
     windows = window_table(df)
-    windows.to_csv(results / f"learning_{study.env_id}_windows.csv", index=False, float_format="%.1f")
+    windows.to_csv(results / f"{base}_windows.csv", index=False, float_format="%.1f")
     print("\nmeans over windows of evaluations: each seed's mean over the window, then mean and spread over seeds")
     print(windows.drop(columns="per_seed").to_string(index=False, float_format=lambda v: f"{v:.1f}"))
     paired = paired_table(df)
-    paired.to_csv(results / f"learning_{study.env_id}_paired.csv", index=False, float_format="%.1f")
+    paired.to_csv(results / f"{base}_paired.csv", index=False, float_format="%.1f")
     print("\npaired window means: the seeds both arms have, over the evaluations both have")
     print(paired.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
     cost = _cost_table(df)
-    cost.to_csv(results / f"learning_{study.env_id}_cost.csv", float_format="%.1f")
+    cost.to_csv(results / f"{base}_cost.csv", float_format="%.1f")
     print("\ntraining seconds per 1000 env steps (all-in: refits, rollouts, in-loop planning), per 10k segment")
     print(cost.to_string(float_format=lambda v: f"{v:.0f}"))
     return png

@@ -9,8 +9,11 @@ random generator, the episode's step count and the ``Monitor`` statistics), and 
 puts it back into a freshly made env of the same id. Together with the agent's ``_last_obs`` (saved in its
 zip) and its RNG states, a resumed run then continues exactly where the saved one stopped.
 
-Only ``DummyVecEnv`` of gymnasium ``MujocoEnv`` environments wrapped in the standard wrappers is supported;
-anything else raises a ``TypeError`` that names the wrapper, never a silent partial snapshot.
+Supported: ``DummyVecEnv`` of gymnasium ``MujocoEnv`` environments, or of the DeepMind Control Suite's tasks as
+shimmy wraps them (:mod:`sb3_pomp.dmc`: the simulator, the task's random generator, the episode's step count),
+in the standard wrappers (``FlattenObservation`` included); anything else raises a ``TypeError`` that names the
+wrapper, never a silent partial snapshot. A suite task whose own object keeps state between steps beyond these
+would not be restored: the suite's locomotion and control tasks keep none.
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 #: Wrappers whose state is either captured below or is not needed to continue an episode.
 _MONITOR_FIELDS = ("rewards", "needs_reset", "episode_returns", "episode_lengths", "episode_times", "total_steps")
-_STATELESS = ("OrderEnforcing", "PassiveEnvChecker")
+_STATELESS = ("OrderEnforcing", "PassiveEnvChecker", "FlattenObservation")
+#: The simulator layers: a gymnasium MuJoCo env, or shimmy's wrapper of a dm_control env.
+_SIMULATORS = ("mujoco", "dm_control")
 
 
 def _is(layer: gym.Env, name: str) -> bool:
@@ -41,13 +46,40 @@ def _chain(env: gym.Env) -> list[gym.Env]:
     return chain
 
 
-def _mujoco_state(env: Any) -> np.ndarray:
+def _mujoco_state(model: Any, data: Any) -> np.ndarray:
     import mujoco
 
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    state = np.empty(mujoco.mj_stateSize(env.model, spec), dtype=np.float64)
-    mujoco.mj_getState(env.model, env.data, state, spec)
+    state = np.empty(mujoco.mj_stateSize(model, spec), dtype=np.float64)
+    mujoco.mj_getState(model, data, state, spec)
     return state
+
+
+def _set_mujoco_state(model: Any, data: Any, state: np.ndarray) -> None:
+    import mujoco
+
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    if state.size != mujoco.mj_stateSize(model, spec):
+        raise ValueError("restore_env_state: the saved simulator state belongs to another model.")
+    mujoco.mj_setState(model, data, state, spec)
+    mujoco.mj_forward(model, data)
+
+
+def _dm_control_fingerprint(control: Any) -> list[Any]:
+    """What tells two suite tasks apart (their state vectors can have the same size: cheetah and walker)."""
+    model = control.physics.model
+    return [type(control.task).__name__, int(model.nq), int(model.nv), int(model.nu), int(model.nbody)]
+
+
+def _is_dm_control(layer: gym.Env) -> bool:
+    """shimmy's ``DmControlCompatibilityV0`` around a suite task (``dm_control.rl.control.Environment``)."""
+    inner = getattr(layer, "_env", None)
+    return (
+        type(layer).__name__ == "DmControlCompatibilityV0"
+        and type(layer).__module__.startswith("shimmy")
+        and hasattr(inner, "physics")
+        and hasattr(inner, "_step_count")
+    )
 
 
 def _kind(layer: gym.Env) -> str:
@@ -60,11 +92,14 @@ def _kind(layer: gym.Env) -> str:
         return "TimeLimit"
     if isinstance(layer, MujocoEnv):
         return "mujoco"
+    if _is_dm_control(layer):
+        return "dm_control"
     if any(_is(layer, name) for name in _STATELESS):
         return "stateless"
     raise TypeError(
-        f"env snapshots: no exact snapshot for {type(layer).__name__}; only gymnasium MuJoCo envs with the standard "
-        "wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker, SB3's Monitor) are supported."
+        f"env snapshots: no exact snapshot for {type(layer).__name__}; only gymnasium MuJoCo envs and the DeepMind "
+        "Control Suite through shimmy, with the standard wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker, "
+        "FlattenObservation, SB3's Monitor), are supported."
     )
 
 
@@ -78,10 +113,19 @@ def _capture_one(env: gym.Env) -> dict[str, Any]:
             state["wrappers"].append(("Monitor", {k: copy.deepcopy(getattr(layer, k)) for k in _MONITOR_FIELDS}))
         elif kind == "mujoco":
             rng = layer._np_random
-            state["mujoco"] = _mujoco_state(layer)
+            state["mujoco"] = _mujoco_state(layer.model, layer.data)
             state["np_random"] = None if rng is None else copy.deepcopy(rng.bit_generator.state)
-    if "mujoco" not in state:
-        raise TypeError("capture_env_state: the env is not a gymnasium MujocoEnv.")
+        elif kind == "dm_control":
+            control = layer._env
+            state["dm_control"] = {
+                "model": _dm_control_fingerprint(control),
+                "physics": _mujoco_state(control.physics.model.ptr, control.physics.data.ptr),
+                "random": copy.deepcopy(control.task.random.get_state()),
+                "step_count": int(control._step_count),
+                "reset_next_step": bool(control._reset_next_step),
+            }
+    if not any(kind in state for kind in _SIMULATORS):
+        raise TypeError("capture_env_state: the env is not a gymnasium MujocoEnv nor a dm_control task.")
     return state
 
 
@@ -94,18 +138,28 @@ def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:
     found = [kind for kind in kinds if kind in ("Monitor", "TimeLimit")]
     if saved != found:
         raise ValueError(f"restore_env_state: the snapshot has wrappers {saved}, this env {found}: not the same env.")
+    simulators = [kind for kind in kinds if kind in _SIMULATORS]
+    if simulators != [kind for kind in _SIMULATORS if kind in state]:
+        raise ValueError(f"restore_env_state: the snapshot's simulator is not this env's ({simulators}).")
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    simulator = layers[kinds.index("mujoco")]
-    if state["mujoco"].size != mujoco.mj_stateSize(simulator.model, spec):
+    simulator = layers[kinds.index(simulators[0])]
+    model = simulator.model if simulators[0] == "mujoco" else simulator._env.physics.model.ptr
+    saved_state = state["mujoco"] if simulators[0] == "mujoco" else state["dm_control"]["physics"]
+    same_task = simulators[0] == "mujoco" or state["dm_control"]["model"] == _dm_control_fingerprint(simulator._env)
+    if saved_state.size != mujoco.mj_stateSize(model, spec) or not same_task:
         raise ValueError("restore_env_state: the saved simulator state belongs to another model.")
     fields = iter(f for _, f in state["wrappers"])
     for layer, kind in zip(layers, kinds):
         if kind in ("Monitor", "TimeLimit"):
             for key, value in next(fields).items():
                 setattr(layer, key, copy.deepcopy(value))
+        elif kind == "dm_control":
+            control, saved = layer._env, state["dm_control"]
+            _set_mujoco_state(control.physics.model.ptr, control.physics.data.ptr, saved["physics"])
+            control.task.random.set_state(copy.deepcopy(saved["random"]))
+            control._step_count, control._reset_next_step = saved["step_count"], saved["reset_next_step"]
         elif kind == "mujoco":
-            mujoco.mj_setState(layer.model, layer.data, state["mujoco"], spec)
-            mujoco.mj_forward(layer.model, layer.data)
+            _set_mujoco_state(layer.model, layer.data, state["mujoco"])
             if state["np_random"] is not None:
                 bit_generator = getattr(np.random, state["np_random"]["bit_generator"])()
                 bit_generator.state = copy.deepcopy(state["np_random"])

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch as th
 from settings import TINY_POMP_KWARGS
 from stable_baselines3 import SAC
@@ -119,3 +120,32 @@ def test_zoo_trains_pomp_on_a_suite_task_from_the_plugin_yaml(tmp_path: Path):
     assert saved.is_file(), proc.stdout[-3000:]
     model = POMP.load(saved, device="cpu")
     assert model.observation_space.shape == (24,) and model.termination_fn is never_terminates
+
+
+def test_a_suite_env_snapshot_continues_bit_for_bit_and_refuses_another_task():
+    """sb3_pomp.envstate on shimmy's suite envs (the learning studies checkpoint their envs this way)."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_pomp.envstate import capture_env_state, restore_env_state
+
+    def vec(env_id: str = CHEETAH):
+        return make_vec_env(functools.partial(make_env, env_id), n_envs=1, seed=0)
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (1300, 1, 6)).astype(np.float32)
+    env = vec()
+    env.reset()
+    for action in actions[:700]:
+        env.step(action)
+    state = capture_env_state(env)
+    tail = [env.step(action) for action in actions[700:]]  # crosses the 1000-step time limit and a reset
+    again = vec()
+    restore_env_state(again, state)
+    for (obs, reward, done, _), action in zip(tail, actions[700:]):
+        obs2, reward2, done2, _ = again.step(action)
+        np.testing.assert_array_equal(obs2, obs)
+        np.testing.assert_array_equal(reward2, reward)
+        np.testing.assert_array_equal(done2, done)
+    assert any(done for _, _, done, _ in tail)
+    with pytest.raises(ValueError, match="another model"):
+        restore_env_state(vec("dm_control/walker-walk-v0"), state)

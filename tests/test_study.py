@@ -493,6 +493,25 @@ def test_run_gives_the_pomp_arm_the_env_pomp_yml_configures(tmp_path):
     assert seen["space"].shape == expected.shape
 
 
+def test_a_suite_task_study_runs_every_arm_on_flat_observations_with_files_named_without_slashes(tmp_path):
+    """The dmc_cheetah study: SAC with the zoo's HalfCheetah-v4 settings (its stand-in), POMP with pomp.yml's
+    suite entry, both on the flattened observations; its files are named like the zoo's (``dm_control-...``)."""
+    env_id = "dm_control/cheetah-run-v0"
+    assert [s.name for s in study.STUDIES["dmc_cheetah"].runs] == ["sac_0", "pomp_0"]
+    env = make_vec_env(arms.study_env_maker(env_id), n_envs=1, seed=0)
+    assert env.observation_space.shape == (17,)
+    sac = study.make_agent("sac", env_id, env, 0)
+    assert sac.learning_starts == 10_000  # the zoo's HalfCheetah-v4 entry
+    pomp = study.make_agent("pomp", env_id, env, 0, compile_updates=False)
+    assert pomp.observation_space.shape == (17,) and pomp.planner == "d3p"
+    spec = study.RunSpec("sac", 0, 400)
+    csv_path = study.run(env_id, spec, *dirs(tmp_path), eval_freq=200, n_eval=1, make=tiny_sac)
+    paths = study.RunPaths(*dirs(tmp_path), env_id, spec)
+    assert csv_path == paths.csv and csv_path.name == "learning_dm_control-cheetah-run-v0_sac_0.csv"
+    assert paths.stem == "dm_control-cheetah-run-v0_sac_0" and paths.meta.parent == dirs(tmp_path)[1]
+    assert [int(r["timestep"]) for r in read_rows(csv_path)] == [200, 400]
+
+
 # ------------------------------------------------------------------------------------------ 4. status, report, lane
 def copy_of(root: Path, tmp_path: Path) -> tuple[Path, Path]:
     shutil.copytree(root, tmp_path / "copy")
