@@ -23,6 +23,8 @@ ARMS = (
     "maac-mbpo-ent1",
     "maac-mbpo-np20",
     "maac-mbpo-nll",
+    "maac-mbpo-nll-h1",
+    "maac-mbpo-nll-np20",
 )
 #: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
 POMP_ARMS: dict[str, dict[str, Any] | None] = {
@@ -37,6 +39,8 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-ent1": None,
     "maac-mbpo-np20": None,
     "maac-mbpo-nll": None,
+    "maac-mbpo-nll-h1": None,
+    "maac-mbpo-nll-np20": None,
 }
 #: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's MSE-scored refits (the rule the hopper_ab
 #: runs had), MBPO's target entropy (-1 on Hopper), MBPO's 20 policy updates per env step.
@@ -45,6 +49,11 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo": _MSE_REFITS,
     "maac-mbpo-ent1": {**_MSE_REFITS, "target_entropy": -1.0},
     "maac-mbpo-np20": {**_MSE_REFITS, "target_entropy": -1.0, "n_policy_updates": 20},
+    # The actor's loss alone: H = 1 makes the MAAC loss SAC's (-min Q(s, pi(s)) + alpha log pi on real states, no
+    # gradient through the model): is the pathwise gradient through the model what holds Hopper back?
+    "maac-mbpo-nll-h1": {"horizon": 1},
+    # MBPO's update rate (20 critic and actor updates per env step) with MBPO's target entropy, on today's default.
+    "maac-mbpo-nll-np20": {"target_entropy": -1.0, "n_policy_updates": 20},
 }
 #: The arms evaluated with their planner too.
 PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)

@@ -162,6 +162,14 @@ STUDIES = {
         tuple(RunSpec(arm, seed, 20_000) for seed in (0, 1) for arm in ("maac-mbpo", "maac-mbpo-ent1")),
         compile_updates="auto",
     ),
+    # Its third part, on today's default: the MAAC actor loss against SAC's (H = 1), then MBPO's update rate
+    # (N_p = 20, target entropy -1); seeds 0 and 1 of each, the H = 1 arm first (it costs less).
+    "hopper_ab3": Study(
+        "hopper_ab3",
+        "Hopper-v5",
+        tuple(RunSpec(arm, seed, 20_000) for arm in ("maac-mbpo-nll-h1", "maac-mbpo-nll-np20") for seed in (0, 1)),
+        compile_updates="auto",
+    ),
     # Issue 33, item 4: POMP against SAC on a DeepMind Control Suite task, one seed each to 30k (SAC first: minutes).
     "dmc_cheetah": Study(
         "dmc_cheetah",

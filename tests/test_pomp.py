@@ -101,6 +101,20 @@ def test_maac_gradient_reaches_actor_not_model_and_termination_stops(trained_hop
     assert not th.isclose(done_loss, one_step)
 
 
+def test_maac_loss_at_horizon_one_is_sacs_actor_loss_on_real_states(trained_hopper):
+    """H = 1 (the A/B arm maac-mbpo-nll-h1): -min Q(x, a) + alpha log pi(a | x) with a ~ pi(x), no model step."""
+    model = trained_hopper
+    obs = model._real_view().sample(32).observations
+    alpha = th.tensor(0.2)
+    th.manual_seed(1)
+    loss, log_prob = maac_actor_loss(obs, model.actor, model.critic, model.dynamics, None, 1, 0.99, alpha)
+    th.manual_seed(1)
+    actions, expected_log_prob = model.actor.action_log_prob(obs)
+    q = th.min(th.stack(model.critic(obs, actions)), dim=0).values.reshape(-1)
+    th.testing.assert_close(loss, (alpha * expected_log_prob.reshape(-1) - q).mean(), rtol=1e-6, atol=1e-6)
+    th.testing.assert_close(log_prob, expected_log_prob)
+
+
 def test_lean_actor_matches_sb3_actor_values_and_gradients(trained_hopper):
     """POMP's actor writes SB3's squashed-Gaussian sample and log-density out directly: same numbers."""
     actor = trained_hopper.actor

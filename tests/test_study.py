@@ -826,6 +826,17 @@ def test_the_learner_ab_arms_change_only_what_they_name():
     changed = {k: v for k, v in hyperparameters(np20).items() if hyperparameters(mbpo).get(k) != v}
     assert changed == {"target_entropy": -1.0, "n_policy_updates": 20}
     assert [s.name for s in study.STUDIES["hopper_ab2"].runs] == ["maac-mbpo-nll_0", "maac-mbpo-nll_1"]
+    h1, np20_nll = (study.make_agent(arm, ENV, env, 0) for arm in ("maac-mbpo-nll-h1", "maac-mbpo-nll-np20"))
+    changed = {k: v for k, v in hyperparameters(h1).items() if hyperparameters(nll).get(k) != v}
+    assert changed == {"horizon": 1} and h1.planner is None
+    changed = {k: v for k, v in hyperparameters(np20_nll).items() if hyperparameters(nll).get(k) != v}
+    assert changed == {"target_entropy": -1.0, "n_policy_updates": 20}
+    assert [s.name for s in study.STUDIES["hopper_ab3"].runs] == [
+        "maac-mbpo-nll-h1_0",
+        "maac-mbpo-nll-h1_1",
+        "maac-mbpo-nll-np20_0",
+        "maac-mbpo-nll-np20_1",
+    ]
     assert [s.name for s in study.STUDIES["hopper_ab"].runs] == [
         "maac-mbpo_0",
         "maac-mbpo-ent1_0",
