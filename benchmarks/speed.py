@@ -41,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from benchmarks.common import RESULTS, median_ms, synchronize, write_machine_info, write_rows
 from sb3_pomp import POMP
+from sb3_pomp.pomp.arguments import rollout_settings
 from sb3_pomp.pomp.update import OptimizerStepper, clip_gradients_, gradients
 
 
@@ -64,7 +65,7 @@ class StepTimer(BaseCallback):
 def pomp_breakdown(model: POMP, n: int, with_model_work: bool = True) -> dict[str, float]:
     """Per-env-step cost of each part of POMP training (ms), through the model's own (eager or compiled) losses."""
     n_p = model.n_policy_updates
-    batch = model.model_pipeline.critic_batches(model._real_view(), model._rollout_settings(), 1)[0]
+    batch = model.model_pipeline.critic_batches(model._real_view(), rollout_settings(model), 1)[0]
     starts = model._real_view().sample(model.batch_size).observations
 
     actor_step = OptimizerStepper(model.actor.optimizer)
@@ -144,7 +145,7 @@ def update_times(contenders: dict[str, POMP], calls: int, window: int) -> dict[s
     """
     first = next(iter(contenders.values()))
     n_updates = int(first.n_policy_updates or 1)
-    batches = first.model_pipeline.critic_batches(first._real_view(), first._rollout_settings(), n_updates)
+    batches = first.model_pipeline.critic_batches(first._real_view(), rollout_settings(first), n_updates)
     starts = first._real_view().sample(first.batch_size * n_updates).observations.split(first.batch_size)
     row: dict[str, float] = {"window": window, "load_1min": os.getloadavg()[0]}
     for name, model in contenders.items():

@@ -10,6 +10,7 @@ from sb3_pomp import POMP
 from sb3_pomp.buffers import TransitionBatch
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.normalization import Normalization
+from sb3_pomp.pomp.arguments import rollout_settings, update_settings
 from sb3_pomp.pomp.learner import UpdateFn
 from sb3_pomp.pomp.safety import TensorSnapshot
 from sb3_pomp.pomp.update import UpdateLosses
@@ -113,7 +114,7 @@ def assert_close_states(actual: dict[str, th.Tensor], expected: dict[str, th.Ten
 
 def critic_batches(model: POMP, n_updates: int, normalization: Normalization | None = None) -> list[TransitionBatch]:
     """``n_updates`` critic batches of the agent, as one of its ``train()`` calls samples them."""
-    return model.model_pipeline.critic_batches(model._real_view(), model._rollout_settings(), n_updates, normalization)
+    return model.model_pipeline.critic_batches(model._real_view(), rollout_settings(model), n_updates, normalization)
 
 
 def update_fn(model: POMP, eager: bool = False, normalization: Normalization | None = None) -> UpdateFn:
@@ -123,7 +124,7 @@ def update_fn(model: POMP, eager: bool = False, normalization: Normalization | N
         model.dynamics,
         model.termination_fn,
         normalization,
-        model._update_settings(),
+        update_settings(model),
         model.target_update_interval,
         eager=eager,
     )

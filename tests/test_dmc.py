@@ -120,6 +120,9 @@ def test_zoo_trains_pomp_on_a_suite_task_from_the_plugin_yaml(tmp_path: Path):
     assert saved.is_file(), proc.stdout[-3000:]
     model = POMP.load(saved, device="cpu")
     assert model.observation_space.shape == (24,) and model.termination_fn is never_terminates
+    # enjoy reads the flattening wrapper from the run's config and plans with D3P.
+    enjoyed = zoo("enjoy --algo pomp --env dm_control/walker-walk-v0 -f logs -n 50 --no-render", cwd=tmp_path)
+    assert "Loading logs/pomp/dm_control-walker-walk-v0_1/dm_control-walker-walk-v0.zip" in enjoyed.stdout
 
 
 def test_a_suite_env_snapshot_continues_bit_for_bit_and_refuses_another_task():

@@ -7,6 +7,7 @@ from settings import assert_close_states, critic_batches, update_fn, updates_fro
 
 from sb3_pomp import POMP
 from sb3_pomp.pomp.adam import AdamSettings, AdamTensors, adam_step_
+from sb3_pomp.pomp.arguments import update_settings
 from sb3_pomp.pomp.update import TensorAdamStepper, UpdateNetworks, clip_gradients_, pomp_update
 
 
@@ -100,7 +101,7 @@ def test_tensor_adam_update_equals_the_optimiser_steps(fitted, monkeypatch, clip
             actor_step=TensorAdamStepper(model.actor.optimizer, "actor"),
             temperature_step=None if temperature.optimizer is None else TensorAdamStepper(temperature.optimizer, "t"),
         )
-        return pomp_update(batch, starts, networks, state, model._update_settings(), update_target=step % 2 == 0)
+        return pomp_update(batch, starts, networks, state, update_settings(model), update_target=step % 2 == 0)
 
     with model.dynamics.frozen_elites():
         target_before = [p.detach().clone() for p in model.critic_target.parameters()]

@@ -11,9 +11,12 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_pomp.buffers import ModelReplayBuffer
 from sb3_pomp.model_settings import ModelSettings
 from sb3_pomp.pomp.compilation import compile_scope
+from sb3_pomp.pomp.model_pipeline import RolloutSettings, model_buffer_capacity
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES
+from sb3_pomp.pomp.update import UpdateSettings
 from sb3_pomp.termination import TerminationFn, is_learned_termination
 from sb3_pomp.termination_lookup import termination_fn_for_env
 
@@ -197,6 +200,38 @@ def model_settings(algo: POMP) -> ModelSettings:
             "model_max_epochs=, model_fit_steps=)."
         )
     return settings.replace(algo.model_kwargs)
+
+
+def model_buffer(algo: POMP) -> ModelReplayBuffer:
+    """
+    The model buffer of an agent: first in first out over the last ``model_buffer_retain`` refits' rollouts
+    (MBPO's model pool), or an explicit ``model_buffer_size`` in transitions (FIFO over transitions only).
+    """
+    capacity = model_buffer_capacity(
+        algo.rollout_batch_size, algo.rollout_length, algo.model_buffer_retain, algo.model_buffer_size
+    )
+    retain = None if algo.model_buffer_size is not None else int(algo.model_buffer_retain)
+    return ModelReplayBuffer(capacity, algo._obs_dim, algo._action_dim, algo.device, retain=retain)
+
+
+def rollout_settings(algo: POMP) -> RolloutSettings:
+    """One refit's rollouts and one ``train()`` call's critic batches, from the agent's arguments."""
+    return RolloutSettings(
+        int(algo.rollout_batch_size), algo.rollout_length, int(algo.batch_size), float(algo.real_ratio)
+    )
+
+
+def update_settings(algo: POMP) -> UpdateSettings:
+    """The update's settings from the agent's arguments (read at every ``train()`` call: they may change)."""
+    clip, max_norm = algo.actor_grad_clip_value, algo.actor_max_grad_norm
+    return UpdateSettings(
+        gamma=float(algo.gamma),
+        horizon=int(algo.horizon),
+        tau=float(algo.tau),
+        target_entropy=float(algo.target_entropy),
+        actor_grad_clip_value=None if clip is None else float(clip),
+        actor_max_grad_norm=None if max_norm is None else float(max_norm),
+    )
 
 
 def termination_fn_for_agent(env: VecEnv) -> TerminationFn | None:

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch as th
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import get_parameters_by_name
 from stable_baselines3.sac.policies import Actor
 
@@ -224,3 +225,31 @@ class Learner:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` returned."""
         self.n_skipped_calls = int(state.get("n_skipped_calls", 0))
+
+
+def record_train_call(
+    sb3_logger: Logger,
+    losses: TrainCallLosses | None,
+    n_updates: int,
+    n_skipped_calls: int,
+) -> int:
+    """
+    Record one ``train()`` call under SAC's names (``train/...``), or the skipped calls' count when it was undone.
+
+    :param sb3_logger: The SB3 logger.
+    :param losses: The call's losses (``None``: undone, non-finite).
+    :param n_updates: The agent's update count before the call.
+    :param n_skipped_calls: The learner's count of undone calls.
+    :return: The update count after the call.
+    """
+    if losses is None:
+        sb3_logger.record("reliability/n_skipped_train_calls", n_skipped_calls)
+        return n_updates
+    n_updates += losses.n_updates
+    sb3_logger.record("train/n_updates", n_updates, exclude="tensorboard")
+    sb3_logger.record("train/ent_coef", losses.ent_coef)
+    sb3_logger.record("train/actor_loss", losses.actor_loss)
+    sb3_logger.record("train/critic_loss", losses.critic_loss)
+    if losses.ent_coef_loss is not None:
+        sb3_logger.record("train/ent_coef_loss", losses.ent_coef_loss)
+    return n_updates

@@ -17,7 +17,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_pkl
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file
 
 from sb3_pomp.buffers import ModelReplayBuffer
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS
@@ -183,6 +183,35 @@ def with_integer_state(
         else:
             full[name] = current.clone()
     return full
+
+
+def parameters_to_set(
+    policy: BasePolicy,
+    source: str | pathlib.Path | io.BufferedIOBase | dict[str, Any],
+    integer_state: dict[str, Any] | None,
+    device: th.device | str,
+) -> dict[str, Any]:
+    """
+    The state dicts ``POMP.set_parameters`` gives SB3's: from a dict (:meth:`get_parameters`' float-only or full
+    state dicts) or a zip, under today's names, with the policy's integer entries from the zip's data (else
+    ``integer_state``, else their current values).
+    """
+    if isinstance(source, dict):
+        params = dict(source)
+    else:
+        data, params, _ = load_from_zip_file(source, device=device)
+        integer_state = (data or {}).get("_policy_integer_state")
+    params = upgrade_params(params)
+    if isinstance(params.get("policy"), dict):
+        params["policy"] = with_integer_state(policy, params["policy"], integer_state)
+    return params
+
+
+def keep_saved_rng_state(model: Any, resume: bool) -> None:
+    """After a load: keep the zip's RNG states for the next ``learn()`` when ``resume`` (else drop them)."""
+    rng_state = model.__dict__.pop("_saved_rng_state", None)
+    if resume and isinstance(rng_state, dict):
+        model._pending_rng_state = rng_state
 
 
 def load_checked_replay_buffer(

@@ -17,11 +17,11 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.save_util import load_from_zip_file, save_to_pkl
+from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_pomp.buffers import ModelReplayBuffer, RealBufferView
+from sb3_pomp.buffers import RealBufferView
 from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, DecisionRule, DecisionSettings
 from sb3_pomp.dmc import make_env
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
@@ -31,26 +31,26 @@ from sb3_pomp.pomp import persistence
 from sb3_pomp.pomp.arguments import (
     check_hyperparameters,
     check_observation_space,
+    model_buffer,
     model_settings,
     refuse_unsupported_sac_arguments,
     resolve_termination,
     resolve_update_rate,
+    rollout_settings,
     termination_fn_for_agent,
+    update_settings,
 )
 from sb3_pomp.pomp.decision import PlannedDecision
 from sb3_pomp.pomp.guards import count_invalid_transitions, log_interrupted_learn
-from sb3_pomp.pomp.learner import Learner, TrainCallLosses
+from sb3_pomp.pomp.learner import Learner, record_train_call
 from sb3_pomp.pomp.model_pipeline import (
     ModelPipeline,
     RolloutLength,
-    RolloutSettings,
-    model_buffer_capacity,
     validate_rollout_length,
 )
 from sb3_pomp.pomp.policies import MlpPolicy, POMPPolicy, no_distribution_validation
 from sb3_pomp.pomp.safety import atomic_write, check_model_zip, restore_rng_state
 from sb3_pomp.pomp.temperature import Temperature
-from sb3_pomp.pomp.update import UpdateSettings
 from sb3_pomp.termination import TerminationFn
 
 SelfPOMP = TypeVar("SelfPOMP", bound="POMP")
@@ -289,12 +289,7 @@ class POMP(OffPolicyAlgorithm):
         super()._setup_model()
         self.actor, self.critic, self.critic_target = self.policy.actor, self.policy.critic, self.policy.critic_target
         self.dynamics: ProbabilisticEnsemble = self.policy.dynamics
-        capacity = model_buffer_capacity(
-            self.rollout_batch_size, self.rollout_length, self.model_buffer_retain, self.model_buffer_size
-        )
-        # FIFO over the last model_buffer_retain refits (MBPO's model pool); an explicit size bounds transitions only.
-        retain = None if self.model_buffer_size is not None else int(self.model_buffer_retain)
-        self.model_buffer = ModelReplayBuffer(capacity, self._obs_dim, self._action_dim, self.device, retain=retain)
+        self.model_buffer = model_buffer(self)  # MBPO's model pool: FIFO over the last model_buffer_retain refits
         self.model_pipeline = ModelPipeline(self.policy, self.model_buffer, settings)
         self.model_pipeline.load_state_dict(pipeline_state)
         temperature = Temperature(
@@ -438,9 +433,7 @@ class POMP(OffPolicyAlgorithm):
             # POMP's mode: N_p updates per env step collected; SB3's gradient_steps mode: as given.
             n_updates = int(gradient_steps) * (1 if self.n_policy_updates is None else int(self.n_policy_updates))
             real = self._real_view()
-            critic_batches = self.model_pipeline.critic_batches(
-                real, self._rollout_settings(), n_updates, normalization
-            )
+            critic_batches = self.model_pipeline.critic_batches(real, rollout_settings(self), n_updates, normalization)
             actor_batch = int(self.actor_batch_size or self.batch_size)
             actor_starts = real.sample(actor_batch * n_updates).observations.split(actor_batch)
             with self.dynamics.frozen_elites():
@@ -448,11 +441,13 @@ class POMP(OffPolicyAlgorithm):
                     self.dynamics,
                     self.termination_fn,
                     normalization,
-                    self._update_settings(),
+                    update_settings(self),
                     self.target_update_interval,
                 )
                 losses = self.learner.train_call(critic_batches, actor_starts, update, self._agent_timesteps)
-        self._log_train_call(losses)
+        self._n_updates = record_train_call(self.logger, losses, self._n_updates, self.learner.n_skipped_calls)
+        if losses is not None:
+            self.logger.record("model/buffer_size", self.model_buffer.size())
 
     def train_dynamics(self) -> EnsembleFitInfo:
         """Refit the ensemble (and a learned termination rule) on the whole real buffer (Algorithm 2, lines 5-9)."""
@@ -464,7 +459,7 @@ class POMP(OffPolicyAlgorithm):
         """Branched model rollouts into the model buffer (Algorithm 2, line 10); returns the transitions added."""
         return self.model_pipeline.generate_rollouts(
             self._real_view(),
-            self._rollout_settings(),
+            rollout_settings(self),
             self._agent_timesteps,
             self.termination_fn,
             self._normalization(),
@@ -474,35 +469,6 @@ class POMP(OffPolicyAlgorithm):
     def _real_view(self) -> RealBufferView:
         assert isinstance(self.replay_buffer, ReplayBuffer)
         return RealBufferView(self.replay_buffer, self.device, max_abs=self.max_abs_transition_value)
-
-    def _rollout_settings(self) -> RolloutSettings:
-        return RolloutSettings(
-            int(self.rollout_batch_size), self.rollout_length, int(self.batch_size), float(self.real_ratio)
-        )
-
-    def _update_settings(self) -> UpdateSettings:
-        clip, max_norm = self.actor_grad_clip_value, self.actor_max_grad_norm
-        return UpdateSettings(
-            gamma=float(self.gamma),
-            horizon=int(self.horizon),
-            tau=float(self.tau),
-            target_entropy=float(self.target_entropy),
-            actor_grad_clip_value=None if clip is None else float(clip),
-            actor_max_grad_norm=None if max_norm is None else float(max_norm),
-        )
-
-    def _log_train_call(self, losses: TrainCallLosses | None) -> None:
-        if losses is None:
-            self.logger.record("reliability/n_skipped_train_calls", self.learner.n_skipped_calls)
-            return
-        self._n_updates += losses.n_updates
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/ent_coef", losses.ent_coef)
-        self.logger.record("train/actor_loss", losses.actor_loss)
-        self.logger.record("train/critic_loss", losses.critic_loss)
-        if losses.ent_coef_loss is not None:
-            self.logger.record("train/ent_coef_loss", losses.ent_coef_loss)
-        self.logger.record("model/buffer_size", self.model_buffer.size())
 
     # ------------------------------------------------------------------ saving and loading
     def _excluded_save_params(self) -> list[str]:
@@ -552,9 +518,7 @@ class POMP(OffPolicyAlgorithm):
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, KeyError) as error:
             raise ValueError(f"POMP.load: could not load {path}: {error}") from error
-        rng_state = model.__dict__.pop("_saved_rng_state", None)
-        if (("seed" not in kwargs) if resume_rng is None else resume_rng) and isinstance(rng_state, dict):
-            model._pending_rng_state = rng_state
+        persistence.keep_saved_rng_state(model, ("seed" not in kwargs) if resume_rng is None else resume_rng)
         return model
 
     def get_parameters(self) -> dict[str, dict]:
@@ -573,14 +537,7 @@ class POMP(OffPolicyAlgorithm):
         """SB3's ``set_parameters``, for :meth:`get_parameters`' float-only state dicts as well as full ones; the
         integer entries missing from a state dict come from the zip's data, else keep their current values."""
         integer_state = self.__dict__.pop("_policy_integer_state", None)  # set by load() from the zip's data
-        if isinstance(load_path_or_dict, dict):
-            params = dict(load_path_or_dict)
-        else:
-            data, params, _ = load_from_zip_file(load_path_or_dict, device=device)
-            integer_state = (data or {}).get("_policy_integer_state")
-        params = persistence.upgrade_params(params)
-        if isinstance(params.get("policy"), dict):
-            params["policy"] = persistence.with_integer_state(self.policy, params["policy"], integer_state)
+        params = persistence.parameters_to_set(self.policy, load_path_or_dict, integer_state, device)
         super().set_parameters(params, exact_match=exact_match, device=device)
 
     def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
