@@ -14,6 +14,7 @@ from settings import TINY_POMP_KWARGS
 
 from sb3_pomp import POMP
 from sb3_pomp.learned_termination import LearnedTermination, TerminationTrainer
+from sb3_pomp.planned import agent_transitions
 from sb3_pomp.termination import HopperTermination, never_terminates
 from sb3_pomp.termination_lookup import termination_fn_for_env
 
@@ -183,7 +184,7 @@ def test_planned_agent_learns_saves_and_loads_the_rule(tmp_path):
     )
     assert planned.termination_fn is planned.termination_model and planned.termination_fit_info.trained
     assert planned.rule.termination_fn is planned.termination_model
-    data = planned._transitions(None, None)
+    data = agent_transitions(sac, None, None, planned.device, needs_terminations=True)  # its own replay buffer
     decided = planned.termination_fn(data.observations, data.actions, data.next_observations)
     assert float((decided == (data.dones > 0.5)).float().mean()) > 0.95
     planned.save(tmp_path / "planned.zip")
