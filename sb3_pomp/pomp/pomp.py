@@ -206,6 +206,8 @@ class POMP(OffPolicyAlgorithm):
         )
         sb3_gradient_steps, n_policy_updates = resolve_update_rate(gradient_steps, n_policy_updates)
         if isinstance(env, str):  # SB3's gym.make, plus dm_control/ ids and flattened Dict observations
+            if verbose >= 1:
+                print(f"Creating environment from the given name '{env}'")
             env = make_env(env)
         super().__init__(
             policy,
