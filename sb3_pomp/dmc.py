@@ -5,8 +5,8 @@ The DeepMind Control Suite as gymnasium envs for POMP, ``PlannedAgent`` and the 
 when it is imported. Their observations are a ``Dict`` of named arrays; POMP's dynamics model needs one flat
 vector, so :func:`make_env` flattens them with gymnasium's ``FlattenObservation`` (the keys in the space's
 order) and says so in the log. The suite's episodes end by their time limit only (a truncation, never a
-termination), except ``lqr``'s, so :func:`termination_fn_for_dm_control` gives every other suite task the
-"never terminates" rule (see :mod:`sb3_pomp.termination_lookup`).
+termination), except ``lqr``'s, so :func:`sb3_pomp.termination_lookup.termination_fn_for_env` gives every other
+suite task (:func:`suite_task_of`) the "never terminates" rule.
 
 Install with ``pip install "sb3_pomp[dmc]"`` (``shimmy[dm-control]``). Without a display, rendering needs
 ``MUJOCO_GL=egl`` (or ``osmesa``); training does not render.
@@ -60,7 +60,7 @@ def register_dm_control() -> None:
 
     :raises ImportError: When shimmy or dm_control is missing, with the command that installs them.
     """
-    if any(env_id.startswith(DMC_NAMESPACE + "/") for env_id in gym.registry):
+    if any(is_dm_control_id(env_id) for env_id in gym.registry):
         return
     if not dm_control_installed():
         raise ImportError(f"The dm_control/ envs need shimmy and dm-control, which are not installed. {INSTALL_HINT}")

@@ -58,11 +58,20 @@ def _mujoco_state(model: Any, data: Any) -> np.ndarray:
 def _set_mujoco_state(model: Any, data: Any, state: np.ndarray) -> None:
     import mujoco
 
-    spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    if state.size != mujoco.mj_stateSize(model, spec):
-        raise ValueError("restore_env_state: the saved simulator state belongs to another model.")
-    mujoco.mj_setState(model, data, state, spec)
+    mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
     mujoco.mj_forward(model, data)
+
+
+def _simulator(layer: gym.Env, kind: str) -> tuple[Any, Any]:
+    """The MuJoCo ``(model, data)`` of a simulator layer (a gymnasium MuJoCo env, or shimmy's suite env)."""
+    if kind == "mujoco":
+        return layer.model, layer.data
+    physics = layer._env.physics
+    return physics.model.ptr, physics.data.ptr
+
+
+def _saved_physics(state: dict[str, Any], kind: str) -> np.ndarray:
+    return state["mujoco"] if kind == "mujoco" else state["dm_control"]["physics"]
 
 
 def _dm_control_fingerprint(control: Any) -> list[Any]:
@@ -113,13 +122,13 @@ def _capture_one(env: gym.Env) -> dict[str, Any]:
             state["wrappers"].append(("Monitor", {k: copy.deepcopy(getattr(layer, k)) for k in _MONITOR_FIELDS}))
         elif kind == "mujoco":
             rng = layer._np_random
-            state["mujoco"] = _mujoco_state(layer.model, layer.data)
+            state["mujoco"] = _mujoco_state(*_simulator(layer, kind))
             state["np_random"] = None if rng is None else copy.deepcopy(rng.bit_generator.state)
         elif kind == "dm_control":
             control = layer._env
             state["dm_control"] = {
                 "model": _dm_control_fingerprint(control),
-                "physics": _mujoco_state(control.physics.model.ptr, control.physics.data.ptr),
+                "physics": _mujoco_state(*_simulator(layer, kind)),
                 "random": copy.deepcopy(control.task.random.get_state()),
                 "step_count": int(control._step_count),
                 "reset_next_step": bool(control._reset_next_step),
@@ -141,12 +150,12 @@ def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:
     simulators = [kind for kind in kinds if kind in _SIMULATORS]
     if simulators != [kind for kind in _SIMULATORS if kind in state]:
         raise ValueError(f"restore_env_state: the snapshot's simulator is not this env's ({simulators}).")
-    spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    simulator = layers[kinds.index(simulators[0])]
-    model = simulator.model if simulators[0] == "mujoco" else simulator._env.physics.model.ptr
-    saved_state = state["mujoco"] if simulators[0] == "mujoco" else state["dm_control"]["physics"]
-    same_task = simulators[0] == "mujoco" or state["dm_control"]["model"] == _dm_control_fingerprint(simulator._env)
-    if saved_state.size != mujoco.mj_stateSize(model, spec) or not same_task:
+    kind = simulators[0]
+    simulator = layers[kinds.index(kind)]
+    model, _ = _simulator(simulator, kind)
+    same_task = kind == "mujoco" or state["dm_control"]["model"] == _dm_control_fingerprint(simulator._env)
+    size = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION)
+    if _saved_physics(state, kind).size != size or not same_task:
         raise ValueError("restore_env_state: the saved simulator state belongs to another model.")
     fields = iter(f for _, f in state["wrappers"])
     for layer, kind in zip(layers, kinds):
@@ -154,12 +163,12 @@ def _restore_one(env: gym.Env, state: dict[str, Any]) -> None:
             for key, value in next(fields).items():
                 setattr(layer, key, copy.deepcopy(value))
         elif kind == "dm_control":
+            _set_mujoco_state(*_simulator(layer, kind), _saved_physics(state, kind))
             control, saved = layer._env, state["dm_control"]
-            _set_mujoco_state(control.physics.model.ptr, control.physics.data.ptr, saved["physics"])
             control.task.random.set_state(copy.deepcopy(saved["random"]))
             control._step_count, control._reset_next_step = saved["step_count"], saved["reset_next_step"]
         elif kind == "mujoco":
-            _set_mujoco_state(layer.model, layer.data, state["mujoco"])
+            _set_mujoco_state(*_simulator(layer, kind), _saved_physics(state, kind))
             if state["np_random"] is not None:
                 bit_generator = getattr(np.random, state["np_random"]["bit_generator"])()
                 bit_generator.state = copy.deepcopy(state["np_random"])

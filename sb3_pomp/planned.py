@@ -174,7 +174,7 @@ def _termination_rule(
     own = getattr(agent, "termination_fn", None)
     if own is not None and hasattr(agent.policy, "dynamics"):  # a POMP agent plans with its own rule
         source = env if env is not None else agent.get_env()
-        return own, None, source if isinstance(source, str) else (_env_id_of(source) if source is not None else None)
+        return own, None, source if isinstance(source, str) else _env_id_of(source)
     rule, env_id = _lookup_termination(agent, env)
     if rule is not None:
         return rule, None, env_id
