@@ -9,7 +9,7 @@ from __future__ import annotations
 import ast
 import functools
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from benchmarks.common import CHECKOUT as REPO
 
@@ -25,6 +25,8 @@ ARMS = (
     "maac-mbpo-nll",
     "maac-mbpo-nll-h1",
     "maac-mbpo-nll-np20",
+    "pomp-learned",
+    "pomp-rule",
 )
 #: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
 POMP_ARMS: dict[str, dict[str, Any] | None] = {
@@ -41,6 +43,10 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll": None,
     "maac-mbpo-nll-h1": None,
     "maac-mbpo-nll-np20": None,
+    # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
+    "pomp-learned": {},
+    # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
+    "pomp-rule": {},
 }
 #: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's MSE-scored refits (the rule the hopper_ab
 #: runs had), MBPO's target entropy (-1 on Hopper), MBPO's 20 policy updates per env step.
@@ -54,6 +60,7 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo-nll-h1": {"horizon": 1},
     # MBPO's update rate (20 critic and actor updates per env step) with MBPO's target entropy, on today's default.
     "maac-mbpo-nll-np20": {"target_entropy": -1.0, "n_policy_updates": 20},
+    "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.
 PLANNER_ARMS = tuple(arm for arm, planner in POMP_ARMS.items() if planner is not None)
@@ -159,13 +166,61 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BU
         else:
             from sb3_contrib import CrossQ as cls  # noqa: N813
         kwargs = _zoo_hyperparams(arm, env_id)
-        kwargs.pop("n_timesteps", None)
+        zoo_timesteps = int(float(kwargs.pop("n_timesteps", 0)))
         unsupported = sorted(set(kwargs) & {"normalize", "env_wrapper", "n_envs", "frame_stack", "callback"})
         if unsupported:
             raise ValueError(f"the zoo's {arm} entry for {env_id} sets {unsupported}, which this runner does not apply")
+        linear = zoo_linear_rate(kwargs.get("learning_rate"), zoo_timesteps)
+        if linear is not None:
+            kwargs["learning_rate"] = linear.at(0)
         policy = kwargs.pop("policy", "MlpPolicy")
-        return cls(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
+        agent = cls(policy, env, seed=seed, **{**kwargs, "buffer_size": buffer_size})
+        agent.zoo_linear_rate = linear  # saved with the agent, so that a resumed run goes on with it
+        return agent
     raise ValueError(f"unknown arm {arm!r}; choose from {ARMS}")
+
+
+class ZooLinearRate(NamedTuple):
+    """
+    The RL Zoo's ``lin_<value>`` learning rate: ``initial * (1 - t / n_timesteps)`` at env step ``t`` of a run of
+    the zoo's budget ``n_timesteps``. A study run learns in chunks between evaluations, where SB3's progress
+    (``1 - t / total`` of one ``learn`` call) restarts at every chunk, so :func:`follow_zoo_rate` sets the rate of
+    the chunk's first step as a constant before each chunk instead: the zoo's schedule to within one chunk.
+    """
+
+    initial: float
+    n_timesteps: int
+
+    def at(self, timestep: int) -> float:
+        return self.initial * max(0.0, 1.0 - timestep / self.n_timesteps)
+
+
+def zoo_linear_rate(learning_rate: Any, n_timesteps: int) -> ZooLinearRate | None:
+    """The zoo's ``"lin_7.3e-4"`` as a :class:`ZooLinearRate` over its ``n_timesteps``; ``None`` for a number.
+
+    :raises ValueError: For another string, or a linear rate without the entry's ``n_timesteps``.
+    """
+    if not isinstance(learning_rate, str):
+        return None
+    if not learning_rate.startswith("lin_") or n_timesteps <= 0:
+        raise ValueError(
+            f"zoo learning_rate {learning_rate!r} (n_timesteps {n_timesteps}): only 'lin_<value>' is known"
+        )
+    return ZooLinearRate(float(learning_rate[len("lin_") :]), int(n_timesteps))
+
+
+def follow_zoo_rate(agent: Any) -> None:
+    """Before a chunk of learning: an SAC/CrossQ agent with a :class:`ZooLinearRate` gets its rate at the agent's
+    step as a constant (agents without one are left as they are)."""
+    from stable_baselines3.common import utils
+
+    linear = getattr(agent, "zoo_linear_rate", None)
+    if linear is None:
+        return
+    agent.learning_rate = ZooLinearRate(*linear).at(int(agent.num_timesteps))
+    # SB3 >= 2.7 has FloatSchedule (its get_schedule_fn warns there); older versions only get_schedule_fn.
+    schedule = getattr(utils, "FloatSchedule", None) or utils.get_schedule_fn
+    agent.lr_schedule = schedule(agent.learning_rate)
 
 
 def agent_class(arm: str) -> Any:

@@ -84,6 +84,7 @@ from benchmarks.arms import (
     PACKED_ARMS,
     POMP_ARMS,
     agent_class,
+    follow_zoo_rate,
     make_agent,
     resolve_compile_updates,
     study_env_kwargs,
@@ -183,6 +184,36 @@ STUDIES = {
         "hopper_ab2",
         "Hopper-v5",
         tuple(RunSpec("maac-mbpo-nll", seed, 20_000) for seed in (0, 1)),
+        compile_updates="auto",
+    ),
+    # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
+    # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
+    # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps
+    # its files).
+    "learned_pendulum": Study(
+        "learned_pendulum",
+        "InvertedPendulum-v5",
+        tuple(RunSpec("pomp-learned", seed, 15_000) for seed in (0, 1, 2)),
+        compile_updates="auto",
+    ),
+    "hopper_learned": Study(
+        "hopper_learned",
+        "Hopper-v5",
+        (RunSpec("pomp-learned", 0, 20_000), RunSpec("pomp-rule", 0, 20_000)),
+        compile_updates="auto",
+    ),
+    # Issue 33, item 3: a terminating env with no written rule (POMP learns it: pomp.yml's default entry) against
+    # SB3 SAC with the zoo's settings, 2 seeds each. POMP to 15k (about 3 h of one core), SAC to 100k (about 1 h):
+    # the curves compare at equal steps up to 15k, and SAC's go on to show how many steps it needs for POMP's level.
+    "lunar": Study(
+        "lunar",
+        "LunarLanderContinuous-v3",
+        (
+            RunSpec("sac", 0, 100_000),
+            RunSpec("pomp", 0, 15_000),
+            RunSpec("sac", 1, 100_000),
+            RunSpec("pomp", 1, 15_000),
+        ),
         compile_updates="auto",
     ),
 }
@@ -328,7 +359,11 @@ def _save_checkpoint(model: Any, env: Any, paths: RunPaths, meta: dict[str, Any]
     model.save_replay_buffer(paths.at(t, ".pkl"))
     if hasattr(model, "save_model_buffer"):  # POMP's model rollouts: an exact resume between refits
         model.save_model_buffer(paths.at(t, MODEL_BUFFER_SUFFIX))
-    extra = {"rng": rng, "env": capture_env_state(env)}
+    try:
+        env_state = capture_env_state(env)
+    except TypeError:  # no exact snapshot of this env (e.g. Box2D's): a resume starts a new episode
+        env_state = None
+    extra = {"rng": rng, "env": env_state}
     _atomic_write_bytes(paths.at(t, ".state.pkl"), pickle.dumps(extra))
     previous = read_meta(paths)
     _atomic_write_bytes(paths.meta, (json.dumps(meta, indent=1) + "\n").encode())
@@ -358,9 +393,35 @@ def _load_checkpoint(paths: RunPaths, meta: dict[str, Any], env: Any, overrides:
             flush=True,
         )
     extra = pickle.loads(paths.at(t, ".state.pkl").read_bytes())
-    restore_env_state(model.get_env(), extra["env"])
+    if extra["env"] is None:
+        truncate_for_new_episode(model)
+        meta.setdefault("inexact_resumes", []).append(t)
+        print(
+            f"note: no exact snapshot of {paths.env_id} (only MuJoCo and DeepMind Control Suite envs have one): the "
+            f"run goes on from a new episode, its interrupted episode truncated at step {t}, so it is not the "
+            "uninterrupted run (recorded in the checkpoint meta as 'inexact_resumes')",
+            flush=True,
+        )
+    else:
+        restore_env_state(model.get_env(), extra["env"])
     restore_rng_state(extra["rng"], model.action_space)
     return model
+
+
+def truncate_for_new_episode(model: Any) -> None:
+    """
+    Go on from a new episode: the last stored transition of a running episode becomes a time-limit truncation (``done``
+    and ``timeout``: not terminal for learning, but the episode's end, as SB3's ``truncate_last_trajectory`` makes it),
+    and the next ``learn`` resets the env. A buffer without ``handle_timeout_termination`` is left as it is (a done
+    would be terminal there).
+    """
+    buffer = model.replay_buffer
+    if buffer.size() > 0 and buffer.handle_timeout_termination:
+        last = (buffer.pos - 1) % buffer.buffer_size
+        running = buffer.dones[last] == 0  # per env; an episode that had ended keeps its termination
+        buffer.dones[last, running] = 1.0
+        buffer.timeouts[last, running] = 1.0
+    model._last_obs = None  # SB3's _setup_learn resets the env
 
 
 #: A POMP checkpoint's model buffer (``save_model_buffer``): in the local checkpoints, not in the packs (it is
@@ -474,6 +535,7 @@ def run(
     while int(meta["timestep"]) < spec.steps:
         start = time.perf_counter()
         chunk = min(eval_freq, spec.steps - int(meta["timestep"]))
+        follow_zoo_rate(model)  # the zoo's lin_ learning rates (LunarLanderContinuous' SAC), else nothing
         model.learn(chunk, reset_num_timesteps=False)
         # Flush what the logger averaged since its last dump, so that every window ends at a checkpoint and a
         # resumed run logs the same rows as an uninterrupted one.

@@ -34,6 +34,7 @@ from sb3_pomp.planning import D3P_PAPER_SETTINGS, BasePlanner, PlanningProblem, 
 from sb3_pomp.pomp.losses import min_q
 from sb3_pomp.pomp.policies import squashed_gaussian_log_prob
 from sb3_pomp.termination import is_learned_termination
+from sb3_pomp.termination_lookup import env_id_of, termination_fn_for_env
 
 logger = logging.getLogger(__name__)
 
@@ -99,17 +100,6 @@ def _check_spaces(agent: BaseAlgorithm) -> None:
         )
 
 
-def _env_id_of(env: Any) -> str | None:
-    """The gymnasium id of a (vectorised) env, for saving: ``None`` when it has no spec."""
-    from stable_baselines3.common.vec_env import VecEnv
-
-    try:
-        spec = env.get_attr("spec", indices=[0])[0] if isinstance(env, VecEnv) else env.spec
-    except AttributeError:
-        return None
-    return getattr(spec, "id", None)
-
-
 def transitions_from_buffer(
     buffer: ReplayBuffer, device: th.device | str = "cpu", n_transitions: int | None = None
 ) -> TransitionBatch:
@@ -135,7 +125,6 @@ def transitions_from_buffer(
 def _lookup_termination(agent: BaseAlgorithm, env: Any) -> tuple[Callable | None, str | None]:
     """The written rule of ``env`` (or of the agent's env) and the env's id."""
     from sb3_pomp.dmc import make_env
-    from sb3_pomp.termination_lookup import termination_fn_for_env
 
     source = env if env is not None else agent.get_env()
     if source is None:
@@ -144,7 +133,7 @@ def _lookup_termination(agent: BaseAlgorithm, env: Any) -> tuple[Callable | None
             "pass env='Hopper-v5' (or termination_fn=fn)."
         )
     if not isinstance(source, str):
-        return termination_fn_for_env(source), _env_id_of(source)
+        return termination_fn_for_env(source), env_id_of(source)
     made = make_env(source, render_mode=None)
     try:
         return termination_fn_for_env(made), source
@@ -174,7 +163,7 @@ def _termination_rule(
     own = getattr(agent, "termination_fn", None)
     if own is not None and hasattr(agent.policy, "dynamics"):  # a POMP agent plans with its own rule
         source = env if env is not None else agent.get_env()
-        return own, None, source if isinstance(source, str) else _env_id_of(source)
+        return own, None, source if isinstance(source, str) else env_id_of(source)
     rule, env_id = _lookup_termination(agent, env)
     if rule is not None:
         return rule, None, env_id

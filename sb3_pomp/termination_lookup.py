@@ -459,6 +459,17 @@ def _gym_env_config(env: gym.Env, spec: Any) -> EnvConfig:
     return EnvConfig(spec.id, spec.name, spec.version, obs_dim, getter, model_getter)
 
 
+def env_id_of(env: gym.Env | VecEnv | None) -> str | None:
+    """The gymnasium id of a (vectorised) env (its first sub-env's), ``None`` without an env or a spec."""
+    if env is None:
+        return None
+    try:
+        spec = env.get_attr("spec", indices=[0])[0] if isinstance(env, VecEnv) else env.spec
+    except AttributeError:
+        return None
+    return getattr(spec, "id", None)
+
+
 def termination_fn_for_env(env: gym.Env | VecEnv, allow_vec_normalize: bool = False) -> TerminationFn | None:
     """
     Return the termination function of a known env, configured with the env's actual options.

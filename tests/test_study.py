@@ -845,6 +845,67 @@ def test_the_learner_ab_arms_change_only_what_they_name():
     ]
 
 
+def test_the_learned_termination_arm_changes_only_the_rule_and_its_studies_keep_the_first_studys_files():
+    """Issue 33's pomp-learned arm is pomp with termination_fn="learned" (Hopper has a written rule)."""
+    from sb3_pomp.learned_termination import LearnedTermination
+    from sb3_pomp.termination import HopperTermination
+
+    env = make_vec_env(ENV, n_envs=1, seed=0)
+    pomp, learned, rule = (
+        study.make_agent(arm, ENV, env, 0, compile_updates=False) for arm in ("pomp", "pomp-learned", "pomp-rule")
+    )
+    assert hyperparameters(rule) == hyperparameters(pomp) and rule.planner_kwargs == pomp.planner_kwargs
+    assert isinstance(rule.termination_fn, HopperTermination) and not rule._learned_termination
+    assert isinstance(pomp.termination_fn, HopperTermination) and not pomp._learned_termination
+    assert isinstance(learned.termination_fn, LearnedTermination) and learned._learned_termination
+    assert learned.policy.planner.rule.termination_fn is learned.termination_fn
+    changed = {k: v for k, v in hyperparameters(learned).items() if hyperparameters(pomp).get(k) != v}
+    assert changed.pop("policy_kwargs") == {**pomp.policy_kwargs, "termination_kwargs": {}}  # the classifier's
+    assert changed == {"_learned_termination": True} and learned.planner_kwargs == pomp.planner_kwargs
+    assert [s.name for s in study.STUDIES["learned_pendulum"].runs] == [f"pomp-learned_{i}" for i in range(3)]
+    assert [s.name for s in study.STUDIES["hopper_learned"].runs] == ["pomp-learned_0", "pomp-rule_0"]
+    assert study.RunPaths(*dirs(Path("r")), ENV, study.STUDIES["hopper_learned"].runs[1]).csv.name == (
+        "learning_Hopper-v5_pomp-rule_0.csv"
+    )
+
+
+def test_a_zoo_linear_learning_rate_follows_the_zoos_budget_across_chunks_and_resumes(tmp_path):
+    """The lunar study (no written termination rule): SAC with the zoo's LunarLanderContinuous-v3 entry, whose
+    ``lin_7.3e-4`` decays over the zoo's 500k steps whatever the chunks a run learns in; POMP with pomp.yml's
+    default entry and a learned rule."""
+    from sb3_pomp.learned_termination import LearnedTermination
+
+    env_id = "LunarLanderContinuous-v3"
+    assert [s.name for s in study.STUDIES["lunar"].runs] == ["sac_0", "pomp_0", "sac_1", "pomp_1"]
+    env = make_vec_env(env_id, n_envs=1, seed=0)
+    pomp = study.make_agent("pomp", env_id, env, 0, compile_updates=False)
+    assert isinstance(pomp.termination_fn, LearnedTermination) and pomp.horizon == 4  # the default entry's H
+
+    def small_zoo_sac(arm: str, env_id: str, env: Any, seed: int) -> SAC:
+        agent = study.make_agent(arm, env_id, env, seed)
+        assert agent.zoo_linear_rate == (7.3e-4, 500_000) and agent.learning_rate == pytest.approx(7.3e-4)
+        assert agent.policy_kwargs["net_arch"] == [400, 300] and agent.tau == 0.01
+        agent.learning_starts, agent.batch_size = 100, 32  # train from step 100, in a test's time
+        return agent
+
+    with pytest.raises(ValueError, match="only 'lin_<value>'"):
+        arms.zoo_linear_rate("exp_1e-3", 1000)
+    for steps in (200, 400):  # two processes: the second resumes the first's checkpoint
+        study.run(env_id, study.RunSpec("sac", 0, steps), *dirs(tmp_path), eval_freq=200, n_eval=1, make=small_zoo_sac)
+    paths = study.RunPaths(*dirs(tmp_path), env_id, study.RunSpec("sac", 0, 400))
+    agent = SAC.load(paths.at(400, ".zip"), device="cpu")
+    agent.load_replay_buffer(paths.at(400, ".pkl"))
+    assert tuple(agent.zoo_linear_rate) == (7.3e-4, 500_000)
+    # Box2D has no exact env snapshot: the resume at 200 went on from a new episode, the old one truncated there.
+    assert json.loads(paths.meta.read_text())["inexact_resumes"] == [200]
+    buffer = agent.replay_buffer
+    assert buffer.dones[199, 0] == 1.0 and buffer.timeouts[199, 0] == 1.0
+    assert buffer.timeouts[:400].sum() == 1.0  # LunarLander's 1000-step limit is not reached in 400 steps
+    # The last chunk (steps 200-400) trained at the zoo's rate at step 200, not SB3's restarted progress.
+    assert agent.actor.optimizer.param_groups[0]["lr"] == pytest.approx(7.3e-4 * (1 - 200 / 500_000))
+    assert agent.critic.optimizer.param_groups[0]["lr"] == pytest.approx(7.3e-4 * (1 - 200 / 500_000))
+
+
 def test_sac_arm_does_not_import_rl_zoo3():
     """Importing rl_zoo3 patches gymnasium's TimeLimit: the zoo arms read its files without importing it."""
     code = (

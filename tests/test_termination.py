@@ -28,7 +28,13 @@ from sb3_pomp.termination import (
     finite_rows,
     never_terminates,
 )
-from sb3_pomp.termination_lookup import SUPPORTED_VERSIONS, TERMINATION_FNS, EnvConfig, termination_fn_for_env
+from sb3_pomp.termination_lookup import (
+    SUPPORTED_VERSIONS,
+    TERMINATION_FNS,
+    EnvConfig,
+    env_id_of,
+    termination_fn_for_env,
+)
 
 INF = float("inf")
 ENV_IDS = [
@@ -318,6 +324,16 @@ def test_unknown_env_returns_none() -> None:
     assert termination_fn_for_env(gym.make("MountainCarContinuous-v0")) is None
     assert termination_fn_for_env(gym.make("CartPole-v1")) is None
     assert termination_fn_for_env(DummyVecEnv([lambda: gym.make("MountainCarContinuous-v0")])) is None
+
+
+def test_env_id_of_reads_the_spec_of_an_env_or_of_a_vec_envs_first_sub_env() -> None:
+    """The one helper POMP's warnings and PlannedAgent's files name envs by."""
+    from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
+
+    assert env_id_of(gym.make("Hopper-v5")) == "Hopper-v5"
+    assert env_id_of(DummyVecEnv([lambda: gym.make("MountainCarContinuous-v0")] * 2)) == "MountainCarContinuous-v0"
+    assert env_id_of(HopperEnv()) is None  # built without gym.make: no spec
+    assert env_id_of(DummyVecEnv([HopperEnv])) is None and env_id_of(None) is None
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")

@@ -18,7 +18,7 @@ from sb3_pomp.pomp.model_pipeline import RolloutSettings, model_buffer_capacity
 from sb3_pomp.pomp.policies import NONFINITE_OBS_MODES
 from sb3_pomp.pomp.update import UpdateSettings
 from sb3_pomp.termination import TerminationFn, is_learned_termination
-from sb3_pomp.termination_lookup import termination_fn_for_env
+from sb3_pomp.termination_lookup import env_id_of, termination_fn_for_env
 
 if TYPE_CHECKING:
     from sb3_pomp.pomp.pomp import POMP
@@ -279,14 +279,3 @@ def resolve_termination(
         env_id_of(env),
     )
     return None, True
-
-
-def env_id_of(env: VecEnv | None) -> str | None:
-    """The gymnasium id of a (vectorised) env, ``None`` when it has no spec."""
-    if env is None:
-        return None
-    try:
-        spec = env.get_attr("spec")[0]
-    except AttributeError:
-        return None
-    return getattr(spec, "id", None)
