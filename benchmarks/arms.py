@@ -28,7 +28,8 @@ ARMS = (
     "pomp-learned",
     "pomp-rule",
 )
-#: The arms that are POMP agents, and what each changes in ``pomp.yml``'s planner settings (``None``: no planner).
+#: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
+#: planner).
 POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "pomp": {},
     "maac": None,
@@ -154,8 +155,8 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BU
         planner_change = POMP_ARMS[arm]
         if planner_change is None:
             kwargs["planner"], kwargs["planner_kwargs"] = None, None
-        else:
-            kwargs["planner_kwargs"] = {**(kwargs.get("planner_kwargs") or {}), **planner_change}
+        elif planner_change:
+            kwargs["decision"] = {**(kwargs.get("decision") or {}), **planner_change}
         # The runner builds the envs (study_env_maker, study_env_kwargs): the entry's env options are applied there.
         kwargs.pop("n_timesteps", None), kwargs.pop("env_kwargs", None), kwargs.pop("env_wrapper", None)
         policy = kwargs.pop("policy", "MlpPolicy")

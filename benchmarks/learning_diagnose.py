@@ -658,12 +658,17 @@ class PlannerVariant:
     entropy_bonus: str | None = None
 
     @property
-    def settings(self) -> dict[str, Any]:
-        """The planner keyword arguments the variant replaces."""
-        settings = {"terminal_action": self.terminal_action, "horizon": self.horizon}
+    def decision(self) -> dict[str, Any]:
+        """The decision-rule settings the variant replaces."""
+        settings: dict[str, Any] = {"terminal_action": self.terminal_action}
         if self.entropy_bonus is not None:
             settings["entropy_bonus"] = "always" if self.entropy_bonus == "on" else "never"
         return {k: v for k, v in settings.items() if v is not None}
+
+    @property
+    def planner_kwargs(self) -> dict[str, Any]:
+        """The planner keyword arguments the variant replaces."""
+        return {} if self.horizon is None else {"horizon": self.horizon}
 
     @property
     def suffix(self) -> str:
@@ -674,8 +679,8 @@ class PlannerVariant:
 
     def apply(self, agent: Any) -> None:
         """Re-attach ``agent``'s planner with the variant's settings (nothing to do for none)."""
-        if self.settings:
-            agent.set_planner(agent.planner, **{**agent.planner_kwargs, **self.settings})
+        if self.decision or self.planner_kwargs:
+            agent.set_planner(agent.planner, self.decision, **{**agent.planner_kwargs, **self.planner_kwargs})
 
 
 def attach_study_planner(agent: Any, env_id: str) -> None:
@@ -688,8 +693,7 @@ def attach_study_planner(agent: Any, env_id: str) -> None:
         return
     from benchmarks.arms import pomp_hyperparams
 
-    own = {"entropy_bonus": agent.planner_kwargs["entropy_bonus"]}
-    agent.set_planner("d3p", **{**own, **pomp_hyperparams(env_id).get("planner_kwargs", {})})
+    agent.set_planner("d3p", agent.decision, **pomp_hyperparams(env_id).get("planner_kwargs", {}))
 
 
 def write_machine_file(args: argparse.Namespace, suffix: str) -> None:

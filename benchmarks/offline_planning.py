@@ -267,9 +267,9 @@ def run_rows(rows: list[Row], seed0: int = 0, round_size: int = 5) -> Path:
                 continue
             agent_zip = checkpoints_dir() / f"{STUDY_STEM}_{row.policy_step}_steps.zip"
             agent = SAC.load(agent_zip, device="cpu")
-            kwargs = dict(conservative_coef=row.conservative_coef, uncertainty_coef=row.uncertainty_coef)
-            kwargs["terminal_action"] = row.terminal_action
-            kwargs.update(planner=row.planner, planner_kwargs=_planner_kwargs(row), env=ENV_ID)
+            decision = dict(conservative_coef=row.conservative_coef, uncertainty_coef=row.uncertainty_coef)
+            decision["terminal_action"] = row.terminal_action
+            kwargs = dict(decision=decision, planner=row.planner, planner_kwargs=_planner_kwargs(row), env=ENV_ID)
             planned = PlannedAgent.load(model_path(row.model), agent=agent, **kwargs)
             print(f"{row.name}: {planned.planner!r}", flush=True)
             act_alone, act_planned = _deterministic(agent), _deterministic(planned)
@@ -481,12 +481,17 @@ def diagnose(
     from sb3_pomp.planned import PlannedAgent
 
     agent = SAC.load(checkpoints_dir() / f"{STUDY_STEM}_{policy_step}_steps.zip", device="cpu")
-    planned = PlannedAgent.load(model_path(model), agent=agent, env=ENV_ID, terminal_action=terminal_action)
+    planned = PlannedAgent.load(
+        model_path(model), agent=agent, env=ENV_ID, decision=dict(terminal_action=terminal_action)
+    )
     states = _policy_states(agent, n_states, seed)
     obs = th.as_tensor(np.stack([s[0] for s in states]), dtype=th.float32)
     result = planned.plan(obs, deterministic=True)
     plain = PlannedAgent.load(
-        model_path(model), agent=agent, env=ENV_ID, conservative_coef=0.0, entropy_bonus="never", terminal_action="plan"
+        model_path(model),
+        agent=agent,
+        env=ENV_ID,
+        decision=dict(conservative_coef=0.0, entropy_bonus="never", terminal_action="plan"),
     )
     problem = plain.problem(deterministic=True)
     with th.no_grad():

@@ -24,7 +24,7 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from benchmarks.common import RESULTS, write_machine_info, write_rows
-from sb3_pomp import POMP
+from sb3_pomp import POMP, DecisionSettings
 from sb3_pomp.planning import D3P_PAPER_SETTINGS
 
 PAPER_DELTA = {"InvertedPendulum-v5": 50.0, "Hopper-v5": 20.0, "Walker2d-v5": 10.0, "HalfCheetah-v5": 20.0}
@@ -156,7 +156,7 @@ def quality(args: argparse.Namespace) -> None:
             "conservative",
             f"conservative_coef={coef}",
             "d3p",
-            {**base, "conservative_coef": coef},
+            {**base, "decision": DecisionSettings(conservative_coef=coef)},
             with_return=not args.quick,
         )
     for coef in (0.0, 0.1):
@@ -164,7 +164,7 @@ def quality(args: argparse.Namespace) -> None:
             "conservative",
             f"RAND init, conservative_coef={coef}",
             "d3p",
-            {**base, "init": "random", "conservative_coef": coef},
+            {**base, "init": "random", "decision": DecisionSettings(conservative_coef=coef)},
         )
 
     RESULTS.mkdir(parents=True, exist_ok=True)

@@ -86,7 +86,7 @@ def probe(agent_path: str) -> dict:
     cases = {
         "d3p_default_eval": ("d3p", {}, True),
         "d3p_paper_eval": ("d3p", paper, True),
-        "d3p_default_collect": ("d3p", {"train_iterations": None}, False),
+        "d3p_default_collect": ("d3p", {"decision": {"train_iterations": None}}, False),
         "cem_eval": ("cem", {}, True),
     }
     for name, (planner, kwargs, deterministic) in cases.items():

@@ -19,7 +19,7 @@ Arms (all at the same evaluation protocol):
   trains, D3P in the data-collection loop);
 * ``maac``: the same agent with ``planner=None``;
 * ``pomp-nobonus``: ``pomp`` without the entropy bonus ``-alpha log pi`` in D3P's objective in data collection
-  too (``entropy_bonus="never"``; ``pomp`` has it there, as the authors train, and plans without it at
+  too (``decision=dict(entropy_bonus="never")``; ``pomp`` has it there, as the authors train, and plans without it at
   evaluation): whether the exploration the bonus adds helps or hurts learning (its own studies);
 * ``sac``: SB3 SAC with the RL Zoo's hyper-parameters for the task (its ``-v4`` entry);
 * ``crossq``: sb3-contrib CrossQ with the RL Zoo's hyper-parameters.

@@ -9,8 +9,8 @@ and holds its own typed settings (:class:`DecisionSettings`), apart from the pla
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, fields
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import torch as th
@@ -83,10 +83,56 @@ class DecisionSettings:
         return tuple(f.name for f in fields(cls))
 
     @classmethod
-    def split(cls, kwargs: dict[str, Any]) -> tuple[DecisionSettings, dict[str, Any]]:
+    def of(
+        cls, value: DecisionSettings | Mapping[str, Any] | None, base: DecisionSettings | None = None
+    ) -> DecisionSettings:
         """
-        Split keyword arguments that carry both kinds (POMP's ``planner_kwargs``) into the decision rule's
-        settings and the planner's own arguments.
+        The settings an argument ``decision=`` gives (POMP's and :class:`~sb3_pomp.PlannedAgent`'s alike).
+
+        :param value: Settings as they are; a mapping of some fields, which replace those of ``base``; or ``None``
+            (``base``).
+        :param base: What a mapping changes and ``None`` keeps (default: ``DecisionSettings()``).
+        :raises ValueError: For a name that is not a field (the message lists the fields).
+        :raises TypeError: For anything else.
+        """
+        base = cls() if base is None else base
+        if value is None:
+            return base
+        if isinstance(value, cls):
+            return value
+        if not isinstance(value, Mapping):
+            raise TypeError(f"decision must be a DecisionSettings, a dict of its fields or None, got {value!r}.")
+        unknown = sorted(set(value) - set(cls.names()))
+        if unknown:
+            raise ValueError(f"decision: unknown setting(s) {unknown}; the decision rule's are {list(cls.names())}.")
+        return replace(base, **value)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields by name (what files store; ``DecisionSettings(**d)`` rebuilds them)."""
+        return {name: getattr(self, name) for name in self.names()}
+
+    @classmethod
+    def refuse_in(cls, planner_kwargs: Mapping[str, Any], where: str) -> None:
+        """
+        Refuse decision-rule settings among a planner's keyword arguments, saying where they go.
+
+        :param planner_kwargs: The planner's keyword arguments.
+        :param where: Who was given them, for the message (e.g. ``"POMP"``).
+        :raises ValueError: When one of :meth:`names` is among them.
+        """
+        misplaced = [name for name in cls.names() if name in planner_kwargs]
+        if misplaced:
+            given = ", ".join(f"{name}={planner_kwargs[name]!r}" for name in misplaced)
+            raise ValueError(
+                f"{where}: {misplaced} belong to the decision rule, not to the planner: pass decision=dict({given}) "
+                "(or a sb3_pomp.DecisionSettings) instead of putting them in the planner's keyword arguments."
+            )
+
+    @classmethod
+    def split(cls, kwargs: Mapping[str, Any]) -> tuple[DecisionSettings, dict[str, Any]]:
+        """
+        Split keyword arguments that carry both kinds, as saved files before the ``decision`` argument did (POMP's
+        ``planner_kwargs``), into the decision rule's settings and the planner's own arguments.
 
         :param kwargs: Decision-rule settings (:meth:`names`) and planner arguments.
         :return: ``(settings, planner_kwargs)``.

@@ -47,6 +47,10 @@ MIN_TRANSITIONS = 1000
 #: chosen on POMP's own agents, whose model is fitted on the policy's latest data) lowered the best one's by 800.
 PLANNED_D3P_DEFAULTS: dict[str, Any] = dict(D3P_PAPER_SETTINGS)
 
+#: The decision rule's settings of a :class:`PlannedAgent` where ``decision`` does not set them: the rule's defaults,
+#: with the planner's own iteration count in data collection (``train_iterations=None``: there is no training loop).
+PLANNED_DECISION = DecisionSettings(entropy_bonus=DEFAULT_ENTROPY_BONUS, train_iterations=None)
+
 #: What D3P ran with in files saved before :data:`PLANNED_D3P_DEFAULTS` (the constructor's defaults then), for
 #: the keys their ``planner_kwargs`` did not set: an old file plans as it did (and benchmark rows recorded then).
 PLANNED_D3P_DEFAULTS_BEFORE = {"n_iterations": 3, "n_step_sizes": 4, "step_clip": 0.25 / 3}
@@ -79,8 +83,7 @@ def _default_planner_kwargs(agent: BaseAlgorithm, planner: str) -> dict[str, Any
     """
     own_planner, own_kwargs = getattr(agent, "planner", None), getattr(agent, "planner_kwargs", None)
     if own_planner == planner and isinstance(own_kwargs, dict):  # POMP
-        _, kwargs = DecisionSettings.split(own_kwargs)
-        return {k: v for k, v in kwargs.items() if k != "horizon"}
+        return {k: v for k, v in own_kwargs.items() if k != "horizon"}
     return dict(PLANNED_D3P_DEFAULTS) if planner == "d3p" else {}
 
 
@@ -247,19 +250,12 @@ class PlannedAgent:
         arguments for its fits (``max_epochs``, ``learning_rate``, ...), mixed.
     :param horizon: Plan length H (the critic scores the last step). ``None``: a POMP agent's ``horizon``,
         else 3 (the paper's Hopper value).
-    :param conservative_coef: Weight of the conservative term ``c * log pi(a_0 | x_0)`` at evaluation
-        (``deterministic=True``), 0.1 as in the authors' evaluation; 0 (with a log line) for deterministic
-        actors (TD3), which have no log-density.
-    :param entropy_bonus: Where the objective adds ``-alpha log pi`` to every step, with the agent's own
-        temperature: ``"collection"`` (``deterministic=False`` only), ``"always"`` (POMP's objective in the
-        authors' code) or ``"never"`` (see :class:`~sb3_pomp.decision_rule.DecisionSettings`; agents without a
-        temperature, TD3, get none).
-    :param uncertainty_coef: Penalty on the ensemble's disagreement along the plan (0: off; see
-        ``docs/planning.md``).
-    :param terminal_action: ``"plan"`` (the paper): the critic scores the plan's own last action,
-        ``Q(x_{H-1}, a_{H-1})``, which the planner then moves along ``dQ/da``. ``"policy"``: the critic scores
-        the policy's mean action there, ``V(x_{H-1}) = Q(x_{H-1}, pi(x_{H-1}))``, so the planner cannot move the
-        last action toward where the critic extrapolates off the policy's actions (it still sees ``dV/dx``).
+    :param decision: The decision rule's settings (:class:`~sb3_pomp.decision_rule.DecisionSettings`, as POMP's
+        ``decision``), or a dict of the fields to change in :data:`PLANNED_DECISION` (the defaults here:
+        ``conservative_coef`` 0.1 at evaluation as in the authors' code, ``entropy_bonus="collection"`` with the
+        agent's own temperature, no uncertainty penalty, ``terminal_action="plan"``; ``train_iterations`` does
+        not apply: the planner's ``n_iterations`` holds). Deterministic actors (TD3) have no log-density: they get
+        neither the conservative term nor the entropy bonus (a log line says so).
     :param env: The env (or its id) the agent acts in: gives the termination function of the model
         rollouts. ``None``: the agent's env.
     :param termination_fn: Explicit ``(obs, act, next_obs) -> bool`` function (overrides the lookup; checked on a
@@ -284,10 +280,7 @@ class PlannedAgent:
         planner_kwargs: dict[str, Any] | None = None,
         model_kwargs: dict[str, Any] | None = None,
         horizon: int | None = None,
-        conservative_coef: float = 0.1,
-        entropy_bonus: str | bool = DEFAULT_ENTROPY_BONUS,
-        uncertainty_coef: float = 0.0,
-        terminal_action: str = "plan",
+        decision: DecisionSettings | dict[str, Any] | None = None,
         env: Any = None,
         termination_fn: Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor] | str | None = None,
         transitions: ReplayBuffer | tuple[Any, ...] | None = None,
@@ -311,9 +304,8 @@ class PlannedAgent:
         self.model_settings = ModelSettings().replace(
             {k: v for k, v in self.model_kwargs.items() if k not in ("obs_dim", "action_dim")}
         )
-        settings = DecisionSettings(
-            float(conservative_coef), entropy_bonus, float(uncertainty_coef), terminal_action, None
-        )
+        DecisionSettings.refuse_in(planner_kwargs or {}, "PlannedAgent")
+        settings = DecisionSettings.of(decision, PLANNED_DECISION)
         if self.kind == "deterministic" and (settings.conservative_coef or settings.entropy_bonus != "never"):
             logger.info(
                 "PlannedAgent: %s has a deterministic actor (no log-density): the conservative term and the entropy "
@@ -341,25 +333,9 @@ class PlannedAgent:
                 self.fit_termination(self._fit_data(transitions, n_transitions))
 
     @property
-    def settings(self) -> DecisionSettings:
-        """The decision rule's settings (the planner's are ``planner_kwargs``)."""
+    def decision(self) -> DecisionSettings:
+        """The decision rule's settings (the planner's are ``planner_kwargs``), as POMP's ``decision``."""
         return self.rule.settings
-
-    @property
-    def conservative_coef(self) -> float:
-        return self.settings.conservative_coef
-
-    @property
-    def entropy_bonus(self) -> str:
-        return self.settings.entropy_bonus
-
-    @property
-    def uncertainty_coef(self) -> float:
-        return self.settings.uncertainty_coef
-
-    @property
-    def terminal_action(self) -> str:
-        return self.settings.terminal_action
 
     # ------------------------------------------------------------------ set-up
     def _new_ensemble(self) -> ProbabilisticEnsemble:
@@ -550,10 +526,7 @@ class PlannedAgent:
             "planner_defaults": "paper",  # planner_kwargs are complete (files without this key: see load)
             "model_kwargs": self.model_kwargs,
             "horizon": self.horizon,
-            "conservative_coef": self.conservative_coef,
-            "entropy_bonus": self.entropy_bonus,
-            "uncertainty_coef": self.uncertainty_coef,
-            "terminal_action": self.terminal_action,
+            "decision": self.decision.as_dict(),
             "env_id": self.env_id,
             "ensemble": planned_files.ensemble_config(self.dynamics),
             "learned_termination": None if self.termination_model is None else self.termination_model.config(),
@@ -591,7 +564,8 @@ class PlannedAgent:
         Load a :meth:`save`'d planner: the fitted model, the settings, and the agent (from ``agent`` if given,
         else from the referenced or embedded zip).
 
-        :param kwargs: Overrides of the saved settings (e.g. ``planner_kwargs``, ``termination_fn``, ``env``).
+        :param kwargs: Overrides of the saved settings (e.g. ``planner_kwargs``, ``termination_fn``, ``env``;
+            ``decision=dict(...)`` changes the fields it names in the saved decision settings).
         """
         file = planned_files.read(path)
         settings = file.settings
@@ -600,8 +574,7 @@ class PlannedAgent:
         ensemble, model = planned_files.saved_model(file)
         options = {
             key: settings[key]
-            for key in ("planner", "planner_kwargs", "model_kwargs", "horizon", "conservative_coef")
-            + ("entropy_bonus", "uncertainty_coef", "terminal_action")
+            for key in ("planner", "planner_kwargs", "model_kwargs", "horizon", "decision")
             if key in settings
         }
         options["env"] = settings["env_id"]
@@ -612,6 +585,10 @@ class PlannedAgent:
         if options.get("planner", "d3p") == "d3p" and "planner_defaults" not in settings:
             # Saved before PLANNED_D3P_DEFAULTS: D3P as it ran then.
             options["planner_kwargs"] = {**PLANNED_D3P_DEFAULTS_BEFORE, **options.get("planner_kwargs", {})}
+        decision = kwargs.pop("decision", None)  # a dict changes some of the saved settings, as in set_planner
+        if decision is not None:
+            saved = DecisionSettings.of(options.get("decision"), PLANNED_DECISION)
+            options["decision"] = DecisionSettings.of(decision, saved)
         options.update(kwargs)
         planned = cls(agent, ensemble.to(agent.device), **options)
         planned.agent_path = settings["agent_path"]

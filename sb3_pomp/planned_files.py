@@ -25,8 +25,13 @@ from sb3_pomp.model_settings import ModelSettings
 
 __all__ = ["SAVE_FORMAT", "PlannedFile", "ensemble_config", "load_agent", "read", "saved_model", "write"]
 
-#: Format version of :meth:`PlannedAgent.save` files.
-SAVE_FORMAT = 1
+#: Format version of :meth:`PlannedAgent.save` files: 2 since the decision rule's settings are saved as one
+#: ``"decision"`` entry (format 1 had ``conservative_coef``, ``entropy_bonus``, ``uncertainty_coef`` and
+#: ``terminal_action`` at the top level; :func:`read` converts them).
+SAVE_FORMAT = 2
+
+#: The decision rule's settings at the top level of a format 1 file.
+_FORMAT_1_DECISION_KEYS = ("conservative_coef", "entropy_bonus", "uncertainty_coef", "terminal_action")
 
 #: The ensemble's constructor arguments saved with its state dict (its trainer's go under ``"trainer"``).
 ENSEMBLE_FIELDS = ("obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes")
@@ -89,7 +94,7 @@ def read(path: str | pathlib.Path) -> PlannedFile:
     """
     Read a zip written by :func:`write`.
 
-    :raises ValueError: When its format is not :data:`SAVE_FORMAT`.
+    :raises ValueError: When its format is not one this code reads (files of format 1 are converted).
     """
     with zipfile.ZipFile(path) as archive:
         names = archive.namelist()
@@ -101,8 +106,15 @@ def read(path: str | pathlib.Path) -> PlannedFile:
             else None
         )
         embedded = archive.read("agent.zip") if "agent.zip" in names else None
-    if settings.get("format") != SAVE_FORMAT:
-        raise ValueError(f"PlannedAgent.load: {path} has format {settings.get('format')}, expected {SAVE_FORMAT}.")
+    version = settings.get("format")
+    if version not in (1, SAVE_FORMAT):
+        raise ValueError(
+            f"PlannedAgent.load: {path} has format {version}; this sb3_pomp reads formats 1 to {SAVE_FORMAT}"
+            + (": upgrade sb3_pomp." if isinstance(version, int) and version > SAVE_FORMAT else ".")
+        )
+    if version == 1:
+        settings["decision"] = {key: settings.pop(key) for key in _FORMAT_1_DECISION_KEYS if key in settings}
+        settings["format"] = SAVE_FORMAT
     return PlannedFile(settings, state, learned, embedded)
 
 

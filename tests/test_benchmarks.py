@@ -129,3 +129,43 @@ def test_refit_score_runs_the_demo_agent_with_the_asked_score_and_logs_each_refi
     # MBPO's patience: more than 5 epochs without progress, so at least 7 epochs; the values are the refit's own.
     assert refits[0]["model/epochs"] >= 7 and refits[0]["model/holdout_loss"] == row["first_refit_holdout_nll"]
     assert 0 <= row["policy_mean"] <= 300
+
+
+def test_critic_targets_sets_hoppers_state_from_its_observation_exactly():
+    """What benchmarks/critic_targets.py's real targets rest on: stepping from a state set from an observation
+    (x = 0) gives the observation, reward and termination the env gave from the state it came from."""
+    from benchmarks.critic_targets import measure, set_planar_state
+
+    env_id = "Hopper-v5"
+    with pytest.raises(ValueError, match="Hopper only"):
+        measure(None, "Walker2d-v5", 10, seed=0)  # its contact solver's warm start is not in the observation
+    env, copy = gym.make(env_id), gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    copy.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        action = rng.uniform(-1, 1, env.action_space.shape)
+        set_planar_state(copy, obs.astype(np.float64))
+        expected = env.step(action)
+        got = copy.unwrapped.step(action)
+        np.testing.assert_allclose(got[0], expected[0], rtol=0, atol=1e-9)
+        assert got[1] == pytest.approx(expected[1], abs=1e-9) and got[2] == expected[2]
+        if expected[2]:
+            break
+        obs = expected[0]
+
+
+def test_critic_targets_measures_a_pomp_agents_gaps_on_its_own_recent_states():
+    from settings import TINY_POMP_KWARGS
+
+    from benchmarks.critic_targets import COLUMNS, measure
+    from sb3_pomp import POMP
+
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, planner=None, **TINY_POMP_KWARGS)
+    model.learn(300)
+    row = measure(model, "Hopper-v5", 200, seed=0)
+    assert set(row) == set(COLUMNS) - {"run", "timestep"} and 0 < row["n_states"] <= 200
+    assert all(np.isfinite(v) for v in row.values())
+    # The rule applies to the model's and the env's next states alike: over 200 states they rarely disagree.
+    assert abs(row["done_model"] - row["done_real"]) < 0.05
+    assert row["implied_bias"] == pytest.approx(row["target_gap"] / (1 - model.gamma))

@@ -9,7 +9,7 @@ import torch
 from settings import CountingModel
 from torch import Tensor, nn
 
-from sb3_pomp import POMP
+from sb3_pomp import POMP, DecisionSettings
 from sb3_pomp.planning import (
     D3PPlanner,
     PlanningProblem,
@@ -98,7 +98,7 @@ def test_func_backward_equals_autograd_on_ensemble_and_critic(
     agent: POMP, value_gradient: str, uncertainty_coef: float
 ):
     """POMP's own problem: elite-mean ensemble, min of the twin critic, Hopper's termination, all bonuses on."""
-    agent.set_planner("d3p", uncertainty_coef=uncertainty_coef, entropy_bonus="always")  # every term of the objective
+    agent.set_planner("d3p", DecisionSettings(uncertainty_coef=uncertainty_coef, entropy_bonus="always"))  # every term
     obs = hopper_obs(32)
     with agent.dynamics.frozen_elites():
         problem = agent.policy.planner.problem(agent.policy, deterministic=True)
@@ -110,7 +110,7 @@ def test_func_backward_equals_autograd_on_ensemble_and_critic(
 
 def test_step_outputs_and_rollout_terms_agree(agent: POMP) -> None:
     """``step_outputs`` (the func pass's step) and ``rollout``'s terms come from the same ``step_term``."""
-    agent.set_planner("d3p", uncertainty_coef=0.5)
+    agent.set_planner("d3p", DecisionSettings(uncertainty_coef=0.5))
     obs = hopper_obs(8)
     with torch.no_grad(), agent.dynamics.frozen_elites():
         problem = agent.policy.planner.problem(agent.policy, deterministic=True)

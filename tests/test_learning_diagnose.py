@@ -10,7 +10,7 @@ import torch as th
 from settings import TINY_POMP_KWARGS
 
 from benchmarks import learning_diagnose as diag
-from sb3_pomp import POMP
+from sb3_pomp import POMP, DecisionSettings
 
 ENV = "Hopper-v5"
 
@@ -289,8 +289,8 @@ def test_entropy_bonus_variant_replans_with_the_authors_objective(agent, tmp_pat
 def test_a_maac_snapshot_gets_the_study_planner_with_the_bonus_mode_it_was_saved_with(agent, tmp_path):
     maac = POMP.load(_saved(agent, tmp_path / "pomp.zip"), device="cpu")
     maac.set_planner(None)
-    for saved_kwargs, mode in (({"entropy_bonus": "collection"}, "collection"), ({}, "always")):
-        maac.planner_kwargs = saved_kwargs  # {}: what a MAAC run saved before the modes existed
+    for mode in ("collection", "always"):  # "always": as MAAC runs saved before the modes load (test_saved_formats)
+        maac.decision = DecisionSettings(entropy_bonus=mode)
         snapshot = POMP.load(_saved(maac, tmp_path / "maac.zip"), device="cpu")
         assert snapshot.policy.planner is None
         diag.attach_study_planner(snapshot, ENV)

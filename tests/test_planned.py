@@ -108,7 +108,7 @@ def test_deterministic_actor_plans_without_conservative_term(caplog):
     agent.learn(300)
     with caplog.at_level(logging.INFO, logger="sb3_pomp.planned"):
         planned = PlannedAgent(agent, **FIT)
-    assert planned.conservative_coef == 0.0 and planned.entropy_bonus == "never"
+    assert planned.decision.conservative_coef == 0.0 and planned.decision.entropy_bonus == "never"
     assert "deterministic actor" in caplog.text
     problem = planned.problem(deterministic=True)
     assert problem.log_prob is None and problem.conservative_coef == 0.0
@@ -178,7 +178,7 @@ def test_pomp_agent_plans_with_its_own_model_at_the_same_cost_as_its_predict(tin
     theirs, _ = agent.predict(obs, deterministic=True)
     np.testing.assert_allclose(mine, theirs, atol=1e-6)
     # The agent's own planner settings (not the decision rule's) become the wrapper's; given ones win.
-    agent.set_planner("d3p", n_iterations=2, n_step_sizes=8, conservative_coef=0.2)
+    agent.set_planner("d3p", dict(conservative_coef=0.2), n_iterations=2, n_step_sizes=8)
     planned = PlannedAgent(agent, planner_kwargs=dict(n_step_sizes=4), progress_bar=False)
     assert planned.planner_kwargs == dict(n_iterations=2, n_step_sizes=4)
     agent.set_planner(None)
@@ -265,7 +265,7 @@ def test_compare_returns_pairs_episodes_by_seed(sac_agent):
 
 def test_terminal_action_policy_scores_the_last_state_with_the_policys_action(sac_agent, tmp_path):
     # Without the entropy bonus (its -alpha log pi(a_{H-1} | x_{H-1}) term would move the last action).
-    planned = PlannedAgent(sac_agent, terminal_action="policy", entropy_bonus="never", **FIT)
+    planned = PlannedAgent(sac_agent, decision=dict(terminal_action="policy", entropy_bonus="never"), **FIT)
     obs = _states(sac_agent, 8)
     problem = planned.problem(deterministic=True)
     actions = th.rand(8, 3) * 2 - 1
@@ -278,6 +278,6 @@ def test_terminal_action_policy_scores_the_last_state_with_the_policys_action(sa
     th.testing.assert_close(result.actions[:, -1], initial[:, -1])
     assert not th.allclose(result.actions[:, 0], initial[:, 0])
     planned.save(tmp_path / "p.zip")
-    assert PlannedAgent.load(tmp_path / "p.zip").terminal_action == "policy"
+    assert PlannedAgent.load(tmp_path / "p.zip").decision.terminal_action == "policy"
     with pytest.raises(ValueError, match="terminal_action"):
-        PlannedAgent(sac_agent, terminal_action="critic", **FIT)
+        PlannedAgent(sac_agent, decision=dict(terminal_action="critic"), **FIT)

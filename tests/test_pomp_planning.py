@@ -4,6 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from settings import TINY_POMP_KWARGS
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
@@ -56,7 +57,7 @@ def test_predict_plans_and_beats_policy_under_model(agent):
     try:
         policy_only, _ = agent.predict(obs, deterministic=True)
     finally:
-        agent.set_planner("d3p", **PLANNER_KWARGS)
+        agent.set_planner("d3p", DecisionSettings(), **PLANNER_KWARGS)
     assert not np.allclose(planned, policy_only, atol=1e-4)
     obs_t = th.as_tensor(obs)
     result = agent.policy.planner.plan(agent.policy, obs_t, deterministic=True)
@@ -149,13 +150,13 @@ def test_entropy_bonus_modes_reach_the_objective(agent):
     plans = {}
     try:
         for mode, (evaluation, collection) in expected.items():
-            agent.set_planner("d3p", entropy_bonus=mode, **PLANNER_KWARGS)
+            agent.set_planner("d3p", dict(entropy_bonus=mode), **PLANNER_KWARGS)
             decision = agent.policy.planner
             assert decision.problem(agent.policy, deterministic=True).entropy_coef == pytest.approx(evaluation)
             assert decision.problem(agent.policy, deterministic=False).entropy_coef == pytest.approx(collection)
             plans[mode] = decision.plan(agent.policy, obs, deterministic=True).actions
     finally:
-        agent.set_planner("d3p", **PLANNER_KWARGS)
+        agent.set_planner("d3p", DecisionSettings(), **PLANNER_KWARGS)
     # The evaluation decision plans without the bonus by default, and the bonus moves the plans.
     th.testing.assert_close(plans["collection"], plans["never"])
     assert not th.allclose(plans["collection"], plans["always"], atol=1e-4)
@@ -164,7 +165,6 @@ def test_entropy_bonus_modes_reach_the_objective(agent):
 def test_the_default_mode_learns_exactly_as_the_authors_objective(tmp_path):
     """``"collection"`` differs from ``"always"`` in the evaluation decision only: a run with planner evaluations
     in between (an ``EvalCallback``, as the learning study evaluates) learns the same parameters bit for bit."""
-    from settings import TINY_POMP_KWARGS
     from stable_baselines3.common.callbacks import EvalCallback
 
     actors, evaluations = {}, {}
@@ -174,7 +174,8 @@ def test_the_default_mode_learns_exactly_as_the_authors_objective(tmp_path):
             "Hopper-v5",
             seed=0,
             planner="d3p",
-            planner_kwargs=dict(n_iterations=2, n_step_sizes=4, entropy_bonus=mode),
+            planner_kwargs=dict(n_iterations=2, n_step_sizes=4),
+            decision=dict(entropy_bonus=mode),
             **TINY_POMP_KWARGS,
         )
         eval_env = Monitor(gym.make("Hopper-v5", max_episode_steps=30))
@@ -213,28 +214,54 @@ def test_entropy_bonus_settings_take_modes_and_the_old_bools():
 def test_the_entropy_bonus_mode_is_saved_with_the_model(agent, tmp_path, caplog):
     try:
         for mode in ("always", None):
-            agent.set_planner("d3p", **PLANNER_KWARGS, **({"entropy_bonus": mode} if mode else {}))
+            agent.set_planner("d3p", DecisionSettings(**({"entropy_bonus": mode} if mode else {})), **PLANNER_KWARGS)
             agent.save(tmp_path / "agent.zip")
             with caplog.at_level("INFO", logger="sb3_pomp.pomp"):
                 loaded = POMP.load(tmp_path / "agent.zip", device="cpu")
             assert loaded.policy.planner.rule.settings.entropy_bonus == (mode or "collection")
-            assert loaded.planner_kwargs["entropy_bonus"] == (mode or "collection")
+            assert loaded.decision.entropy_bonus == (mode or "collection") and loaded.planner_kwargs == PLANNER_KWARGS
     finally:
-        agent.set_planner("d3p", **PLANNER_KWARGS)
+        agent.set_planner("d3p", DecisionSettings(), **PLANNER_KWARGS)
     assert "entropy bonus in both modes" not in caplog.text  # that line is for models saved before the modes
 
 
+def test_decision_settings_are_one_argument_of_pomp_and_set_planner_and_stay_out_of_planner_kwargs(agent, tmp_path):
+    """``decision=``: a DecisionSettings as it is, a dict changing the current settings' named fields; the planner's
+    keyword arguments refuse the rule's settings, saying where they go."""
+    try:
+        agent.set_planner("d3p", DecisionSettings(conservative_coef=0.3), **PLANNER_KWARGS)
+        agent.set_planner("d3p", dict(terminal_action="policy"), **PLANNER_KWARGS)  # changes one field
+        assert agent.decision == DecisionSettings(conservative_coef=0.3, terminal_action="policy")
+        assert agent.policy.planner.rule.settings is agent.decision
+        agent.set_planner("d3p", **PLANNER_KWARGS)  # None: kept
+        assert agent.decision.conservative_coef == 0.3 and agent.planner_kwargs == PLANNER_KWARGS
+        agent.save(tmp_path / "agent.zip")
+        assert POMP.load(tmp_path / "agent.zip", device="cpu").decision == agent.decision
+        with pytest.raises(ValueError, match=r"belong to the decision rule.*decision=dict\(conservative_coef=0.2\)"):
+            agent.set_planner("d3p", conservative_coef=0.2, **PLANNER_KWARGS)
+        with pytest.raises(ValueError, match="unknown setting.*'conservative'"):
+            agent.set_planner("d3p", dict(conservative=0.2), **PLANNER_KWARGS)
+        with pytest.raises(TypeError, match="decision must be"):
+            agent.set_planner("d3p", 0.2, **PLANNER_KWARGS)
+    finally:
+        agent.set_planner("d3p", DecisionSettings(), **PLANNER_KWARGS)
+    with pytest.raises(ValueError, match="belong to the decision rule"):
+        POMP("MlpPolicy", "Pendulum-v1", planner_kwargs=dict(entropy_bonus="never"), **TINY_POMP_KWARGS)
+    made = POMP("MlpPolicy", "Pendulum-v1", decision=dict(entropy_bonus="never"), **TINY_POMP_KWARGS)
+    assert made.decision == DecisionSettings(entropy_bonus="never") and made.planner_kwargs == {}
+
+
 def test_uncertainty_penalty_in_pomps_own_decision_rule(agent):
-    """planner_kwargs' uncertainty_coef reaches POMP's decision rule: the same plans score lower by the penalty."""
+    """decision's uncertainty_coef reaches POMP's decision rule: the same plans score lower by the penalty."""
     obs = th.as_tensor(_obs(agent))
     try:
         scores = {}
         for beta in (0.0, 5.0):
-            agent.set_planner("d3p", uncertainty_coef=beta, **PLANNER_KWARGS)
+            agent.set_planner("d3p", dict(uncertainty_coef=beta), **PLANNER_KWARGS)
             assert agent.policy.planner.rule.settings.uncertainty_coef == beta
             result = agent.policy.planner.plan(agent.policy, obs, deterministic=True)
             scores[beta] = result.initial_objective  # the policy's mean plan, the same in both
         assert agent.predict(obs.numpy(), deterministic=True)[0].shape == (8, 3)
     finally:
-        agent.set_planner("d3p", **PLANNER_KWARGS)
+        agent.set_planner("d3p", DecisionSettings(), **PLANNER_KWARGS)
     assert bool((scores[5.0] < scores[0.0]).all())

@@ -12,7 +12,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_pomp import POMP, PlannedAgent
+from sb3_pomp import POMP, DecisionSettings, PlannedAgent
 from sb3_pomp.pomp.persistence import SAVE_FORMAT
 
 DATA = Path(__file__).parent / "data"
@@ -33,12 +33,14 @@ def test_a_zip_with_the_optimiser_in_the_ensemble_and_the_rule_in_the_planner_lo
     assert model.model_pipeline.trainer.optimizer.state  # its Adam moments, saved as policy.dynamics.optimizer
     decision = model.policy.planner
     assert decision.rule.settings.conservative_coef == 0.2  # a decision-rule setting in its planner_kwargs
+    assert decision.rule.settings is model.decision and model.planner_kwargs == {"n_iterations": 2, "n_step_sizes": 4}
     assert decision.planner.n_iterations == 2 and decision.planner.n_step_sizes == 4
     np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["planner_actions"], atol=1e-5)
     model.set_planner(None)
     np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], reference["policy_actions"], atol=1e-6)
 
-    model.set_planner("d3p", **reference["planner_kwargs"])
+    decision, planner_kwargs = DecisionSettings.split(reference["planner_kwargs"])  # recorded in one dict
+    model.set_planner("d3p", decision, **planner_kwargs)
     model.set_env(make_vec_env("Hopper-v5", n_envs=1, seed=1))
     model.learn(150)  # warm-up again (no replay buffer saved), then a refit and updates with the planner on
     assert model.dynamics.n_fits.item() > reference["n_fits"] and model._n_updates > 0
@@ -57,7 +59,8 @@ def test_a_zip_with_the_integer_state_among_the_parameters_loads_predicts_and_tr
     model.set_planner(None)
     policy_actions, _ = model.predict(obs, deterministic=True)
     np.testing.assert_allclose(policy_actions, reference["policy_actions"], atol=1e-5)
-    model.set_planner("d3p", **reference["planner_kwargs"])
+    decision, planner_kwargs = DecisionSettings.split(reference["planner_kwargs"])  # recorded in one dict
+    model.set_planner("d3p", decision, **planner_kwargs)
     planner_actions, _ = model.predict(obs, deterministic=True)
     np.testing.assert_allclose(planner_actions, reference["planner_actions"], atol=1e-4)
 
@@ -90,6 +93,10 @@ def test_a_planned_agent_file_with_the_training_arguments_in_the_ensemble_config
     with zipfile.ZipFile(tmp_path / "again.zip") as archive:
         settings = json.loads(archive.read("planned_agent.json"))
     assert set(settings["ensemble"]) == {"obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes"}
+    # Format 1 held the decision rule's settings at the top level (its entropy_bonus a bool): now one entry.
+    assert planned.decision.entropy_bonus == "always" and planned.decision.conservative_coef == 0.1
+    assert settings["format"] == 2 and settings["decision"] == planned.decision.as_dict()
+    assert not {"conservative_coef", "entropy_bonus", "uncertainty_coef", "terminal_action"} & set(settings)
     assert settings["trainer"] == trainer.config() and settings["trainer"]["max_epochs"] == 2
     again = PlannedAgent.load(tmp_path / "again.zip")
     np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0], actions)

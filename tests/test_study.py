@@ -787,8 +787,8 @@ def test_make_agent_builds_each_arm():
     # pomp-nobonus: pomp without D3P's entropy bonus in data collection; nothing else differs.
     nobonus = study.make_agent("pomp-nobonus", ENV, env, 0)
     assert hyperparameters(nobonus) == hyperparameters(pomp) and nobonus.planner == "d3p"
-    assert nobonus.planner_kwargs == {**pomp.planner_kwargs, "entropy_bonus": "never"}
-    assert pomp.planner_kwargs["entropy_bonus"] == "collection"  # the authors' data collection
+    assert nobonus.planner_kwargs == pomp.planner_kwargs and nobonus.decision.entropy_bonus == "never"
+    assert pomp.decision.entropy_bonus == "collection"  # the authors' data collection
     with_bonus, without = (m.policy.planner.rule.settings for m in (pomp, nobonus))
     assert (with_bonus.entropy_in(False), with_bonus.entropy_in(True)) == (True, False)
     assert (without.entropy_in(False), without.entropy_in(True)) == (False, False)

@@ -29,7 +29,7 @@ import yaml
 
 import sb3_pomp.zoo
 from sb3_pomp import POMP
-from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS
+from sb3_pomp.decision_rule import DecisionSettings
 from sb3_pomp.dmc import register_dm_control
 from sb3_pomp.termination import never_terminates
 from sb3_pomp.zoo import hub, pomp_config_path
@@ -355,7 +355,7 @@ def test_every_yaml_entry_builds_its_agent() -> None:
             assert (n_timesteps, model.horizon, model.n_policy_updates) == (steps, horizon, n_p), env_id
             assert model.planner == "d3p"
             paper_d3p = {"n_iterations": n_d, "n_step_sizes": 64, "step_clip": 0.025, "max_improvement": delta}
-            assert model.planner_kwargs == {**paper_d3p, "entropy_bonus": DEFAULT_ENTROPY_BONUS}, env_id
+            assert model.planner_kwargs == paper_d3p and model.decision == DecisionSettings(), env_id
             assert (model.batch_size, model.learning_rate, model.model_train_freq) == (256, 3e-4, 250), env_id
             assert (model.n_ensemble, model.n_elites) == (7, 5), env_id
             assert model.rollout_length == MBPO_ROLLOUTS[env_id], env_id
@@ -496,10 +496,12 @@ def test_hub_push_load_enjoy_round_trip(pendulum_ip_logs: Path, can_render: bool
     results = json.loads((repo / "results.json").read_text())
     assert results["algorithm"] == "POMP" and results["planner"] == "d3p" and results["is_deterministic"]
     planner_kwargs = {"n_iterations": 2, "n_step_sizes": 8, "max_improvement": 50.0}
-    assert results["planner_kwargs"] == {**planner_kwargs, "entropy_bonus": DEFAULT_ENTROPY_BONUS}  # the objective
+    assert results["planner_kwargs"] == planner_kwargs
+    assert results["decision"] == DecisionSettings().as_dict()  # the objective, "collection" bonus included
     card = (repo / "README.md").read_text()
     assert "# **POMP** Agent playing **InvertedPendulum-v5**" in card
     assert "## POMP with the D3P planner" in card and "| `max_improvement` | 50.0 |" in card
+    assert "| `decision.entropy_bonus` | collection |" in card
     assert "- pomp" in card and "- d3p" in card and "name: POMP" in card
 
     load_args = "rl_zoo3.load_from_hub --algo pomp --env InvertedPendulum-v5 -orga me -f downloaded".split()

@@ -20,7 +20,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file
 
 from sb3_pomp.buffers import ModelReplayBuffer
-from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS
+from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, DecisionSettings
 from sb3_pomp.pomp.safety import atomic_write, capture_rng_state
 
 logger = logging.getLogger(__name__)
@@ -28,10 +28,11 @@ logger = logging.getLogger(__name__)
 #: The version of what a POMP zip's data holds: 2 since issue 32 (the parts' counters under
 #: ``_model_pipeline_state`` and ``_learner_state``, the trainers' optimisers under ``model_pipeline.``); 3 since
 #: the refits' stopping rule scores the holdout by NLL by default (zips of versions 1 and 2 keep the MSE that they
-#: were refit with: ``model_kwargs["holdout_metric"] = "mse"``). Zips without the key are version 1 (every
-#: earlier one). Older versions are converted by :func:`upgrade_saved_data` and :func:`upgrade_params`, each
-#: recorded in ``tests/data`` and loaded by a test.
-SAVE_FORMAT = 3
+#: were refit with: ``model_kwargs["holdout_metric"] = "mse"``); 4 since the decision rule's settings are the
+#: ``decision`` argument (a :class:`~sb3_pomp.decision_rule.DecisionSettings`), apart from ``planner_kwargs``, which
+#: carried both before. Zips without the key are version 1 (every earlier one). Older versions are converted by
+#: :func:`upgrade_saved_data` and :func:`upgrade_params`, each recorded in ``tests/data`` and loaded by a test.
+SAVE_FORMAT = 4
 
 #: Attributes of a POMP agent that the zip's data does not hold: rebuilt by ``_setup_model`` from the saved
 #: settings, saved by SB3 as state dicts, or added by :func:`saved_extras` under other names.
@@ -121,17 +122,24 @@ def upgrade_saved_data(data: dict[str, Any]) -> tuple[dict[str, Any], dict[str, 
         data["model_kwargs"] = {"holdout_metric": "mse", **data["model_kwargs"]}
     if "dynamics_kwargs" in data.get("policy_kwargs", {}):  # before the model settings were typed (issue 32)
         data["policy_kwargs"] = {k: v for k, v in data["policy_kwargs"].items() if k != "dynamics_kwargs"}
-    if "entropy_bonus" not in data.get("planner_kwargs", {"entropy_bonus": None}):
+    if version < 4:  # planner_kwargs carried the decision rule's settings too
+        data["decision"], data["planner_kwargs"] = _split_planner_kwargs(data.get("planner_kwargs") or {}, data)
+    return pipeline or {}, learner or {}
+
+
+def _split_planner_kwargs(saved: dict[str, Any], data: dict[str, Any]) -> tuple[DecisionSettings, dict[str, Any]]:
+    """A format 1-3 zip's ``planner_kwargs`` as ``(decision, planner_kwargs)``."""
+    if "entropy_bonus" not in saved:
         # Saved when D3P's objective had the entropy bonus in both modes: it keeps that objective.
-        data["planner_kwargs"] = {**data["planner_kwargs"], "entropy_bonus": "always"}
+        saved = {**saved, "entropy_bonus": "always"}
         if data.get("planner") is not None:
             logger.info(
                 "POMP: this model was saved when D3P's objective had the entropy bonus in both modes; it keeps it "
                 "(entropy_bonus='always'). For today's default, without the bonus in the evaluation decision, call "
-                "model.set_planner(model.planner, **{**model.planner_kwargs, 'entropy_bonus': %r}).",
+                "model.set_planner(model.planner, decision=dict(entropy_bonus=%r), **model.planner_kwargs).",
                 DEFAULT_ENTROPY_BONUS,
             )
-    return pipeline or {}, learner or {}
+    return DecisionSettings.split(saved)
 
 
 #: Where the trainers' optimisers were saved before (the ensemble's until issue 14, the policy's trainers' until

@@ -22,7 +22,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pomp.buffers import RealBufferView
-from sb3_pomp.decision_rule import DEFAULT_ENTROPY_BONUS, DecisionRule, DecisionSettings
+from sb3_pomp.decision_rule import DecisionRule, DecisionSettings
 from sb3_pomp.dmc import make_env
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 from sb3_pomp.normalization import Normalization, agent_normalization, check_vec_normalize, refreshed_stats
@@ -116,8 +116,9 @@ class POMP(OffPolicyAlgorithm):
         agent; ``None`` (default): the env's written rule (:mod:`sb3_pomp.termination_lookup`), else ``"learned"``.
     :param planner: Decision-time planner name (``"d3p"``, the default, ``"cem"``, ``"mppi"``, ``"gradient"``,
         ``"random_shooting"``) or ``None`` to act with the policy alone (which makes POMP plain MAAC).
-    :param planner_kwargs: Arguments of the planner and of the decision rule
-        (:class:`~sb3_pomp.decision_rule.DecisionSettings`; ``entropy_bonus="collection"`` unless given; saved).
+    :param planner_kwargs: Arguments of the planner (e.g. D3P's ``n_iterations``; saved).
+    :param decision: The decision rule's settings (:class:`~sb3_pomp.decision_rule.DecisionSettings`, or a dict of
+        its fields over the defaults: ``conservative_coef``, ``entropy_bonus``, ...; saved).
     :param nonfinite_obs: ``predict`` on NaN/inf observation rows: ``"fallback"`` (the policy acts on a sanitised
         observation, counted and warned) or ``"raise"`` (``ValueError``). See ``docs/reliability.md``.
     :param max_abs_transition_value: Real transitions holding NaN/inf or a larger absolute value are counted,
@@ -183,6 +184,7 @@ class POMP(OffPolicyAlgorithm):
         termination_fn: TerminationFn | str | None = None,
         planner: str | None = "d3p",
         planner_kwargs: dict[str, Any] | None = None,
+        decision: DecisionSettings | dict[str, Any] | None = None,
         nonfinite_obs: str = "fallback",
         max_abs_transition_value: float | None = 1e6,
         stats_window_size: int = 100,
@@ -251,9 +253,9 @@ class POMP(OffPolicyAlgorithm):
         self.rollout_batch_size, self.rollout_length = rollout_batch_size, rollout_length
         self.model_buffer_retain, self.model_buffer_size = model_buffer_retain, model_buffer_size
         self.termination_fn = termination_fn
-        self.planner = planner
-        # Saved with the model, so that it keeps its objective if the default changes again (see _setup_model).
-        self.planner_kwargs = {"entropy_bonus": DEFAULT_ENTROPY_BONUS, **(planner_kwargs or {})}
+        self.planner, self.planner_kwargs = planner, dict(planner_kwargs or {})
+        # Saved whole, so that a model keeps its objective if a default changes.
+        self.decision = DecisionSettings.of(decision)
         self.nonfinite_obs = nonfinite_obs
         self.max_abs_transition_value = max_abs_transition_value
         # Agent timesteps (`_agent_timesteps`): env steps over all learn() calls, which SB3's num_timesteps is not
@@ -308,7 +310,7 @@ class POMP(OffPolicyAlgorithm):
             self.termination_fn = self.policy.termination_model
         elif self.termination_fn is None and self.env is not None:  # a zip saved without a rule (before issue 33)
             self.termination_fn = termination_fn_for_agent(self.env)
-        self.set_planner(self.planner, **self.planner_kwargs)
+        self.set_planner(self.planner, self.decision, **self.planner_kwargs)
         self.policy.nonfinite_obs = self.nonfinite_obs
         self.policy.normalization_source, self.policy.sb3_logger = self._normalization, self._sb3_logger
 
@@ -324,26 +326,30 @@ class POMP(OffPolicyAlgorithm):
     def _action_dim(self) -> int:
         return int(self.action_space.shape[0])  # type: ignore[index]
 
-    def set_planner(self, planner: str | None, **planner_kwargs: Any) -> None:
+    def set_planner(
+        self, planner: str | None, decision: DecisionSettings | dict[str, Any] | None = None, **planner_kwargs: Any
+    ) -> None:
         """
         Attach (or, with ``None``, detach) the decision-time planner used by ``predict`` and data collection.
 
         :param planner: Planner name or ``None``.
-        :param planner_kwargs: The decision rule's settings (the fields of
-            :class:`~sb3_pomp.decision_rule.DecisionSettings`: ``conservative_coef``, ``train_iterations``,
-            ``entropy_bonus``, ``uncertainty_coef``, ``terminal_action``) and the planner's own arguments
-            (``horizon`` defaults to the agent's). The rule takes ``gamma`` and ``termination_fn`` as they are
-            now: call ``set_planner`` again after changing them.
+        :param decision: The decision rule's settings (:class:`~sb3_pomp.decision_rule.DecisionSettings`), or a dict
+            of the fields to change in the current ones (``None``: keep them).
+        :param planner_kwargs: The planner's own arguments (``horizon`` defaults to the agent's). The rule takes
+            ``gamma`` and ``termination_fn`` as they are now: call ``set_planner`` again after changing them.
+        :raises ValueError: For a decision-rule setting among ``planner_kwargs`` (it belongs in ``decision``).
         """
-        self.planner = planner
-        self.planner_kwargs = {"entropy_bonus": DEFAULT_ENTROPY_BONUS, **planner_kwargs}  # saved: see __init__
+        DecisionSettings.refuse_in(planner_kwargs, "POMP.set_planner")
+        self.planner, self.planner_kwargs = planner, dict(planner_kwargs)  # saved: see __init__
+        self.decision = DecisionSettings.of(decision, self.decision)
         if planner is None:
             self.policy.planner = None
             return
-        settings, own_kwargs = DecisionSettings.split(self.planner_kwargs)
-        own_kwargs.setdefault("horizon", int(self.horizon))
+        own_kwargs = {"horizon": int(self.horizon), **self.planner_kwargs}
         temperature = self.learner.temperature
-        rule = DecisionRule(settings, self.gamma, self.termination_fn, temperature=lambda: float(temperature.value()))
+        rule = DecisionRule(
+            self.decision, self.gamma, self.termination_fn, temperature=lambda: float(temperature.value())
+        )
         self.policy.planner = PlannedDecision(make_planner(planner, **own_kwargs), rule, self._sb3_logger)
 
     def _normalization(self) -> Normalization | None:

@@ -77,6 +77,7 @@ def describe_pomp(model: Any) -> dict[str, Any]:
         "algorithm": "POMP",
         "planner": getattr(model, "planner", None),
         "planner_kwargs": planner_kwargs,
+        "decision": model.decision.as_dict(),
         "horizon": int(model.horizon),
         "n_policy_updates": None if model.n_policy_updates is None else int(model.n_policy_updates),
         # SB3's updates per train() call when given instead of n_policy_updates (-1 in POMP's own mode).
@@ -194,6 +195,8 @@ def pomp_card_section(description: dict[str, Any]) -> str:
     title = f"## POMP with the {str(planner).upper()} planner" if planner else "## POMP (no planner)"
     rows = [("planner", planner)]
     rows += [(f"`{key}`", value) for key, value in sorted(description.get("planner_kwargs", {}).items())]
+    if planner:
+        rows += [(f"`decision.{key}`", value) for key, value in sorted(description.get("decision", {}).items())]
     # The update rate: POMP's n_policy_updates, or SB3's gradient_steps when that was given instead.
     update_rate = "gradient_steps" if description.get("n_policy_updates") is None else "n_policy_updates"
     rows += [
