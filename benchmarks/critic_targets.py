@@ -19,7 +19,8 @@ cut to its first ``t`` transitions: a buffer that never wraps holds what the run
 
     python -m benchmarks.critic_targets --study hopper_ab --runs maac-mbpo-ent1_0 --steps 10000 20000
 
-Writes ``critic_targets_<env>.csv`` (one row per run and step), ``.png`` and ``_machine.json``.
+Writes ``critic_targets_<env>.csv`` (one row per run and step), ``.png`` and ``_machine.json``, and
+``_episodes.csv``: the critic along the policy's own episodes by steps before their fall (:func:`along_episodes`).
 """
 
 from __future__ import annotations
@@ -111,6 +112,72 @@ def measure(model: Any, env_id: str, n_states: int, seed: int) -> dict[str, floa
     }
 
 
+#: Bins of "steps before the fall" for :func:`along_episodes` (the last bin: 100 and more, or no fall).
+FALL_BINS = ((0, 0), (1, 4), (5, 9), (10, 49), (50, 99), (100, 10**9))
+EPISODE_COLUMNS = ["run", "timestep", "steps_before_fall", "n_states", "residual", "bias", "q_mean", "return_mean"]
+
+
+def along_episodes(model: Any, env_id: str, n_episodes: int, seed: int) -> list[dict[str, Any]]:
+    """
+    The critic along the policy's own episodes (stochastic actions: the policy it values), by steps before the
+    episode's fall: the one-step residual ``Q(s_t, a_t) - (r_t + gamma (1 - d_t) V(s_t+1))`` and the bias
+    ``Q(s_t, a_t) - G_t`` against the soft return ``G_t`` the episode then gave (a truncated episode's tail valued
+    by ``V``). Needs no buffer.
+    """
+    import gymnasium as gym
+    import torch as th
+
+    from sb3_pomp.pomp.losses import min_q
+
+    alpha, gamma = float(model.learner.temperature.value()), float(model.gamma)
+    env = gym.make(env_id)
+    th.manual_seed(seed)
+    cells: dict[tuple[int, int], list[tuple[float, float, float]]] = {}
+    returns = []
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        steps = []
+        while True:
+            with th.no_grad():
+                action, log_prob = model.actor.action_log_prob(th.as_tensor(obs, dtype=th.float32)[None])
+            next_obs, reward, terminated, truncated, _ = env.step(action[0].numpy())
+            steps.append((obs, action[0].numpy(), reward, float(log_prob), float(terminated), next_obs))
+            obs = next_obs
+            if terminated or truncated:
+                break
+        states, actions, rewards, log_probs, dones, next_states = (np.array(column) for column in zip(*steps))
+        with th.no_grad():
+            q = min_q(model.critic, th.as_tensor(states, dtype=th.float32), th.as_tensor(actions)).numpy()
+        v_next = soft_value(model, th.as_tensor(next_states, dtype=th.float32), alpha).numpy()
+        residual = q - (rewards + gamma * (1 - dones) * v_next)
+        soft_return, tail = np.zeros(len(rewards)), (0.0 if dones[-1] else v_next[-1])
+        for t in reversed(range(len(rewards))):
+            soft_return[t] = rewards[t] + gamma * (1 - dones[t]) * tail
+            tail = soft_return[t] - alpha * log_probs[t]  # the soft value of s_t along this episode
+        returns.append(float(rewards.sum()))
+        for t in range(len(rewards)):
+            left = len(rewards) - 1 - t if dones[-1] else 10**9  # no fall: the last bin
+            cell = next(b for b in FALL_BINS if b[0] <= left <= b[1])
+            cells.setdefault(cell, []).append((residual[t], q[t] - soft_return[t], q[t]))
+    rows = []
+    for cell in FALL_BINS:
+        if cell in cells:
+            values = np.array(cells[cell])
+            last = cell[1] >= 10**9
+            label = f"{cell[0]}+" if last else (f"{cell[0]}" if cell[0] == cell[1] else f"{cell[0]}-{cell[1]}")
+            rows.append(
+                {
+                    "steps_before_fall": label,
+                    "n_states": len(values),
+                    "residual": float(values[:, 0].mean()),
+                    "bias": float(values[:, 1].mean()),
+                    "q_mean": float(values[:, 2].mean()),
+                    "return_mean": float(np.mean(returns)),
+                }
+            )
+    return rows
+
+
 def load_at(paths: RunPaths, timestep: int) -> Any:
     """The run's snapshot at ``timestep`` (or its checkpoint there) with its real buffer as it was then."""
     from sb3_pomp import POMP
@@ -159,23 +226,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-states", type=int, default=3000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tag", default="")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes for the along-episodes table (0: none)")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     study = STUDIES[args.study]
     specs = {spec.name: spec for spec in study.runs}
-    rows = []
+    rows, episode_rows = [], []
     for run in args.runs:
         paths = RunPaths(RESULTS, default_checkpoints(), study.env_id, specs[run])
         for timestep in args.steps:
-            row = {
-                "run": run,
-                "timestep": timestep,
-                **measure(load_at(paths, timestep), study.env_id, args.n_states, args.seed),
-            }
+            model = load_at(paths, timestep)
+            row = {"run": run, "timestep": timestep, **measure(model, study.env_id, args.n_states, args.seed)}
             print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
             rows.append(row)
+            for cell in along_episodes(model, study.env_id, args.episodes, 1000 + args.seed) if args.episodes else []:
+                episode_rows.append({"run": run, "timestep": timestep, **cell})
+                print(f"  along episodes: {cell}", flush=True)
     stem = RESULTS / f"critic_targets_{env_file_name(study.env_id)}{args.tag}"
     write_rows(stem.with_suffix(".csv"), rows, COLUMNS)
+    if episode_rows:
+        write_rows(Path(f"{stem}_episodes.csv"), episode_rows, EPISODE_COLUMNS)
     plot(rows, stem.with_suffix(".png"))
     info = machine_info() | {"arguments": vars(args)}
     study_file = RESULTS / f"study_{study.name}_machine.json"

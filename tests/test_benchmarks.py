@@ -169,3 +169,18 @@ def test_critic_targets_measures_a_pomp_agents_gaps_on_its_own_recent_states():
     # The rule applies to the model's and the env's next states alike: over 200 states they rarely disagree.
     assert abs(row["done_model"] - row["done_real"]) < 0.05
     assert row["implied_bias"] == pytest.approx(row["target_gap"] / (1 - model.gamma))
+
+
+def test_critic_targets_along_episodes_bins_every_step_and_the_fall_step_has_no_tail():
+    from settings import TINY_POMP_KWARGS
+
+    from benchmarks.critic_targets import along_episodes
+    from sb3_pomp import POMP
+
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, planner=None, **TINY_POMP_KWARGS)
+    model.learn(200)  # an untrained policy: every episode falls within a few dozen steps
+    rows = {row["steps_before_fall"]: row for row in along_episodes(model, "Hopper-v5", 3, seed=0)}
+    assert rows["0"]["n_states"] == 3 and "100+" not in rows  # three falls, none after 100 steps
+    # At the fall the soft return is the reward and the target has no tail: the bias is the residual.
+    assert rows["0"]["bias"] == pytest.approx(rows["0"]["residual"], abs=1e-4)
+    assert len({row["return_mean"] for row in rows.values()}) == 1
