@@ -27,6 +27,7 @@ ARMS = (
     "maac-mbpo-nll-np20",
     "pomp-learned",
     "pomp-rule",
+    "maac-mbpo-nll-k5",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -44,6 +45,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll": None,
     "maac-mbpo-nll-h1": None,
     "maac-mbpo-nll-np20": None,
+    "maac-mbpo-nll-k5": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -61,6 +63,10 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo-nll-h1": {"horizon": 1},
     # MBPO's update rate (20 critic and actor updates per env step) with MBPO's target entropy, on today's default.
     "maac-mbpo-nll-np20": {"target_entropy": -1.0, "n_policy_updates": 20},
+    # Model rollouts of up to 5 steps from the first refit on (1 at 5k, linear to 5 at 15k; pomp.yml's Hopper
+    # schedule, MBPO's, stays at 1 until 20k): the critic then learns from the current policy's own next states
+    # under the model, where its bias sits (docs/results.md, "Where the critic's bias sits").
+    "maac-mbpo-nll-k5": {"rollout_length": (5000, 15000, 1, 5)},
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

@@ -210,7 +210,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     ax.axhline(0, color="k", lw=0.8)
     ax.set_ylabel("model target - real target per step")
     ax.set_title("Optimism of the model's Bellman target (2 standard errors)")
-    ax.tick_params(axis="x", labelsize=7)
+    ax.tick_params(axis="x", labelsize=7, labelrotation=35)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

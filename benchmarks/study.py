@@ -186,6 +186,14 @@ STUDIES = {
         tuple(RunSpec("maac-mbpo-nll", seed, 20_000) for seed in (0, 1)),
         compile_updates="auto",
     ),
+    # Its fourth part: model rollouts longer than one step from the first refit on (the critic's bias sits on the
+    # current policy's own states, which one-step rollouts from the buffer never reach); seeds 0 and 1.
+    "hopper_ab4": Study(
+        "hopper_ab4",
+        "Hopper-v5",
+        tuple(RunSpec("maac-mbpo-nll-k5", seed, 20_000) for seed in (0, 1)),
+        compile_updates="auto",
+    ),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
     # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps

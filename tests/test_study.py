@@ -831,6 +831,11 @@ def test_the_learner_ab_arms_change_only_what_they_name():
     assert changed == {"horizon": 1} and h1.planner is None
     changed = {k: v for k, v in hyperparameters(np20_nll).items() if hyperparameters(nll).get(k) != v}
     assert changed == {"target_entropy": -1.0, "n_policy_updates": 20}
+    k5 = study.make_agent("maac-mbpo-nll-k5", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(k5).items() if hyperparameters(nll).get(k) != v}
+    assert changed == {"rollout_length": (5000, 15000, 1, 5)} and k5.planner is None
+    assert k5.model_buffer.capacity == 4 * 100_000 * 5  # four refits of 100k rollouts of up to 5 steps
+    assert [s.name for s in study.STUDIES["hopper_ab4"].runs] == ["maac-mbpo-nll-k5_0", "maac-mbpo-nll-k5_1"]
     assert [s.name for s in study.STUDIES["hopper_ab3"].runs] == [
         "maac-mbpo-nll-h1_0",
         "maac-mbpo-nll-h1_1",
