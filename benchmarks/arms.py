@@ -28,6 +28,7 @@ ARMS = (
     "pomp-learned",
     "pomp-rule",
     "maac-mbpo-nll-k5",
+    "maac-mbpo-nll-ln",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -46,6 +47,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll-h1": None,
     "maac-mbpo-nll-np20": None,
     "maac-mbpo-nll-k5": None,
+    "maac-mbpo-nll-ln": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -67,6 +69,10 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # schedule, MBPO's, stays at 1 until 20k): the critic then learns from the current policy's own next states
     # under the model, where its bias sits (docs/results.md, "Where the critic's bias sits").
     "maac-mbpo-nll-k5": {"rollout_length": (5000, 15000, 1, 5)},
+    # Layer normalisation in the critic's hidden layers (RLPD's, DroQ's): the critic's values at 10k-12k reach 800-900
+    # where the policy's real discounted value is about 100, and the temperature follows them to 0.2-1.2 (SAC's on
+    # HalfCheetah: 0.01-0.3); a layer-normalised critic cannot extrapolate that far off its data.
+    "maac-mbpo-nll-ln": {"policy_kwargs": {"critic_layer_norm": True}},
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.
@@ -157,7 +163,11 @@ def make_agent(arm: str, env_id: str, env: Any, seed: int, buffer_size: int = BU
     if arm in POMP_ARMS:
         from sb3_pomp import POMP
 
-        kwargs = {**pomp_hyperparams(env_id), **ARM_KWARGS.get(arm, {}), **overrides}
+        entry, arm_kwargs = pomp_hyperparams(env_id), ARM_KWARGS.get(arm, {})
+        kwargs = {**entry, **arm_kwargs, **overrides}
+        for key in ("policy_kwargs", "model_kwargs"):  # an arm changes the named entries of pomp.yml's dicts
+            if key in arm_kwargs:
+                kwargs[key] = {**(entry.get(key) or {}), **arm_kwargs[key], **(overrides.get(key) or {})}
         planner_change = POMP_ARMS[arm]
         if planner_change is None:
             kwargs["planner"], kwargs["planner_kwargs"] = None, None

@@ -194,6 +194,13 @@ STUDIES = {
         tuple(RunSpec("maac-mbpo-nll-k5", seed, 20_000) for seed in (0, 1)),
         compile_updates="auto",
     ),
+    # ... and a layer-normalised critic (arm maac-mbpo-nll-ln), against maac-mbpo-nll (hopper_ab2) on the same seeds.
+    "hopper_ab5": Study(
+        "hopper_ab5",
+        "Hopper-v5",
+        tuple(RunSpec("maac-mbpo-nll-ln", seed, 20_000) for seed in (0, 1)),
+        compile_updates="auto",
+    ),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
     # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps

@@ -65,6 +65,29 @@ class EnsembleLinear(nn.Module):
         return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
 
 
+class EnsembleLayerNorm(nn.Module):
+    """Layer normalisation of each member's features (over the last dimension), one learned scale and shift per
+    member, as ``nn.LayerNorm`` per member.
+
+    :param n_members: Number of ensemble members.
+    :param features: Feature size.
+    :param eps: Added to the variance, as ``nn.LayerNorm``'s.
+    """
+
+    def __init__(self, n_members: int, features: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.features, self.eps = features, eps
+        self.weight = nn.Parameter(th.ones(n_members, 1, features))
+        self.bias = nn.Parameter(th.zeros(n_members, 1, features))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """
+        :param x: ``[M, N, features]``.
+        :return: ``[M, N, features]``, each row normalised, then scaled and shifted by its member's parameters.
+        """
+        return th.addcmul(self.bias, nn.functional.layer_norm(x, (self.features,), eps=self.eps), self.weight)
+
+
 @dataclass
 class EnsembleFitInfo:
     """What one call of :meth:`sb3_pomp.model_trainer.EnsembleTrainer.fit` did (logged under ``model/``)."""

@@ -1,4 +1,5 @@
-"""The batched critic against SB3's ``ContinuousCritic``: ``q1_forward`` (kept for API parity, POMP never calls it)."""
+"""The batched critic against SB3's ``ContinuousCritic`` (``q1_forward``, kept for API parity, POMP never calls it)
+and against per-member ``nn.LayerNorm`` networks with ``layer_norm=True`` (``critic_layer_norm`` of POMP's policy)."""
 
 from __future__ import annotations
 
@@ -65,3 +66,55 @@ def test_q1_forward_gradient_reaches_the_actions_and_only_the_first_critic() -> 
     for layer in batched.layers:
         assert layer.weight.grad[0].abs().sum() > 0
         assert not layer.weight.grad[1:].any() and not layer.bias.grad[1:].any()
+
+
+def test_layer_norm_critic_equals_per_member_linear_layernorm_relu_networks() -> None:
+    th.manual_seed(0)
+    extractor = FlattenExtractor(OBS_SPACE)
+    kwargs = dict(net_arch=NET_ARCH, features_extractor=extractor, features_dim=extractor.features_dim)
+    batched = BatchedContinuousCritic(OBS_SPACE, ACTION_SPACE, **kwargs, n_critics=N_CRITICS, layer_norm=True)
+    assert BatchedContinuousCritic(OBS_SPACE, ACTION_SPACE, **kwargs).norms is None  # the default: SB3's critic
+    with th.no_grad():
+        for norm in batched.norms:  # non-trivial scales and shifts, different per member
+            norm.weight.uniform_(0.5, 1.5)
+            norm.bias.uniform_(-0.5, 0.5)
+    obs, actions = batch()
+    x = th.cat([obs, actions], dim=1)
+    for member in range(N_CRITICS):
+        modules: list[nn.Module] = []
+        for i, layer in enumerate(batched.layers):
+            linear = nn.Linear(layer.in_features, layer.out_features)
+            with th.no_grad():
+                linear.weight.copy_(layer.weight[member].T)
+                linear.bias.copy_(layer.bias[member, 0])
+            modules.append(linear)
+            if i < len(NET_ARCH):
+                norm = nn.LayerNorm(NET_ARCH[i])
+                with th.no_grad():
+                    norm.weight.copy_(batched.norms[i].weight[member, 0])
+                    norm.bias.copy_(batched.norms[i].bias[member, 0])
+                modules += [norm, nn.ReLU()]
+        with th.no_grad():
+            th.testing.assert_close(batched.q_values(obs, actions)[member], nn.Sequential(*modules)(x).squeeze(-1))
+
+
+def test_pomp_with_a_layer_norm_critic_trains_and_saves_it(tmp_path) -> None:
+    from settings import TINY_POMP_KWARGS
+
+    from sb3_pomp import POMP
+
+    kwargs = {**TINY_POMP_KWARGS, "planner": None, "seed": 0}
+    ln_kwargs = {**kwargs, "policy_kwargs": {**TINY_POMP_KWARGS["policy_kwargs"], "critic_layer_norm": True}}
+    model = POMP("MlpPolicy", "Pendulum-v1", **ln_kwargs)
+    assert model.critic.norms is not None and model.critic_target.norms is not None
+    before = [norm.weight.detach().clone() for norm in model.critic.norms]
+    model.learn(160)
+    assert any(not th.equal(b, norm.weight) for b, norm in zip(before, model.critic.norms))  # trained
+    model.save(tmp_path / "ln")
+    loaded = POMP.load(tmp_path / "ln")
+    assert loaded.policy.critic_layer_norm and loaded.critic.norms is not None
+    obs, actions = th.rand(4, 3) * 2 - 1, th.rand(4, 1) * 2 - 1
+    with th.no_grad():
+        th.testing.assert_close(loaded.critic.q_values(obs, actions), model.critic.q_values(obs, actions))
+    plain = POMP("MlpPolicy", "Pendulum-v1", **kwargs)
+    assert not any("norms" in key for key in plain.policy.state_dict())  # the default keeps the old layout

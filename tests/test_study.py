@@ -836,6 +836,11 @@ def test_the_learner_ab_arms_change_only_what_they_name():
     assert changed == {"rollout_length": (5000, 15000, 1, 5)} and k5.planner is None
     assert k5.model_buffer.capacity == 4 * 100_000 * 5  # four refits of 100k rollouts of up to 5 steps
     assert [s.name for s in study.STUDIES["hopper_ab4"].runs] == ["maac-mbpo-nll-k5_0", "maac-mbpo-nll-k5_1"]
+    ln = study.make_agent("maac-mbpo-nll-ln", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(ln).items() if hyperparameters(nll).get(k) != v}
+    assert changed == {"policy_kwargs": {**nll.policy_kwargs, "critic_layer_norm": True}} and ln.planner is None
+    assert ln.critic.norms is not None and ln.critic_target.norms is not None and nll.critic.norms is None
+    assert [s.name for s in study.STUDIES["hopper_ab5"].runs] == ["maac-mbpo-nll-ln_0", "maac-mbpo-nll-ln_1"]
     assert [s.name for s in study.STUDIES["hopper_ab3"].runs] == [
         "maac-mbpo-nll-h1_0",
         "maac-mbpo-nll-h1_1",

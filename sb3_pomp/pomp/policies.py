@@ -21,7 +21,7 @@ from stable_baselines3.common.utils import is_vectorized_observation, obs_as_ten
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
-from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
+from sb3_pomp.dynamics import EnsembleLayerNorm, EnsembleLinear, ProbabilisticEnsemble
 from sb3_pomp.learned_termination import LearnedTermination
 from sb3_pomp.model_settings import ModelSettings
 from sb3_pomp.normalization import Normalization, normalize_obs
@@ -71,6 +71,8 @@ class BatchedContinuousCritic(BaseModel):
     :param normalize_images: Whether to normalise images (unused for flat observations).
     :param n_critics: Number of Q-networks.
     :param share_features_extractor: Whether the features extractor is shared with the actor.
+    :param layer_norm: Layer normalisation after each hidden layer, before its activation (as RLPD's and DroQ's
+        critics): it bounds how far the Q-values extrapolate off the data. ``False`` (default): SB3's critic.
     """
 
     def __init__(
@@ -84,6 +86,7 @@ class BatchedContinuousCritic(BaseModel):
         normalize_images: bool = True,
         n_critics: int = 2,
         share_features_extractor: bool = True,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__(
             observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
@@ -94,6 +97,8 @@ class BatchedContinuousCritic(BaseModel):
         self.layers = nn.ModuleList(
             EnsembleLinear(n_critics, i, o, init="uniform") for i, o in zip(sizes[:-1], sizes[1:])
         )
+        # Only with layer_norm=True: without it the state dict is the one SB3's critic layout maps to.
+        self.norms = nn.ModuleList(EnsembleLayerNorm(n_critics, o) for o in net_arch) if layer_norm else None
         self.activation = activation_fn()
 
     def _features(self, obs: th.Tensor) -> th.Tensor:
@@ -116,8 +121,9 @@ class BatchedContinuousCritic(BaseModel):
         """All Q-values, shape ``[n_critics, N]``."""
         features = self._features(obs)
         x = th.cat([features, actions], dim=1).unsqueeze(0).expand(self.n_critics, -1, -1)
-        for layer in self.layers[:-1]:
-            x = self.activation(layer(x))
+        for i, layer in enumerate(self.layers[:-1]):
+            x = layer(x)
+            x = self.activation(x if self.norms is None else self.norms[i](x))
         return self.layers[-1](x).squeeze(-1)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
@@ -215,6 +221,8 @@ class POMPPolicy(SACPolicy):
     :param termination_kwargs: Keyword arguments of a :class:`sb3_pomp.learned_termination.LearnedTermination`
         (``policy.termination_model``) when the termination rule is learned; ``None``: no termination model (a
         written rule is used).
+    :param critic_layer_norm: Layer normalisation in the critic's hidden layers (:class:`BatchedContinuousCritic`'s
+        ``layer_norm``; the target critic alike). ``False`` (default): SB3's critic.
     :param kwargs: Everything :class:`stable_baselines3.sac.policies.SACPolicy` accepts.
     """
 
@@ -225,6 +233,7 @@ class POMPPolicy(SACPolicy):
         lr_schedule: Schedule,
         model_settings: ModelSettings | None = None,
         termination_kwargs: dict[str, Any] | None = None,
+        critic_layer_norm: bool = False,
         **kwargs: Any,
     ) -> None:
         if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
@@ -234,6 +243,7 @@ class POMPPolicy(SACPolicy):
             )
         self.model_settings = model_settings if model_settings is not None else ModelSettings()
         self.termination_kwargs = None if termination_kwargs is None else dict(termination_kwargs)
+        self.critic_layer_norm = bool(critic_layer_norm)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
         self.planner: Any | None = None
         #: ``"fallback"`` or ``"raise"``: what :meth:`predict` does with NaN/inf observation rows.
@@ -263,12 +273,13 @@ class POMPPolicy(SACPolicy):
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> BatchedContinuousCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return BatchedContinuousCritic(**critic_kwargs).to(self.device)
+        return BatchedContinuousCritic(**critic_kwargs, layer_norm=self.critic_layer_norm).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["model_settings"] = self.model_settings
         data["termination_kwargs"] = self.termination_kwargs
+        data["critic_layer_norm"] = self.critic_layer_norm
         return data
 
     def set_training_mode(self, mode: bool) -> None:
