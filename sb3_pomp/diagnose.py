@@ -15,13 +15,17 @@ It writes ``<out>/model_errors.csv`` (one row per horizon and quantity) and ``<o
 episodes (``--env``) are played with the agent's own decision rule and were never seen by the model; the last
 episodes of a replay buffer were, up to its last refit (the command says how many of their transitions).
 POMP also logs ``model/heldout_state_error_1`` and ``..._h`` (``h`` = its ``horizon``) at every refit: the model
-about to be refit, on the real transitions collected since its fit.
+about to be refit, on the real transitions collected since its fit. During training, :class:`ModelDiagnosticsCallback`
+writes the whole picture every ``eval_freq`` steps on fresh episodes of an evaluation env:
+
+    model.learn(100_000, callback=ModelDiagnosticsCallback("Hopper-v5", eval_freq=10_000, log_path="diag"))
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import logging
 import pathlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,11 +33,21 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.termination import TerminationFn
 
-__all__ = ["Episode", "ModelErrors", "episodes_from_buffer", "open_loop_errors", "play_episodes"]
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "Episode",
+    "ModelDiagnosticsCallback",
+    "ModelErrors",
+    "episodes_from_buffer",
+    "open_loop_errors",
+    "play_episodes",
+]
 
 
 @dataclass
@@ -200,8 +214,10 @@ def play_episodes(agent: Any, env_id: str, n_episodes: int, seed: int = 0, deter
     return episodes
 
 
-def write_outputs(errors: ModelErrors, out: pathlib.Path, title: str) -> tuple[pathlib.Path, pathlib.Path]:
-    """``model_errors.csv`` and ``model_errors.png`` in ``out``."""
+def write_outputs(
+    errors: ModelErrors, out: pathlib.Path, title: str, stem: str = "model_errors"
+) -> tuple[pathlib.Path, pathlib.Path]:
+    """``<stem>.csv`` and ``<stem>.png`` in ``out``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -209,7 +225,7 @@ def write_outputs(errors: ModelErrors, out: pathlib.Path, title: str) -> tuple[p
 
     out.mkdir(parents=True, exist_ok=True)
     rows = errors.rows()
-    csv_path, png_path = out / "model_errors.csv", out / "model_errors.png"
+    csv_path, png_path = out / f"{stem}.csv", out / f"{stem}.png"
     with csv_path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=["horizon", "quantity", "error", "n_starts"])
         writer.writeheader()
@@ -233,6 +249,89 @@ def write_outputs(errors: ModelErrors, out: pathlib.Path, title: str) -> tuple[p
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
     return csv_path, png_path
+
+
+class ModelDiagnosticsCallback(BaseCallback):
+    """
+    The learned model's open-loop errors during training: every ``eval_freq`` calls (env steps of one env, as SB3's
+    ``EvalCallback`` counts), ``n_episodes`` fresh episodes of ``env_id`` played with the agent's own decision rule
+    (never seen by the model), then :func:`open_loop_errors` up to ``horizon`` steps ahead. Each check writes
+    ``model_errors_<timesteps>.csv`` and ``.png`` to ``log_path`` (when given) and logs, under ``model/``,
+    ``open_loop_state_error_<k>``, ``open_loop_reward_error_<k>`` and ``open_loop_termination_agreement_<k>`` for
+    ``k = 1`` and ``k = horizon`` (tensorboard's curves of how the model improves). Before the model's first fit
+    there is nothing to check: the check is skipped with a log line.
+
+    :param env_id: The env to play fresh episodes in (a gymnasium or ``dm_control/`` id, with the agent's spaces).
+    :param eval_freq: Calls between checks.
+    :param n_episodes: Episodes per check.
+    :param horizon: Largest number of steps ahead.
+    :param log_path: Folder for the CSV and PNG of every check (``None``: logs only).
+    :param seed: Seed of the first episode's reset (episode ``i`` uses ``seed + i``, the same at every check).
+    :param verbose: 1: print a line per check.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        eval_freq: int = 10_000,
+        n_episodes: int = 3,
+        horizon: int = 10,
+        log_path: str | pathlib.Path | None = None,
+        seed: int = 0,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if eval_freq < 1 or n_episodes < 1 or horizon < 1:
+            raise ValueError(
+                f"ModelDiagnosticsCallback: eval_freq, n_episodes and horizon must be at least 1, got {eval_freq}, "
+                f"{n_episodes} and {horizon}."
+            )
+        self.env_id, self.eval_freq, self.n_episodes, self.horizon = env_id, eval_freq, n_episodes, horizon
+        self.log_path = None if log_path is None else pathlib.Path(log_path)
+        self.seed = seed
+        #: ``(num_timesteps, ModelErrors)`` of every check made.
+        self.history: list[tuple[int, ModelErrors]] = []
+
+    def _init_callback(self) -> None:
+        if not hasattr(self.model, "dynamics"):
+            raise TypeError(
+                f"ModelDiagnosticsCallback needs an agent with a learned model (POMP), got {type(self.model).__name__}."
+            )
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq == 0:
+            self.check()
+        return True
+
+    def check(self) -> ModelErrors | None:
+        """One check now (also callable by hand); ``None`` before the model's first fit."""
+        agent = self.model
+        if not agent.dynamics.is_fitted:
+            logger.info(
+                "ModelDiagnosticsCallback: no model fitted yet at %d steps, nothing to check.", self.num_timesteps
+            )
+            return None
+        episodes = play_episodes(agent, self.env_id, self.n_episodes, self.seed)
+        horizon = min(self.horizon, max(len(e.actions) for e in episodes))
+        errors = open_loop_errors(agent.dynamics, episodes, horizon, agent.termination_fn)
+        for k in sorted({1, horizon}):
+            self.logger.record(f"model/open_loop_state_error_{k}", float(errors.state[k - 1].mean()))
+            self.logger.record(f"model/open_loop_reward_error_{k}", float(errors.reward[k - 1]))
+            agreement = float(errors.termination_agreement[k - 1])
+            if np.isfinite(agreement):
+                self.logger.record(f"model/open_loop_termination_agreement_{k}", agreement)
+        if self.log_path is not None:
+            title = (
+                f"{self.env_id} at {self.num_timesteps} steps: open-loop model error on {len(episodes)} fresh episodes"
+            )
+            write_outputs(errors, self.log_path, title, stem=f"model_errors_{self.num_timesteps}")
+        if self.verbose >= 1:
+            print(
+                f"model diagnostics at {self.num_timesteps} steps: state error {errors.state[0].mean():.3f} (1 step), "
+                f"{errors.state[horizon - 1].mean():.3f} ({horizon} steps, std units)"
+            )
+        self.history.append((self.num_timesteps, errors))
+        return errors
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,4 +1,5 @@
-"""Model diagnostics (issue 33, item 5): open-loop errors against the horizon, the command and the refit logs."""
+"""Model diagnostics (issue 33, item 5): open-loop errors against the horizon, the command, the refit logs and the
+training callback."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from settings import TINY_POMP_KWARGS
 from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_pomp import POMP
-from sb3_pomp.diagnose import Episode, episodes_from_buffer, main, open_loop_errors
+from sb3_pomp.diagnose import Episode, ModelDiagnosticsCallback, episodes_from_buffer, main, open_loop_errors
 from sb3_pomp.dynamics import ProbabilisticEnsemble
 from sb3_pomp.model_trainer import EnsembleTrainer
 
@@ -143,3 +144,39 @@ def test_episodes_from_a_pomp_buffer_the_command_and_the_refit_log(tmp_path):
         agreement = [float(r["error"]) for r in rows if r["quantity"] == "termination_agreement"]
         assert all(0.0 <= a <= 1.0 for a in agreement)
         assert (tmp_path / out / "model_errors.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_training_callback_writes_each_check_and_logs_the_errors(tmp_path):
+    logged: list[dict] = []
+
+    class Keep(KVWriter):
+        def write(self, key_values, key_excluded, step=0):
+            logged.append(dict(key_values))
+
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, planner=None, **TINY_POMP_KWARGS)
+    model.set_logger(Logger(folder=None, output_formats=[Keep()]))
+    callback = ModelDiagnosticsCallback("Hopper-v5", eval_freq=80, n_episodes=2, horizon=3, log_path=tmp_path)
+    model.learn(240, callback=callback)  # checks at 80 (no model yet: skipped), 160 and 240 (refits from 101 on)
+    model.logger.dump(model.num_timesteps)
+    assert [step for step, _ in callback.history] == [160, 240]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "model_errors_160.csv",
+        "model_errors_160.png",
+        "model_errors_240.csv",
+        "model_errors_240.png",
+    ]
+    with (tmp_path / "model_errors_240.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    last = callback.history[-1][1]
+    state_3 = next(float(r["error"]) for r in rows if r["horizon"] == "3" and r["quantity"] == "state_mean")
+    assert state_3 == pytest.approx(float(last.state[2].mean())) and 0 < last.state[0].mean() < last.state[2].mean()
+    keys = {k for row in logged for k in row}
+    for k in (1, 3):
+        assert {f"model/open_loop_state_error_{k}", f"model/open_loop_reward_error_{k}"} <= keys
+        assert f"model/open_loop_termination_agreement_{k}" in keys  # Hopper's written rule
+    with pytest.raises(ValueError, match="eval_freq, n_episodes and horizon must be at least 1"):
+        ModelDiagnosticsCallback("Hopper-v5", eval_freq=0)
+    from stable_baselines3 import SAC
+
+    with pytest.raises(TypeError, match="needs an agent with a learned model"):
+        SAC("MlpPolicy", "Pendulum-v1").learn(2, callback=ModelDiagnosticsCallback("Pendulum-v1"))

@@ -9,6 +9,7 @@ tests replace only ``HfApi.create_repo`` / ``HfApi.snapshot_download`` / ``HfApi
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -75,6 +76,13 @@ InvertedPendulum-v5:
     n_iterations: 2
     n_step_sizes: 8
     max_improvement: 50.0
+  callback:
+    - sb3_pomp.diagnose.ModelDiagnosticsCallback:
+        env_id: InvertedPendulum-v5
+        eval_freq: 250
+        n_episodes: 1
+        horizon: 2
+        log_path: diag
 """
 
 #: Runs an rl_zoo3 module as ``__main__`` with the Hub's network calls redirected to $SB3_POMP_FAKE_HUB.
@@ -390,6 +398,15 @@ def test_enjoy_style_load_does_not_allocate_buffers(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------- video / plots
+def test_the_model_diagnostics_callback_runs_from_a_yaml_entry(pendulum_ip_logs: Path) -> None:
+    """The user YAML's ``callback:`` entry: one check at 250 steps, written where the zoo ran."""
+    with (pendulum_ip_logs / "diag" / "model_errors_250.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert {int(r["horizon"]) for r in rows} == {1, 2} and (
+        pendulum_ip_logs / "diag" / "model_errors_250.png"
+    ).is_file()
+
+
 def test_record_video_writes_mp4(pendulum_ip_logs: Path, can_render: bool) -> None:
     if not can_render:
         pytest.skip("no offscreen OpenGL (MUJOCO_GL=egl) here")
