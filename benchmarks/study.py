@@ -194,6 +194,15 @@ STUDIES = {
         tuple(RunSpec("maac-mbpo-nll-k5", seed, 20_000) for seed in (0, 1)),
         compile_updates="auto",
     ),
+    # hopper_ab4's two runs continued from their 20k checkpoints to 30k (the same run names, so the same files): does
+    # the lift of the longer rollouts grow after 20k, as CrossQ's did? On the code of this study's start commit, whose
+    # default training path is hopper_ab4's (the changes since are options that are off).
+    "hopper_ab4_30k": Study(
+        "hopper_ab4_30k",
+        "Hopper-v5",
+        tuple(RunSpec("maac-mbpo-nll-k5", seed, 30_000) for seed in (0, 1)),
+        compile_updates="auto",
+    ),
     # ... and a layer-normalised critic (arm maac-mbpo-nll-ln), against maac-mbpo-nll (hopper_ab2) on the same seeds.
     "hopper_ab5": Study(
         "hopper_ab5",
