@@ -135,6 +135,15 @@ _ORDER = [("sac", 0), ("pomp", 0), ("maac", 0), ("pomp", 1), ("maac", 1), ("sac"
 _ORDER += [("sac", 2), ("crossq", 0)]
 _SEEDS = {"pomp": (0, 1, 2), "maac": (0, 1, 2), "sac": (0, 1, 2), "crossq": (0,)}
 _STEPS = {"pomp": 30_000, "maac": 30_000, "sac": 100_000, "crossq": 30_000}
+
+
+def _hopper_ab(name: str, *arms: str, steps: int = 20_000) -> Study:
+    """One of issue 31's A/B studies on Hopper-v5: each arm's seeds 0 and 1 in turn, updates compiled."""
+    return Study(
+        name, "Hopper-v5", tuple(RunSpec(arm, seed, steps) for arm in arms for seed in (0, 1)), compile_updates="auto"
+    )
+
+
 STUDIES = {
     "hopper": Study("hopper", "Hopper-v5", _interleave(_STEPS, _SEEDS, _ORDER)),
     # Started after the Hopper study, so with what that study lacked: each update compiled where a C++ compiler
@@ -165,12 +174,7 @@ STUDIES = {
     ),
     # Its third part, on today's default: the MAAC actor loss against SAC's (H = 1), then MBPO's update rate
     # (N_p = 20, target entropy -1); seeds 0 and 1 of each, the H = 1 arm first (it costs less).
-    "hopper_ab3": Study(
-        "hopper_ab3",
-        "Hopper-v5",
-        tuple(RunSpec(arm, seed, 20_000) for arm in ("maac-mbpo-nll-h1", "maac-mbpo-nll-np20") for seed in (0, 1)),
-        compile_updates="auto",
-    ),
+    "hopper_ab3": _hopper_ab("hopper_ab3", "maac-mbpo-nll-h1", "maac-mbpo-nll-np20"),
     # Issue 33, item 4: POMP against SAC on a DeepMind Control Suite task, one seed each to 30k (SAC first: minutes).
     "dmc_cheetah": Study(
         "dmc_cheetah",
@@ -180,36 +184,16 @@ STUDIES = {
     ),
     # Its sequel: MBPO's model data with the refits' holdout scored by NLL (maac-mbpo-nll, today's default) against
     # maac-mbpo (scored by MSE, MBPO's), which left the variance untrained on small data; seeds 0 and 1.
-    "hopper_ab2": Study(
-        "hopper_ab2",
-        "Hopper-v5",
-        tuple(RunSpec("maac-mbpo-nll", seed, 20_000) for seed in (0, 1)),
-        compile_updates="auto",
-    ),
+    "hopper_ab2": _hopper_ab("hopper_ab2", "maac-mbpo-nll"),
     # Its fourth part: model rollouts longer than one step from the first refit on (the critic's bias sits on the
     # current policy's own states, which one-step rollouts from the buffer never reach); seeds 0 and 1.
-    "hopper_ab4": Study(
-        "hopper_ab4",
-        "Hopper-v5",
-        tuple(RunSpec("maac-mbpo-nll-k5", seed, 20_000) for seed in (0, 1)),
-        compile_updates="auto",
-    ),
+    "hopper_ab4": _hopper_ab("hopper_ab4", "maac-mbpo-nll-k5"),
     # hopper_ab4's two runs continued from their 20k checkpoints to 30k (the same run names, so the same files): does
     # the lift of the longer rollouts grow after 20k, as CrossQ's did? On the code of this study's start commit, whose
     # default training path is hopper_ab4's (the changes since are options that are off).
-    "hopper_ab4_30k": Study(
-        "hopper_ab4_30k",
-        "Hopper-v5",
-        tuple(RunSpec("maac-mbpo-nll-k5", seed, 30_000) for seed in (0, 1)),
-        compile_updates="auto",
-    ),
+    "hopper_ab4_30k": _hopper_ab("hopper_ab4_30k", "maac-mbpo-nll-k5", steps=30_000),
     # ... and a layer-normalised critic (arm maac-mbpo-nll-ln), against maac-mbpo-nll (hopper_ab2) on the same seeds.
-    "hopper_ab5": Study(
-        "hopper_ab5",
-        "Hopper-v5",
-        tuple(RunSpec("maac-mbpo-nll-ln", seed, 20_000) for seed in (0, 1)),
-        compile_updates="auto",
-    ),
+    "hopper_ab5": _hopper_ab("hopper_ab5", "maac-mbpo-nll-ln"),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
     # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps
