@@ -29,6 +29,7 @@ ARMS = (
     "pomp-rule",
     "maac-mbpo-nll-k5",
     "maac-mbpo-nll-ln",
+    "maac-mbpo-nll-k5-np20",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -48,6 +49,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll-np20": None,
     "maac-mbpo-nll-k5": None,
     "maac-mbpo-nll-ln": None,
+    "maac-mbpo-nll-k5-np20": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -73,6 +75,10 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # where the policy's real discounted value is about 100, and the temperature follows them to 0.2-1.2 (SAC's on
     # HalfCheetah: 0.01-0.3); a layer-normalised critic cannot extrapolate that far off its data.
     "maac-mbpo-nll-ln": {"policy_kwargs": {"critic_layer_norm": True}},
+    # MBPO's update rate (20 critic and actor updates per env step) on top of the longer rollouts, its only change
+    # from maac-mbpo-nll-k5: with the critic unbiased at 20k there, is the pace of policy improvement per env step
+    # what limits the learner? (The target entropy stays -3: -1 gave no lift on one-step rollouts.)
+    "maac-mbpo-nll-k5-np20": {"rollout_length": (5000, 15000, 1, 5), "n_policy_updates": 20},
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

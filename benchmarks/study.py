@@ -194,6 +194,9 @@ STUDIES = {
     "hopper_ab4_30k": _hopper_ab("hopper_ab4_30k", "maac-mbpo-nll-k5", steps=30_000),
     # ... and a layer-normalised critic (arm maac-mbpo-nll-ln), against maac-mbpo-nll (hopper_ab2) on the same seeds.
     "hopper_ab5": _hopper_ab("hopper_ab5", "maac-mbpo-nll-ln"),
+    # ... and MBPO's 20 updates per env step on top of the longer rollouts (arm maac-mbpo-nll-k5-np20), against
+    # maac-mbpo-nll-k5 (hopper_ab4) on the same seeds.
+    "hopper_ab6": _hopper_ab("hopper_ab6", "maac-mbpo-nll-k5-np20"),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
     # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps

@@ -841,6 +841,10 @@ def test_the_learner_ab_arms_change_only_what_they_name():
     assert changed == {"policy_kwargs": {**nll.policy_kwargs, "critic_layer_norm": True}} and ln.planner is None
     assert ln.critic.norms is not None and ln.critic_target.norms is not None and nll.critic.norms is None
     assert [s.name for s in study.STUDIES["hopper_ab5"].runs] == ["maac-mbpo-nll-ln_0", "maac-mbpo-nll-ln_1"]
+    k5np20 = study.make_agent("maac-mbpo-nll-k5-np20", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(k5np20).items() if hyperparameters(k5).get(k) != v}
+    assert changed == {"n_policy_updates": 20} and k5np20.planner is None
+    assert [s.name for s in study.STUDIES["hopper_ab6"].runs] == ["maac-mbpo-nll-k5-np20_0", "maac-mbpo-nll-k5-np20_1"]
     longer = study.STUDIES["hopper_ab4_30k"].runs  # hopper_ab4's runs, continued: the same names and files
     assert [s.name for s in longer] == [s.name for s in study.STUDIES["hopper_ab4"].runs]
     assert [s.steps for s in longer] == [30_000, 30_000]
