@@ -163,6 +163,94 @@ def env_action(agent: Any, action: Any) -> Any:
     return agent.policy.unscale_action(np.clip(action, -1.0, 1.0))
 
 
+def real_open_loop(env: Any, qpos: Any, qvel: Any, actions: Any, agent: Any) -> tuple[list, list, bool]:
+    """
+    From the simulator state ``(qpos, qvel)``, execute the first ``H-1`` actions of a plan ``[H, m]`` (in
+    ``[-1, 1]``, mapped to the env's bounds as ``agent`` maps its own) open loop. Returns the real states
+    ``x_1 .. x_{H-1}`` reached (until a termination), the real rewards and whether the env terminated.
+    """
+    env.reset()
+    env.unwrapped.set_state(qpos, qvel)
+    states, rewards = [], []
+    for a in actions[:-1]:
+        obs, r, terminated, _, _ = env.unwrapped.step(env_action(agent, a))
+        states.append(obs)
+        rewards.append(float(r))
+        if terminated:
+            return states, rewards, True
+    return states, rewards, False
+
+
+@dataclass
+class RealPlan:
+    """A plan's first ``H-1`` actions executed in the real env (:func:`real_plan`)."""
+
+    states: list  #: the real states reached, ``x_1 .. x_{H-1}`` (fewer on a termination)
+    rewards: list[float]  #: their real rewards
+    terminated: bool  #: whether the env terminated on the way
+    rewards_part: float  #: the discounted sum of ``rewards``
+    objective: float  #: ``rewards_part`` plus ``gamma^(H-1)`` times the terminal value unless terminated
+
+
+def real_plan(
+    env: Any,
+    qpos: Any,
+    qvel: Any,
+    obs: Any,
+    plan: Any,
+    agent: Any,
+    terminal_value: Callable[[Any, Any], Any],
+    gamma: float,
+) -> RealPlan:
+    """
+    A plan's objective measured in the real env: from ``(qpos, qvel)`` (whose observation is ``obs``), its first
+    ``H-1`` actions open loop (:func:`real_open_loop`), then ``terminal_value(x, a)`` (tensors ``[1, n]``,
+    ``[1, m]``; the planner's critic term) at the real state reached before the plan's last action ``a`` (``obs``
+    for ``H = 1``), unless the env terminated on the way.
+    """
+    import torch as th
+
+    states, rewards, terminated = real_open_loop(env, qpos, qvel, plan, agent)
+    rewards_part = float(sum(gamma**h * r for h, r in enumerate(rewards)))
+    objective = rewards_part
+    if not terminated:
+        last = th.as_tensor(states[-1] if states else obs, dtype=th.float32).reshape(1, -1)
+        with th.no_grad():
+            value = terminal_value(last, th.as_tensor(plan[-1], dtype=th.float32).reshape(1, -1))
+        objective += gamma ** (len(plan) - 1) * float(value.reshape(-1)[0])
+    return RealPlan(states, rewards, terminated, rewards_part, objective)
+
+
+def real_decision_return(
+    env: Any, qpos: Any, qvel: Any, first: Any, agent: Any, follow: int, gamma: float, bootstrap: bool = True
+) -> float:
+    """
+    The real discounted return of the action ``first`` (in ``[-1, 1]``) from ``(qpos, qvel)``, then the actor's
+    deterministic action for the next ``follow - 1`` steps, plus, if ``bootstrap`` and the episode is still alive,
+    the critic's value of the state reached at step ``follow`` (at the actor's action there, discounted by
+    ``gamma^follow``).
+    """
+    import torch as th
+
+    from sb3_pomp.pomp.losses import min_q
+
+    env.reset()
+    env.unwrapped.set_state(qpos, qvel)
+    obs, r, done, _, _ = env.unwrapped.step(env_action(agent, first))
+    total = float(r)
+    for t in range(1, follow + 1):
+        if done or (t == follow and not bootstrap):
+            break
+        with th.no_grad():
+            x = th.as_tensor(obs, dtype=th.float32).unsqueeze(0)
+            action = agent.policy.actor(x, deterministic=True)
+            if t == follow:  # the critic's value of the rest (gamma^follow weighs it little)
+                return total + gamma**t * float(min_q(agent.policy.critic, x, action).reshape(-1)[0])
+        obs, r, done, _, _ = env.unwrapped.step(env_action(agent, action.numpy()[0]))
+        total += gamma**t * float(r)
+    return total
+
+
 @dataclass
 class Episode:
     """One deterministic episode: ``(obs, qpos, qvel)`` before each step, its return and the final ``qpos``."""

@@ -71,6 +71,8 @@ from benchmarks.common import (
     env_file_name,
     machine_info,
     policy_alone,
+    real_decision_return,
+    real_plan,
     record_episode,
     write_rows,
 )
@@ -97,48 +99,10 @@ def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed
     return states
 
 
-def real_open_loop(env: Any, qpos: Any, qvel: Any, actions: np.ndarray, agent: Any) -> tuple[list, list, bool]:
-    """
-    From the simulator state ``(qpos, qvel)``, execute the first ``H-1`` actions of a plan ``[H, m]`` (in
-    ``[-1, 1]``, mapped to the env's bounds as ``agent`` maps its own) open loop. Returns the real states
-    ``x_1 .. x_{H-1}`` reached (until a termination), the real rewards and whether the env terminated.
-    """
-    env.reset()
-    env.unwrapped.set_state(qpos, qvel)
-    states, rewards = [], []
-    for a in actions[:-1]:
-        obs, r, terminated, _, _ = env.unwrapped.step(env_action(agent, a))
-        states.append(obs)
-        rewards.append(float(r))
-        if terminated:
-            return states, rewards, True
-    return states, rewards, False
-
-
 def decision_value(env: Any, qpos: Any, qvel: Any, first: np.ndarray, agent: Any, follow: int, gamma: float) -> float:
-    """
-    The real discounted return of ``first`` from ``(qpos, qvel)``, then the policy alone for ``follow`` steps,
-    plus the critic's value of the state reached (discounted by ``gamma^follow``) if the episode is still alive.
-    """
-    import torch as th
-
-    from sb3_pomp.pomp.losses import min_q
-
-    env.reset()
-    env.unwrapped.set_state(qpos, qvel)
-    obs, r, done, _, _ = env.unwrapped.step(env_action(agent, first))
-    total = float(r)
-    for t in range(1, follow + 1):
-        if done:
-            break
-        with th.no_grad():
-            x = th.as_tensor(obs, dtype=th.float32).unsqueeze(0)
-            action = agent.policy.actor(x, deterministic=True)
-            if t == follow:  # the critic's value of the rest (gamma^follow weighs it little)
-                return total + gamma**t * float(min_q(agent.policy.critic, x, action).reshape(-1)[0])
-        obs, r, done, _, _ = env.unwrapped.step(env_action(agent, action.numpy()[0]))
-        total += gamma**t * float(r)
-    return total
+    """The real value of ``first`` from ``(qpos, qvel)``: :func:`~benchmarks.common.real_decision_return`, the
+    rest of a live episode after ``follow`` steps valued by the critic."""
+    return real_decision_return(env, qpos, qvel, first, agent, follow, gamma, bootstrap=True)
 
 
 def plain_problem(agent: Any) -> Any:
@@ -210,18 +174,11 @@ def diagnose_snapshot(
             q_first = min_q(agent.policy.critic, obs, actions[:, 0]).reshape(-1).numpy()
         for i, (_, qpos, qvel) in enumerate(states):
             plan = actions[i].numpy()
-            real_states, real_rewards, terminated = real_open_loop(env, qpos, qvel, plan, agent)
-            real_j = real_rewards_part = sum(gamma**h * r for h, r in enumerate(real_rewards))
-            if not terminated:
-                with th.no_grad():
-                    last = (
-                        th.as_tensor(real_states[-1], dtype=th.float32).unsqueeze(0) if real_states else obs[i : i + 1]
-                    )
-                    q = problem.terminal_value(last, actions[i : i + 1, -1]).reshape(-1)
-                real_j += gamma ** (horizon - 1) * float(q[0])
-            row: dict[str, Any] = dict(step=step, state=i, plan=name, model_J=float(claimed[i]), real_J=real_j)
+            real = real_plan(env, qpos, qvel, states[i][0], plan, agent, problem.terminal_value, gamma)
+            real_states, real_rewards, terminated = real.states, real.rewards, real.terminated
+            row: dict[str, Any] = dict(step=step, state=i, plan=name, model_J=float(claimed[i]), real_J=real.objective)
             row["model_rewards_part"] = float(claimed[i] - model_tail[i])
-            row["real_rewards_part"] = real_rewards_part
+            row["real_rewards_part"] = real.rewards_part
             row["terminated"] = int(terminated)
             for h in range(horizon - 1):
                 ok = h < len(real_states)

@@ -22,7 +22,7 @@ Run it from a worktree of a fixed commit with ``SB3_POMP_RESULTS`` and ``SB3_POM
 the main checkout's ``benchmarks/results`` and checkpoints, as the learning studies do. Rows are resumable:
 each finished episode is appended to the CSV at once, and a restarted run skips the (row, seed) pairs
 already there. Results: ``benchmarks/results/offline_planning_Hopper-v5.csv`` (+ PNG,
-``_summary.csv`` and ``offline_planning_machine.json``).
+``_summary.csv`` and ``offline_planning_machine.json``; ``diagnose`` writes ``offline_planning_diagnose_machine.json``).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import RESULTS, env_action, machine_info, record_episode
+from benchmarks.common import RESULTS, machine_info, real_decision_return, real_plan, record_episode
 
 ENV_ID = "Hopper-v5"
 #: The SAC run (``python -m benchmarks.study ... --study hopper_sac_long``): the learning study's sac_0 forked at
@@ -436,33 +436,6 @@ def _policy_states(agent: Any, n_states: int, seed: int) -> list[tuple[Any, Any,
     return visited[::step][:n_states]
 
 
-def _real_rollout(env: Any, qpos: Any, qvel: Any, actions: Any, agent: Any, follow: int, gamma: float) -> tuple:
-    """
-    From the simulator state ``(qpos, qvel)``: execute ``actions`` open loop, then the policy for ``follow``
-    steps. Returns (discounted reward of the open-loop steps but the last, whether it terminated there, the
-    state reached before the last action, the discounted return of the whole ``actions[0]`` + policy tail).
-    """
-    env.reset()
-    env.unwrapped.set_state(qpos, qvel)
-    plan_reward, terminated, obs = 0.0, False, env.unwrapped._get_obs()
-    for h, a in enumerate(actions[:-1]):
-        obs, r, terminated, _, _ = env.unwrapped.step(env_action(agent, a))
-        plan_reward += gamma**h * r
-        if terminated:
-            break
-    # The decision's real value: its first action, then the policy.
-    env.reset()
-    env.unwrapped.set_state(qpos, qvel)
-    obs, r, done, _, _ = env.unwrapped.step(env_action(agent, actions[0]))
-    total = r
-    for t in range(1, follow):
-        if done:
-            break
-        obs, r, done, _, _ = env.unwrapped.step(agent.predict(obs, deterministic=True)[0])
-        total += gamma**t * r
-    return plan_reward, terminated, obs, total
-
-
 def diagnose(
     policy_step: int, model: int, n_states: int = 48, follow: int = 300, seed: int = 100, terminal_action: str = "plan"
 ) -> Path:
@@ -497,7 +470,7 @@ def diagnose(
     with th.no_grad():
         policy_plan = problem.proposal_plan(obs, planned.horizon).stacked_actions()
     d3p_plan = result.actions.detach()
-    gamma, horizon = float(agent.gamma), planned.horizon
+    gamma = float(agent.gamma)
     env = gym.make(ENV_ID)
     rows = []
     with th.no_grad():
@@ -507,13 +480,13 @@ def diagnose(
         row: dict[str, Any] = {"state": i}
         for name, plan in (("policy", policy_plan), ("d3p", d3p_plan)):
             actions = plan[i].numpy()
-            reward, terminated, last_obs, total = _real_rollout(env, qpos, qvel, actions, agent, follow, gamma)
-            with th.no_grad():
-                last = th.as_tensor(last_obs, dtype=th.float32).unsqueeze(0)
-                tail = 0.0 if terminated else float(planned.terminal_value(last, plan[i : i + 1, -1]))
+            # The plan's own objective in the real env (its H-1 rewards, then the critic at the real state reached).
+            real = real_plan(env, qpos, qvel, states[i][0], actions, agent, planned.terminal_value, gamma)
             row[f"{name}_model_J"] = float(claimed[name][i])
-            row[f"{name}_real_J"] = reward + gamma ** (horizon - 1) * tail
+            row[f"{name}_real_J"] = real.objective
             row[f"{name}_critic_Q_a0"] = float(q_first[name][i])
+            # The decision's real value: its first action, then the policy for follow - 1 steps.
+            total = real_decision_return(env, qpos, qvel, actions[0], agent, follow, gamma, bootstrap=False)
             row[f"{name}_true_G_a0"] = total
         row["first_action_change"] = float((d3p_plan[i, 0] - policy_plan[i, 0]).abs().max())
         rows.append(row)
@@ -590,7 +563,9 @@ def main() -> None:
     if args.command in ("fit", "run", "latency", "diagnose"):
         info = machine_info()
         info["sac_run_commit"] = json.loads((RESULTS / "study_hopper_sac_long_machine.json").read_text())["commit"]
-        (RESULTS / "offline_planning_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+        # diagnose has its own file: a re-run of it must not overwrite the grids' record (which commits ran them).
+        name = "offline_planning_diagnose" if args.command == "diagnose" else "offline_planning"
+        (RESULTS / f"{name}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
     snapshots = policy_snapshots()
     if args.command == "policies":
         for step, ret in sorted(snapshots.items()):

@@ -1,4 +1,5 @@
-"""benchmarks/learning_diagnose.py: its measurements of a POMP snapshot against the real env are exact."""
+"""benchmarks/learning_diagnose.py (and the real-env replay it shares with offline_planning.py, in
+benchmarks/common.py): its measurements of a POMP snapshot against the real env are exact."""
 
 import csv
 import math
@@ -9,6 +10,7 @@ import pytest
 import torch as th
 from settings import TINY_POMP_KWARGS
 
+from benchmarks import common
 from benchmarks import learning_diagnose as diag
 from sb3_pomp import POMP, DecisionSettings
 
@@ -58,11 +60,50 @@ def test_open_loop_from_a_reset_state_retraces_the_episode_exactly(agent):
     k = len(record) // 2 - 1
     qpos, qvel = record[k][0], record[k][1]
     plan = np.stack([record[k + h][2] for h in range(3)])
-    states, rewards, terminated = diag.real_open_loop(env, qpos, qvel, plan, agent)
+    states, rewards, terminated = common.real_open_loop(env, qpos, qvel, plan, agent)
     assert len(states) == 2 and not terminated
     for h in range(2):
         np.testing.assert_allclose(states[h], record[k + h][4], rtol=1e-9, atol=1e-12)
         assert rewards[h] == pytest.approx(record[k + h][3], rel=1e-9, abs=1e-12)
+
+
+def test_a_plans_real_objective_values_the_state_before_its_last_action(agent):
+    """
+    ``real_plan``: the plan's H-1 real rewards, then the terminal value at the real state reached before its last
+    action, which is the episode's own state there (and nothing past a termination).
+    """
+    record = policy_episode(agent, seed=5)
+    env, gamma = gym.make(ENV), float(agent.gamma)
+    k = len(record) // 2 - 1
+    plan = np.stack([record[k + h][2] for h in range(3)])
+    seen = []
+
+    def terminal_value(x, a):
+        seen.append((x.numpy()[0], a.numpy()[0]))
+        return (x.sum() + a.sum()).reshape(1, 1)
+
+    obs_k = record[k - 1][4]
+    real = common.real_plan(env, record[k][0], record[k][1], obs_k, plan, agent, terminal_value, gamma)
+    assert not real.terminated and len(real.states) == 2
+    ((x_last, a_last),) = seen
+    np.testing.assert_allclose(x_last, record[k + 1][4].astype(np.float32), rtol=1e-6)
+    np.testing.assert_array_equal(a_last, plan[-1])
+    rewards = record[k][3] + gamma * record[k + 1][3]
+    assert real.rewards_part == pytest.approx(rewards, rel=1e-9)
+    tail = float(x_last.sum() + a_last.sum())
+    assert real.objective == pytest.approx(rewards + gamma**2 * tail, rel=1e-6)
+    # H = 1: the critic at the start state itself, no real step.
+    one = common.real_plan(env, record[k][0], record[k][1], obs_k, plan[:1], agent, terminal_value, gamma)
+    np.testing.assert_allclose(seen[-1][0], obs_k.astype(np.float32), rtol=1e-6)
+    assert one.rewards_part == 0.0 and one.objective == pytest.approx(float(seen[-1][0].sum() + plan[0].sum()))
+    # A plan that ends in the episode's fall: its rewards up to the fall, no terminal value.
+    fall = next(i for i, step in enumerate(record) if step[5])
+    start = max(0, fall - 1)
+    plan = np.stack([record[i][2] for i in range(start, fall + 1)] + [record[fall][2]])
+    n_seen = len(seen)
+    real = common.real_plan(env, record[start][0], record[start][1], None, plan, agent, terminal_value, gamma)
+    assert real.terminated and len(seen) == n_seen
+    assert real.objective == pytest.approx(sum(gamma**t * record[start + t][3] for t in range(fall - start + 1)))
 
 
 def test_decision_value_is_the_policy_episode_discounted_return(agent):
