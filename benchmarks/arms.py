@@ -30,6 +30,7 @@ ARMS = (
     "maac-mbpo-nll-k5",
     "maac-mbpo-nll-ln",
     "maac-mbpo-nll-k5-np20",
+    "maac-mbpo-nll-k5-np20-ln",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -50,6 +51,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll-k5": None,
     "maac-mbpo-nll-ln": None,
     "maac-mbpo-nll-k5-np20": None,
+    "maac-mbpo-nll-k5-np20-ln": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -79,6 +81,14 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # from maac-mbpo-nll-k5: with the critic unbiased at 20k there, is the pace of policy improvement per env step
     # what limits the learner? (The target entropy stays -3: -1 gave no lift on one-step rollouts.)
     "maac-mbpo-nll-k5-np20": {"rollout_length": (5000, 15000, 1, 5), "n_policy_updates": 20},
+    # ... and a layer-normalised critic on top: at 20 updates per step the twin critic diverged on both seeds by 10k
+    # (values 870 and 6370 where the policy's real discounted value is about 100-200; docs/results.md). Does the
+    # bound on its extrapolation (RLPD's, DroQ's) make MBPO's update rate usable?
+    "maac-mbpo-nll-k5-np20-ln": {
+        "rollout_length": (5000, 15000, 1, 5),
+        "n_policy_updates": 20,
+        "policy_kwargs": {"critic_layer_norm": True},
+    },
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

@@ -845,6 +845,14 @@ def test_the_learner_ab_arms_change_only_what_they_name():
     changed = {k: v for k, v in hyperparameters(k5np20).items() if hyperparameters(k5).get(k) != v}
     assert changed == {"n_policy_updates": 20} and k5np20.planner is None
     assert [s.name for s in study.STUDIES["hopper_ab6"].runs] == ["maac-mbpo-nll-k5-np20_0", "maac-mbpo-nll-k5-np20_1"]
+    k5np20ln = study.make_agent("maac-mbpo-nll-k5-np20-ln", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(k5np20ln).items() if hyperparameters(k5np20).get(k) != v}
+    assert changed == {"policy_kwargs": {**k5np20.policy_kwargs, "critic_layer_norm": True}}
+    assert k5np20ln.critic.norms is not None and k5np20ln.planner is None
+    assert [s.name for s in study.STUDIES["hopper_ab7"].runs] == [
+        "maac-mbpo-nll-k5-np20-ln_0",
+        "maac-mbpo-nll-k5-np20-ln_1",
+    ]
     longer = study.STUDIES["hopper_ab4_30k"].runs  # hopper_ab4's runs, continued: the same names and files
     assert [s.name for s in longer] == [s.name for s in study.STUDIES["hopper_ab4"].runs]
     assert [s.steps for s in longer] == [30_000, 30_000]
