@@ -60,6 +60,10 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
 #: What each POMP arm changes in ``pomp.yml``'s other arguments: MBPO's MSE-scored refits (the rule the hopper_ab
 #: runs had), MBPO's target entropy (-1 on Hopper), MBPO's 20 policy updates per env step.
 _MSE_REFITS = {"model_kwargs": {"holdout_metric": "mse"}}
+# Issue 31's later changes, each defined once and composed by the arms that stack them (see ARM_KWARGS' comments).
+_K5_ROLLOUTS: dict[str, Any] = {"rollout_length": (5000, 15000, 1, 5)}
+_NP20: dict[str, Any] = {"n_policy_updates": 20}
+_LN_CRITIC: dict[str, Any] = {"policy_kwargs": {"critic_layer_norm": True}}
 ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo": _MSE_REFITS,
     "maac-mbpo-ent1": {**_MSE_REFITS, "target_entropy": -1.0},
@@ -72,23 +76,19 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # Model rollouts of up to 5 steps from the first refit on (1 at 5k, linear to 5 at 15k; pomp.yml's Hopper
     # schedule, MBPO's, stays at 1 until 20k): the critic then learns from the current policy's own next states
     # under the model, where its bias sits (docs/results.md, "Where the critic's bias sits").
-    "maac-mbpo-nll-k5": {"rollout_length": (5000, 15000, 1, 5)},
+    "maac-mbpo-nll-k5": _K5_ROLLOUTS,
     # Layer normalisation in the critic's hidden layers (RLPD's, DroQ's): the critic's values at 10k-12k reach 800-900
     # where the policy's real discounted value is about 100, and the temperature follows them to 0.2-1.2 (SAC's on
     # HalfCheetah: 0.01-0.3); a layer-normalised critic cannot extrapolate that far off its data.
-    "maac-mbpo-nll-ln": {"policy_kwargs": {"critic_layer_norm": True}},
+    "maac-mbpo-nll-ln": _LN_CRITIC,
     # MBPO's update rate (20 critic and actor updates per env step) on top of the longer rollouts, its only change
     # from maac-mbpo-nll-k5: with the critic unbiased at 20k there, is the pace of policy improvement per env step
     # what limits the learner? (The target entropy stays -3: -1 gave no lift on one-step rollouts.)
-    "maac-mbpo-nll-k5-np20": {"rollout_length": (5000, 15000, 1, 5), "n_policy_updates": 20},
-    # ... and a layer-normalised critic on top: at 20 updates per step the twin critic diverged on both seeds by 10k
-    # (values 870 and 6370 where the policy's real discounted value is about 100-200; docs/results.md). Does the
-    # bound on its extrapolation (RLPD's, DroQ's) make MBPO's update rate usable?
-    "maac-mbpo-nll-k5-np20-ln": {
-        "rollout_length": (5000, 15000, 1, 5),
-        "n_policy_updates": 20,
-        "policy_kwargs": {"critic_layer_norm": True},
-    },
+    "maac-mbpo-nll-k5-np20": {**_K5_ROLLOUTS, **_NP20},
+    # ... and a layer-normalised critic on top: at 20 updates per step the twin critic overshot on both seeds by 10k
+    # (values 868 and 6371 where the policy's real discounted value is about 100-200) before it came back from 11k
+    # (docs/results.md). Does the bound on its extrapolation (RLPD's, DroQ's) keep the pace without the overshoot?
+    "maac-mbpo-nll-k5-np20-ln": {**_K5_ROLLOUTS, **_NP20, **_LN_CRITIC},
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

@@ -238,8 +238,8 @@ def real_decision_return(
     env.unwrapped.set_state(qpos, qvel)
     obs, r, done, _, _ = env.unwrapped.step(env_action(agent, first))
     total = float(r)
-    for t in range(1, follow + 1):
-        if done or (t == follow and not bootstrap):
+    for t in range(1, follow + int(bootstrap)):  # t == follow only to bootstrap
+        if done:
             break
         with th.no_grad():
             x = th.as_tensor(obs, dtype=th.float32).unsqueeze(0)

@@ -99,12 +99,6 @@ def visited_states(agent: Any, env_id: str, n_episodes: int, n_states: int, seed
     return states
 
 
-def decision_value(env: Any, qpos: Any, qvel: Any, first: np.ndarray, agent: Any, follow: int, gamma: float) -> float:
-    """The real value of ``first`` from ``(qpos, qvel)``: :func:`~benchmarks.common.real_decision_return`, the
-    rest of a live episode after ``follow`` steps valued by the critic."""
-    return real_decision_return(env, qpos, qvel, first, agent, follow, gamma, bootstrap=True)
-
-
 def plain_problem(agent: Any) -> Any:
     """The agent's planning objective without the conservative term and the entropy bonus (model + critic only)."""
     from sb3_pomp.decision_rule import DecisionRule, DecisionSettings
@@ -185,7 +179,7 @@ def diagnose_snapshot(
                 err = (model_states[h][i] - real_states[h]) / delta_std if ok else None
                 row[f"state_err_{h + 1}"] = float(np.sqrt(np.mean(err**2))) if ok else math.nan
                 row[f"reward_err_{h}"] = float(model_rewards[h][i] - real_rewards[h]) if ok else math.nan
-            row["G_first"] = decision_value(env, qpos, qvel, plan[0], agent, follow, gamma)
+            row["G_first"] = real_decision_return(env, qpos, qvel, plan[0], agent, follow, gamma)
             row["critic_Q_a0"] = float(q_first[i])
             row["critic_bias"] = float(q_first[i]) - row["G_first"]
             row["log_pi_a0"] = float(log_p[i])
@@ -460,8 +454,8 @@ def critic_check(
 ) -> list[dict[str, Any]]:
     """
     The critic's bias for any SB3 actor-critic snapshot (SAC's too): on the states of :func:`visited_states`,
-    ``min Q(x, pi(x))`` against the real value of the policy's action there (:func:`decision_value`). One row
-    per state.
+    ``min Q(x, pi(x))`` against the real value of the policy's action there
+    (:func:`~benchmarks.common.real_decision_return`). One row per state.
     """
     import gymnasium as gym
     import torch as th
@@ -477,7 +471,7 @@ def critic_check(
     env = gym.make(env_id)
     rows = []
     for i, (_, qpos, qvel) in enumerate(states):
-        value = decision_value(env, qpos, qvel, actions[i].numpy(), agent, follow, float(agent.gamma))
+        value = real_decision_return(env, qpos, qvel, actions[i].numpy(), agent, follow, float(agent.gamma))
         rows.append(dict(step=step, state=i, critic_Q=float(q[i]), G=value, critic_bias=float(q[i]) - value))
     env.close()
     return rows

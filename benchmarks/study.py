@@ -197,7 +197,7 @@ STUDIES = {
     # ... and MBPO's 20 updates per env step on top of the longer rollouts (arm maac-mbpo-nll-k5-np20), against
     # maac-mbpo-nll-k5 (hopper_ab4) on the same seeds.
     "hopper_ab6": _hopper_ab("hopper_ab6", "maac-mbpo-nll-k5-np20"),
-    # ... and the same with a layer-normalised critic (arm maac-mbpo-nll-k5-np20-ln): hopper_ab6's critic diverged.
+    # ... and the same with a layer-normalised critic (arm maac-mbpo-nll-k5-np20-ln): hopper_ab6's critic overshot.
     "hopper_ab7": _hopper_ab("hopper_ab7", "maac-mbpo-nll-k5-np20-ln"),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the

@@ -106,17 +106,17 @@ def test_a_plans_real_objective_values_the_state_before_its_last_action(agent):
     assert real.objective == pytest.approx(sum(gamma**t * record[start + t][3] for t in range(fall - start + 1)))
 
 
-def test_decision_value_is_the_policy_episode_discounted_return(agent):
+def test_a_decisions_real_return_is_the_policy_episodes_discounted_return(agent):
     """From the episode's first state, the first action then the policy is the episode's own discounted return."""
     record = policy_episode(agent, seed=6)
     assert record[-1][5], "the barely trained hopper falls within its episode"
     gamma = float(agent.gamma)
     expected = sum(gamma**t * step[3] for t, step in enumerate(record))
     env = gym.make(ENV)
-    value = diag.decision_value(env, record[0][0], record[0][1], record[0][2], agent, follow=1000, gamma=gamma)
+    value = common.real_decision_return(env, record[0][0], record[0][1], record[0][2], agent, follow=1000, gamma=gamma)
     assert value == pytest.approx(expected, rel=1e-9, abs=1e-9)
     # Cut short, the rest of a live episode is valued by the critic, not dropped.
-    short = diag.decision_value(env, record[0][0], record[0][1], record[0][2], agent, follow=2, gamma=gamma)
+    short = common.real_decision_return(env, record[0][0], record[0][1], record[0][2], agent, follow=2, gamma=gamma)
     assert short != pytest.approx(sum(gamma**t * step[3] for t, step in enumerate(record[:2])))
 
 
