@@ -31,6 +31,7 @@ ARMS = (
     "maac-mbpo-nll-ln",
     "maac-mbpo-nll-k5-np20",
     "maac-mbpo-nll-k5-np20-ln",
+    "mbpo",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -52,6 +53,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll-ln": None,
     "maac-mbpo-nll-k5-np20": None,
     "maac-mbpo-nll-k5-np20-ln": None,
+    "mbpo": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -89,6 +91,19 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # (values 868 and 6371 where the policy's real discounted value is about 100-200) before it came back from 11k
     # (docs/results.md). Does the bound on its extrapolation (RLPD's, DroQ's) keep the pace without the overshoot?
     "maac-mbpo-nll-k5-np20-ln": {**_K5_ROLLOUTS, **_NP20, **_LN_CRITIC},
+    # MBPO itself, as closely as sb3_pomp's parts allow (jannerm/mbpo's Hopper config): SAC's actor loss (H = 1),
+    # 20 updates per env step, target entropy -1, each member on its own bootstrap resample, the holdout scored by
+    # MSE, no clipping of the actor's gradients, one-step rollouts (MBPO's schedule floors to 1 until 35k). What is
+    # left different: standardised model targets, evaluation of 10 episodes. If this arm learns no faster than the
+    # others, the gap to MBPO's published pace is not in any setting the A/B can reach.
+    "mbpo": {
+        "horizon": 1,
+        **_NP20,
+        "target_entropy": -1.0,
+        "model_kwargs": {"holdout_metric": "mse", "bootstrap": True},
+        "actor_grad_clip_value": None,
+        "rollout_length": 1,
+    },
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

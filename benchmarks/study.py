@@ -199,6 +199,8 @@ STUDIES = {
     "hopper_ab6": _hopper_ab("hopper_ab6", "maac-mbpo-nll-k5-np20"),
     # ... and the same with a layer-normalised critic (arm maac-mbpo-nll-k5-np20-ln): hopper_ab6's critic overshot.
     "hopper_ab7": _hopper_ab("hopper_ab7", "maac-mbpo-nll-k5-np20-ln"),
+    # ... and MBPO's own settings as far as they go (arm mbpo): is the gap to MBPO's pace in a setting at all?
+    "hopper_ab8": _hopper_ab("hopper_ab8", "mbpo"),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
     # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps

@@ -43,6 +43,8 @@ class ModelSettings:
     :param holdout_every: Gradient steps between holdout checks with ``steps_per_fit``.
     :param holdout_metric: The holdout score of the stopping rule: ``"nll"`` (default, our departure) or ``"mse"``
         (MBPO's); see :class:`~sb3_pomp.model_trainer.EnsembleTrainer`.
+    :param bootstrap: Train each member on its own bootstrap resample of the data (MBPO's; default ``False``, every
+        member sees all of it); see :class:`~sb3_pomp.model_trainer.EnsembleTrainer`.
     """
 
     n_members: int = 7
@@ -61,6 +63,7 @@ class ModelSettings:
     steps_per_fit: int | None = None
     holdout_every: int = 100
     holdout_metric: str = "nll"
+    bootstrap: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(int(size) for size in self.hidden_sizes))
@@ -108,4 +111,5 @@ class ModelSettings:
             steps_per_fit=self.steps_per_fit,
             holdout_every=int(self.holdout_every),
             holdout_metric=str(self.holdout_metric),
+            bootstrap=bool(self.bootstrap),
         )

@@ -7,7 +7,8 @@ log-variance bounds, per-layer weight decay (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 256, inputs and targets standardised with statistics refit at each retrain, 20% holdout capped at 5000, MBPO
 early stopping (every member's best starts at infinity at each refit, so the first epoch on new data is always
 kept; a snapshot is replaced on a >1% relative holdout improvement; stop after more than 5 epochs without one
-in any member; restore each member's best snapshot) and elites chosen by holdout MSE. Our departure: the holdout
+in any member; restore each member's best snapshot) and elites chosen by holdout MSE; optionally (``bootstrap``) MBPO's
+per-member bootstrap resample of the training split. Our departure: the holdout
 score of the stopping rule is the Gaussian NLL by default, MBPO's is the MSE of the mean (``holdout_metric``;
 ``docs/design.md``). Optionally
 (``steps_per_fit``, our departure, see ``docs/design.md``) a refit of a fitted model takes a fixed number of
@@ -30,7 +31,7 @@ from torch import nn
 from sb3_pomp.buffers import valid_rows
 from sb3_pomp.dynamics import EnsembleFitInfo, ProbabilisticEnsemble
 
-__all__ = ["EnsembleFitInfo", "EnsembleTrainer", "gaussian_nll"]
+__all__ = ["EnsembleFitInfo", "EnsembleTrainer", "bootstrap_rows", "epoch_order", "gaussian_nll"]
 
 logger = logging.getLogger(__name__)
 
@@ -64,6 +65,36 @@ def gaussian_nll(mean: th.Tensor, logvar: th.Tensor, target: th.Tensor) -> th.Te
     """
     inv_var = th.exp(-logvar)
     return (((mean - target) ** 2) * inv_var + logvar).mean(dim=(1, 2))
+
+
+def bootstrap_rows(n_members: int, n_train: int, generator: th.Generator | None = None) -> th.Tensor:
+    """
+    MBPO's per-member bootstrap of one fit's training split: each member's ``n_train`` rows drawn uniformly with
+    replacement (``bnn.py`` draws them once, before the fit's first epoch), on the CPU.
+
+    :param n_members: Ensemble members.
+    :param n_train: Rows in the training split.
+    :param generator: Optional CPU generator.
+    :return: Row indices ``[n_members, n_train]``.
+    """
+    return th.randint(n_train, (n_members, n_train), generator=generator, device="cpu")
+
+
+def epoch_order(
+    n_members: int, n_train: int, generator: th.Generator | None = None, rows: th.Tensor | None = None
+) -> th.Tensor:
+    """
+    The rows each member trains on in one epoch, in the order it sees them: a fresh random permutation per
+    member of the whole split, or of the member's bootstrap ``rows`` (:func:`bootstrap_rows`), on the CPU.
+
+    :param n_members: Ensemble members.
+    :param n_train: Rows in the training split.
+    :param generator: Optional CPU generator.
+    :param rows: Each member's bootstrap rows ``[n_members, n_train]`` (``None``: every row once).
+    :return: Row indices ``[n_members, n_train]``.
+    """
+    order = th.argsort(th.rand(n_members, n_train, generator=generator, device="cpu"), dim=1)
+    return order if rows is None else rows.gather(1, order)
 
 
 class _Split(NamedTuple):
@@ -180,6 +211,10 @@ class EnsembleTrainer:
     :param weight_decays: One L2 coefficient per layer (hidden layers then output layer); ``None`` uses the
         authors' values (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4) for 4 hidden layers, else a linear spread of that range.
     :param logvar_bound_coef: Coefficient of the penalty on the learned log-variance bounds.
+    :param bootstrap: Train each member on its own bootstrap resample of the training split (MBPO's ``bnn.py`` and
+        mbrl-lib: rows drawn with replacement once per fit, reshuffled every epoch; with ``steps_per_fit`` the
+        minibatches are drawn from the member's resample), which makes the members differ more. ``False``
+        (default, our departure): every member sees every training transition once per epoch, in its own order.
     """
 
     def __init__(
@@ -197,6 +232,7 @@ class EnsembleTrainer:
         steps_per_fit: int | None = None,
         holdout_every: int = 100,
         holdout_metric: str = "nll",
+        bootstrap: bool = False,
     ) -> None:
         if not 0.0 < holdout_ratio < 1.0:
             raise ValueError(f"holdout_ratio must be in (0, 1), got {holdout_ratio}.")
@@ -229,6 +265,7 @@ class EnsembleTrainer:
         self.steps_per_fit = None if steps_per_fit is None else int(steps_per_fit)
         self.holdout_every = int(holdout_every)
         self.holdout_metric = holdout_metric
+        self.bootstrap = bool(bootstrap)
         self.optimizer = th.optim.Adam(ensemble.parameters(), lr=learning_rate, fused=True)
 
     def config(self) -> dict[str, Any]:
@@ -399,10 +436,12 @@ class EnsembleTrainer:
         self.optimizer.step()
         return loss.detach()
 
-    def _train_epoch(self, train_in: th.Tensor, train_tg: th.Tensor, generator: th.Generator | None) -> _Round:
-        """One pass over the training data, each member in its own random order."""
-        n_members, n_train, device = self.ensemble.n_members, train_in.shape[0], train_in.device
-        order = th.argsort(th.rand(n_members, n_train, generator=generator, device="cpu"), dim=1).to(device)
+    def _train_epoch(
+        self, train_in: th.Tensor, train_tg: th.Tensor, generator: th.Generator | None, rows: th.Tensor | None
+    ) -> _Round:
+        """One pass over the training data (or each member's bootstrap ``rows``), each member in its own order."""
+        n_train, device = train_in.shape[0], train_in.device
+        order = epoch_order(self.ensemble.n_members, n_train, generator, rows).to(device)
         n_batches = max(1, -(-n_train // self.batch_size))
         epoch_loss = th.zeros((), device=device)
         for b in range(n_batches):
@@ -411,31 +450,42 @@ class EnsembleTrainer:
         return _Round(epoch_loss / n_batches, n_batches)
 
     def _train_steps(
-        self, train_in: th.Tensor, train_tg: th.Tensor, n_steps: int, generator: th.Generator | None
+        self,
+        train_in: th.Tensor,
+        train_tg: th.Tensor,
+        n_steps: int,
+        generator: th.Generator | None,
+        rows: th.Tensor | None,
     ) -> _Round:
-        """``n_steps`` gradient steps, each member on its own minibatch drawn uniformly from the whole split."""
+        """``n_steps`` gradient steps, each member on its own minibatch drawn uniformly from the whole split (or
+        from its bootstrap ``rows``)."""
         n_members, n_train, device = self.ensemble.n_members, train_in.shape[0], train_in.device
         draws = th.randint(n_train, (n_steps, n_members, self.batch_size), generator=generator, device="cpu")
         draws = draws.to(device)
+        member_rows = None if rows is None else rows.to(device)
         loss = th.zeros((), device=device)
         for step in range(n_steps):
-            loss = loss + self._gradient_step(train_in[draws[step]], train_tg[draws[step]])
+            idx = draws[step] if member_rows is None else member_rows.gather(1, draws[step])
+            loss = loss + self._gradient_step(train_in[idx], train_tg[idx])
         return _Round(loss / n_steps, n_steps)
 
     def _rounds(self, split: _Split, generator: th.Generator | None, flat: bool) -> Iterator[_Round]:
         """The training rounds between holdout checks: epochs (MBPO's rule, up to ``max_epochs``), or chunks of
-        ``holdout_every`` gradient steps up to ``steps_per_fit`` (``flat``)."""
+        ``holdout_every`` gradient steps up to ``steps_per_fit`` (``flat``); with ``bootstrap`` on each member's
+        resample, drawn once for the fit."""
+        n_train = split.train_in.shape[0]
+        rows = bootstrap_rows(self.ensemble.n_members, n_train, generator) if self.bootstrap else None
         if not flat:
             epoch = 0
             while self.max_epochs is None or epoch < self.max_epochs:
                 epoch += 1
-                yield self._train_epoch(split.train_in, split.train_tg, generator)
+                yield self._train_epoch(split.train_in, split.train_tg, generator, rows)
             return
         remaining = int(self.steps_per_fit or 0)
         while remaining > 0:
             n_steps = min(self.holdout_every, remaining)
             remaining -= n_steps
-            yield self._train_steps(split.train_in, split.train_tg, n_steps, generator)
+            yield self._train_steps(split.train_in, split.train_tg, n_steps, generator, rows)
 
     def _train_until_stopped(
         self,

@@ -6,7 +6,7 @@ from settings import predict_members
 
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
 from sb3_pomp.model_settings import ModelSettings
-from sb3_pomp.model_trainer import EnsembleTrainer, gaussian_nll
+from sb3_pomp.model_trainer import EnsembleTrainer, bootstrap_rows, epoch_order, gaussian_nll
 
 
 def _toy_data(n: int, noise: float, seed: int = 0):
@@ -171,6 +171,56 @@ def test_model_settings_build_the_ensemble_and_trainer_and_refuse_unknown_names(
         ModelSettings().replace(dict(lr=0.1, n_member=3, n_elites=2))
     with pytest.raises(ValueError, match=r"n_elites must be in \[1, n_members=3\]"):
         ModelSettings(n_members=3, n_elites=4)
+
+
+def test_bootstrap_orders_are_each_members_resample_reshuffled_every_epoch():
+    """MBPO's bootstrap: each member's rows are drawn with replacement once per fit (they differ between members
+    and repeat rows), and every epoch presents exactly that multiset in a new order; without it an epoch is a
+    permutation of the whole split per member."""
+    g = th.Generator().manual_seed(0)
+    plain = epoch_order(3, 500, g)
+    assert (plain.sort(dim=1).values == th.arange(500)).all()
+    rows = bootstrap_rows(3, 500, g)
+    assert rows.shape == (3, 500) and rows.min() >= 0 and rows.max() < 500
+    distinct = [len(set(member.tolist())) for member in rows]
+    assert all(250 < d < 380 for d in distinct), distinct  # about 1 - 1/e = 63% of 500 rows
+    assert not th.equal(rows[0], rows[1])
+    first, second = epoch_order(3, 500, g, rows), epoch_order(3, 500, g, rows)
+    assert (first.sort(dim=1).values == rows.sort(dim=1).values).all()
+    assert (second.sort(dim=1).values == rows.sort(dim=1).values).all() and not th.equal(first, second)
+
+
+def _members_spread(bootstrap: bool, seed: int) -> float:
+    """The members' disagreement (std of their mean predictions) off the data after a fit on 300 transitions."""
+    th.manual_seed(seed)
+    model = ProbabilisticEnsemble(3, 1, n_members=5, n_elites=3, hidden_sizes=(64, 64))
+    obs, act, rew, next_obs, _ = _toy_data(300, noise=0.05)
+    info = EnsembleTrainer(model, bootstrap=bootstrap).fit(
+        obs, act, rew, next_obs, generator=th.Generator().manual_seed(seed)
+    )
+    assert info.improved
+    with th.no_grad():
+        mean, _, _ = predict_members(model, *_toy_data(1000, noise=0.0, seed=7)[:2])
+    return float(mean.std(dim=0).mean())
+
+
+def test_bootstrapped_members_disagree_more_and_the_setting_reaches_the_trainer():
+    """Trained on their own resamples, the members differ more off the data (the spread the random-elite rollouts
+    sample from); the setting goes from ``ModelSettings`` / ``model_kwargs`` to the trainer and its saved config."""
+    plain = sum(_members_spread(False, seed) for seed in range(3)) / 3
+    boot = sum(_members_spread(True, seed) for seed in range(3)) / 3
+    assert boot > 1.2 * plain, (boot, plain)
+    trainer = ModelSettings(bootstrap=True).trainer(ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1))
+    assert trainer.bootstrap and trainer.config()["bootstrap"] is True
+    assert EnsembleTrainer(ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1)).bootstrap is False
+    # The flat refit draws its minibatches from each member's resample.
+    flat = EnsembleTrainer(
+        ProbabilisticEnsemble(3, 1, n_members=2, n_elites=1, hidden_sizes=(8,)), steps_per_fit=20, bootstrap=True
+    )
+    data = _toy_data(400, noise=0.05)[:4]
+    flat.fit(*data, generator=th.Generator().manual_seed(0))
+    refit = flat.fit(*data, generator=th.Generator().manual_seed(1))
+    assert refit.improved and refit.gradient_steps == 20
 
 
 def test_model_settings_defaults_are_the_constructors_defaults():

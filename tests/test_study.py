@@ -853,6 +853,21 @@ def test_the_learner_ab_arms_change_only_what_they_name():
         "maac-mbpo-nll-k5-np20-ln_0",
         "maac-mbpo-nll-k5-np20-ln_1",
     ]
+    mbpo_arm = study.make_agent("mbpo", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(mbpo_arm).items() if hyperparameters(nll).get(k) != v}
+    mbpo_settings = nll.policy_kwargs["model_settings"].replace({"holdout_metric": "mse", "bootstrap": True})
+    assert changed.pop("policy_kwargs") == {**nll.policy_kwargs, "model_settings": mbpo_settings}
+    assert changed == {
+        "horizon": 1,
+        "n_policy_updates": 20,
+        "target_entropy": -1.0,
+        "model_kwargs": {"holdout_metric": "mse", "bootstrap": True},
+        "actor_grad_clip_value": None,
+        "rollout_length": 1,
+    }
+    assert mbpo_arm.planner is None and mbpo_arm.model_pipeline.trainer.bootstrap
+    assert mbpo_arm.model_buffer.capacity == 4 * 100_000  # MBPO's pool: one epoch of one-step rollouts
+    assert [s.name for s in study.STUDIES["hopper_ab8"].runs] == ["mbpo_0", "mbpo_1"]
     longer = study.STUDIES["hopper_ab4_30k"].runs  # hopper_ab4's runs, continued: the same names and files
     assert [s.name for s in longer] == [s.name for s in study.STUDIES["hopper_ab4"].runs]
     assert [s.steps for s in longer] == [30_000, 30_000]
