@@ -100,7 +100,7 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
         "horizon": 1,
         **_NP20,
         "target_entropy": -1.0,
-        "model_kwargs": {"holdout_metric": "mse", "bootstrap": True},
+        "model_kwargs": {**_MSE_REFITS["model_kwargs"], "bootstrap": True},
         "actor_grad_clip_value": None,
         "rollout_length": 1,
     },
