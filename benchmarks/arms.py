@@ -65,6 +65,11 @@ _MSE_REFITS = {"model_kwargs": {"holdout_metric": "mse"}}
 # Issue 31's later changes, each defined once and composed by the arms that stack them (see ARM_KWARGS' comments).
 _K5_ROLLOUTS: dict[str, Any] = {"rollout_length": (5000, 15000, 1, 5)}
 _NP20: dict[str, Any] = {"n_policy_updates": 20}
+# MBPO's Hopper schedule [20, 150, 1, 15] (epochs of 1000 steps counted after its 5000 exploration steps, floored:
+# length floor(1 + (epoch - 20) * 14 / 130), constant within an epoch) in rollout_length_at's env steps from 0, which
+# interpolates linearly and rounds: each length starts within 501 steps (two refits) of MBPO's (2 at 34.8k against
+# 35k, 6 at 71.9k against 72k, 15 at 155.5k against 155k; tests/test_study.py checks it).
+_MBPO_HOPPER_LENGTHS = (30_143, 160_143, 1, 15)
 _LN_CRITIC: dict[str, Any] = {"policy_kwargs": {"critic_layer_norm": True}}
 ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo": _MSE_REFITS,
@@ -93,16 +98,17 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo-nll-k5-np20-ln": {**_K5_ROLLOUTS, **_NP20, **_LN_CRITIC},
     # MBPO itself, as closely as sb3_pomp's parts allow (jannerm/mbpo's Hopper config): SAC's actor loss (H = 1),
     # 20 updates per env step, target entropy -1, each member on its own bootstrap resample, the holdout scored by
-    # MSE, no clipping of the actor's gradients, one-step rollouts (MBPO's schedule floors to 1 until 35k). What is
-    # left different: standardised model targets, evaluation of 10 episodes. If this arm learns no faster than the
-    # others, the gap to MBPO's published pace is not in any setting the A/B can reach.
+    # MSE, no clipping of the actor's gradients, MBPO's rollout-length schedule (_MBPO_HOPPER_LENGTHS: 1 until 35k).
+    # What is left different: standardised model targets, evaluation of 10 episodes. If this arm learns no faster
+    # than the others, the gap to MBPO's published pace is not in any setting the A/B can reach. (hopper_ab8 ran it
+    # with a constant length of 1 to 20k: the same run, since the schedule is 1 until 29.6k.)
     "mbpo": {
         "horizon": 1,
         **_NP20,
         "target_entropy": -1.0,
         "model_kwargs": {**_MSE_REFITS["model_kwargs"], "bootstrap": True},
         "actor_grad_clip_value": None,
-        "rollout_length": 1,
+        "rollout_length": _MBPO_HOPPER_LENGTHS,
     },
     "pomp-learned": {"termination_fn": "learned"},
 }

@@ -78,6 +78,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.arms import (
+    ARM_KWARGS,
     ARMS,
     BUFFER_SIZE,
     COMPILE_CHOICES,
@@ -107,6 +108,9 @@ class RunSpec:
     #: Distinguishes runs of the same arm and seed outside the learning study (e.g. ``"long"``).
     tag: str = ""
     buffer_size: int = BUFFER_SIZE
+    #: Agent arguments that replace the arm's at the start and the checkpoint's saved ones at every resume, as
+    #: ``(name, value)`` pairs: a run continued under a setting its first part did not have (recorded in its meta).
+    overrides: tuple[tuple[str, Any], ...] = ()
 
     @property
     def name(self) -> str:
@@ -201,6 +205,18 @@ STUDIES = {
     "hopper_ab7": _hopper_ab("hopper_ab7", "maac-mbpo-nll-k5-np20-ln"),
     # ... and MBPO's own settings as far as they go (arm mbpo): is the gap to MBPO's pace in a setting at all?
     "hopper_ab8": _hopper_ab("hopper_ab8", "mbpo"),
+    # hopper_ab8's two runs continued from their 20k checkpoints to 75k, where MBPO's published Hopper pace is known
+    # (a PyTorch port of jannerm/mbpo: about 3100 at 75k), with MBPO's rollout-length schedule (1 until 35k, 6 at 75k;
+    # the arm's, which the runs' first 20k, at a constant length of 1, were identical to).
+    "hopper_ab8_75k": Study(
+        "hopper_ab8_75k",
+        "Hopper-v5",
+        tuple(
+            RunSpec("mbpo", seed, 75_000, overrides=(("rollout_length", ARM_KWARGS["mbpo"]["rollout_length"]),))
+            for seed in (0, 1)
+        ),
+        compile_updates="auto",
+    ),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
     # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps
@@ -532,6 +548,7 @@ def run(
         mode, message = resolve_compile_updates(compile_updates)
         overrides["compile_updates"] = mode
         print(message, flush=True)
+    overrides.update(dict(spec.overrides))
     if meta is not None:
         model = _load_checkpoint(paths, meta, env, overrides)
         print(f"resumed {paths.stem} at t={meta['timestep']} ({meta['train_wall_s']:.0f} s of training)", flush=True)
@@ -542,8 +559,10 @@ def run(
             model = make_agent(**_agent_args(spec, env_id, env), **overrides)
         meta = {"timestep": 0, "train_wall_s": 0.0, "eval_wall_s": 0.0, "rows": [], "steps": spec.steps}
         print(f"started {paths.stem}", flush=True)
-    if overrides:
+    if "compile_updates" in overrides:
         meta.setdefault("compile_updates", []).append([int(meta["timestep"]), overrides["compile_updates"] or "eager"])
+    if spec.overrides:
+        meta.setdefault("overrides", []).append([int(meta["timestep"]), {k: repr(v) for k, v in spec.overrides}])
     print(f"code: sb3_pomp from {Path(sb3_pomp.__file__).parent}, torch threads {th.get_num_threads()}", flush=True)
     planner_arm = getattr(model.policy, "planner", None) is not None
     attach_train_log(model, meta.setdefault("train_log", []))

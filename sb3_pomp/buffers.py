@@ -174,13 +174,18 @@ class ModelReplayBuffer:
         return {"capacity": self.capacity, "retain": self.retain, "blocks": list(self.blocks), "transitions": held}
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore :meth:`state_dict`'s contents (the capacity and retain must match this buffer's)."""
-        if (int(state["capacity"]), state["retain"]) != (self.capacity, self.retain):
+        """
+        Restore :meth:`state_dict`'s contents. The retain must match this buffer's; the capacity may differ when
+        the held transitions fit (e.g. a run continued under a rollout-length schedule that sizes the ring for
+        longer rollouts): they are held as they were, oldest first, and the ring goes on from them.
+        """
+        held = sum(int(b) for b in state["blocks"])
+        if state["retain"] != self.retain or held > self.capacity:
             raise ValueError(
-                f"This model buffer state was saved with capacity {state['capacity']} and retain {state['retain']}, "
-                f"but the buffer has {self.capacity} and {self.retain}: build the agent with the same "
-                "model_buffer_retain / model_buffer_size / rollout settings, or skip loading the model buffer "
-                "(it is regenerated at the next training step)."
+                f"This model buffer state was saved with capacity {state['capacity']} and retain {state['retain']} "
+                f"({held} transitions held), but the buffer has {self.capacity} and {self.retain}: build the agent "
+                "with the same model_buffer_retain / model_buffer_size / rollout settings, or skip loading the model "
+                "buffer (it is regenerated at the next training step)."
             )
         self.reset()
         if state["transitions"] is not None:

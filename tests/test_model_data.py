@@ -99,11 +99,17 @@ def test_model_buffer_without_retain_keeps_the_last_capacity_transitions():
     assert buffer.size() == 10 and _marks(buffer) == [2.0, 2.0] + [3.0] * 4 + [4.0] * 4
 
 
-def test_model_buffer_state_round_trip_and_mismatch():
+def _three_refits() -> ModelReplayBuffer:
+    """A ring of 12 keeping 2 refits, after refits of 5, 6 and 4 transitions marked 1, 2, 3."""
     buffer = ModelReplayBuffer(capacity=12, obs_dim=2, action_dim=1, retain=2)
     for k, n in enumerate((5, 6, 4), start=1):
         buffer.begin_refit()
         buffer.add(_marked(n, float(k)))
+    return buffer
+
+
+def test_model_buffer_state_round_trip_and_mismatch():
+    buffer = _three_refits()
     copy = ModelReplayBuffer(capacity=12, obs_dim=2, action_dim=1, retain=2)
     copy.load_state_dict(buffer.state_dict())
     assert copy.blocks == buffer.blocks == [6, 4] and _marks(copy) == _marks(buffer)
@@ -115,8 +121,23 @@ def test_model_buffer_state_round_trip_and_mismatch():
     copy.begin_refit()
     copy.add(_marked(3, 9.0))
     assert _marks(copy) == [3.0] * 4 + [9.0] * 3  # it goes on first in first out
-    with pytest.raises(ValueError, match="capacity 12 and retain 2, but the buffer has 12 and 3"):
+    with pytest.raises(
+        ValueError, match=r"capacity 12 and retain 2 \(10 transitions held\), but the buffer has 12 and 3"
+    ):
         ModelReplayBuffer(capacity=12, obs_dim=2, action_dim=1, retain=3).load_state_dict(buffer.state_dict())
+    with pytest.raises(ValueError, match=r"\(10 transitions held\), but the buffer has 8 and 2"):
+        ModelReplayBuffer(capacity=8, obs_dim=2, action_dim=1, retain=2).load_state_dict(buffer.state_dict())
+
+
+def test_model_buffer_state_loads_into_a_larger_ring_and_goes_on_first_in_first_out():
+    """A run continued under a longer rollout schedule sizes its ring larger than its checkpoint's."""
+    buffer = _three_refits()
+    larger = ModelReplayBuffer(capacity=30, obs_dim=2, action_dim=1, retain=2)
+    larger.load_state_dict(buffer.state_dict())
+    assert larger.capacity == 30 and larger.blocks == [6, 4] and _marks(larger) == _marks(buffer)
+    larger.begin_refit()
+    larger.add(_marked(9, 9.0))  # more than the old ring had room for: the oldest refit goes as retain says
+    assert larger.blocks == [4, 9] and _marks(larger) == [3.0] * 4 + [9.0] * 9
 
 
 def test_pomp_model_buffer_holds_the_last_retain_refits():

@@ -31,6 +31,7 @@ import benchmarks.study as study
 from sb3_pomp import POMP
 from sb3_pomp.envstate import capture_env_state, restore_env_state
 from sb3_pomp.planning.d3p import D3PPlanner
+from sb3_pomp.pomp.model_pipeline import rollout_length_at
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = "Hopper-v5"
@@ -417,6 +418,25 @@ def test_fork_enlarges_the_buffer_and_goes_on_exactly(runs, tmp_path):
     nested_equal(b.get_parameters(), a.get_parameters(), "parameters")
     np.testing.assert_array_equal(b.replay_buffer.observations[:800], a.replay_buffer.observations[:800])
     nested_equal(without_wall_clock(b_state), without_wall_clock(a_state), "state.pkl")
+
+
+def test_a_run_continued_with_overrides_takes_them_at_its_resume_and_records_them(runs, tmp_path):
+    """A study that continues a finished run under a new setting (hopper_ab8_75k: MBPO's rollout schedule)."""
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    schedule = (0, 400, 1, 3)  # length 3 from step 300 on: the continued part's refit at 301 rolls 3 steps
+    spec = study.RunSpec("pomp", 0, 400, overrides=(("rollout_length", schedule),))
+    paths = study.RunPaths(results, checkpoints, ENV, spec)
+    assert paths.at(300, study.MODEL_BUFFER_SUFFIX).exists()  # the model buffer of its last part is loaded
+    protocol = dict(CASES["pomp"][3], n_eval=1, n_planner_eval=1, make=no_new_agent)
+    study.run(ENV, spec, results, checkpoints, **protocol)
+    model, meta, _ = latest_checkpoint(paths, "pomp")
+    assert meta["timestep"] == 400 and meta["overrides"] == [[300, {"rollout_length": repr(schedule)}]]
+    assert model.rollout_length == schedule
+    n = model.rollout_batch_size
+    assert model.model_buffer.capacity == model.model_buffer_retain * n * 3  # the ring sized for the new schedule
+    model.load_model_buffer(paths.at(400, study.MODEL_BUFFER_SUFFIX))
+    assert model.model_buffer.blocks[-1] > n  # the refit after the resume rolled more than one step per start
+    assert [int(r["timestep"]) for r in read_rows(paths.csv) if r["decision"] == "policy"] == [100, 200, 300, 400]
 
 
 def test_pack_and_unpack_carry_an_unfinished_run_to_a_new_machine(runs, tmp_path):
@@ -863,11 +883,21 @@ def test_the_learner_ab_arms_change_only_what_they_name():
         "target_entropy": -1.0,
         "model_kwargs": {"holdout_metric": "mse", "bootstrap": True},
         "actor_grad_clip_value": None,
-        "rollout_length": 1,
+        "rollout_length": (30_143, 160_143, 1, 15),
     }
     assert mbpo_arm.planner is None and mbpo_arm.model_pipeline.trainer.bootstrap
-    assert mbpo_arm.model_buffer.capacity == 4 * 100_000  # MBPO's pool: one epoch of one-step rollouts
+    assert mbpo_arm.model_buffer.capacity == 4 * 100_000 * 15  # MBPO's pool: one epoch of rollouts, up to 15 long
+    # MBPO's schedule (epochs after its 5000 exploration steps, floored, constant within an epoch): each length
+    # starts within 501 env steps of MBPO's, and the length is 1 throughout hopper_ab8's 20k.
+    lengths = [rollout_length_at(mbpo_arm.rollout_length, t) for t in range(200_000)]
+    mbpo = [1 if t < 25_000 else min(15, 1 + ((t - 5000) // 1000 - 20) * 14 // 130) for t in range(200_000)]
+    for length in range(2, 16):
+        assert abs(lengths.index(length) - mbpo.index(length)) <= 501, length
+    assert max(lengths[:20_001]) == 1 and (lengths[35_000], lengths[75_000]) == (2, 6) == (mbpo[35_000], mbpo[75_000])
     assert [s.name for s in study.STUDIES["hopper_ab8"].runs] == ["mbpo_0", "mbpo_1"]
+    continued = study.STUDIES["hopper_ab8_75k"].runs  # hopper_ab8's runs, continued: the same names and files
+    assert [(s.name, s.steps) for s in continued] == [("mbpo_0", 75_000), ("mbpo_1", 75_000)]
+    assert all(dict(s.overrides) == {"rollout_length": mbpo_arm.rollout_length} for s in continued)
     longer = study.STUDIES["hopper_ab4_30k"].runs  # hopper_ab4's runs, continued: the same names and files
     assert [s.name for s in longer] == [s.name for s in study.STUDIES["hopper_ab4"].runs]
     assert [s.steps for s in longer] == [30_000, 30_000]
