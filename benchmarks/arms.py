@@ -32,6 +32,7 @@ ARMS = (
     "maac-mbpo-nll-k5-np20",
     "maac-mbpo-nll-k5-np20-ln",
     "mbpo",
+    "mbpo-raw",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -54,6 +55,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll-k5-np20": None,
     "maac-mbpo-nll-k5-np20-ln": None,
     "mbpo": None,
+    "mbpo-raw": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -71,6 +73,14 @@ _NP20: dict[str, Any] = {"n_policy_updates": 20}
 # 35k, 6 at 71.9k against 72k, 15 at 155.5k against 155k; tests/test_study.py checks it).
 _MBPO_HOPPER_LENGTHS = (30_143, 160_143, 1, 15)
 _LN_CRITIC: dict[str, Any] = {"policy_kwargs": {"critic_layer_norm": True}}
+_MBPO: dict[str, Any] = {
+    "horizon": 1,
+    **_NP20,
+    "target_entropy": -1.0,
+    "model_kwargs": {**_MSE_REFITS["model_kwargs"], "bootstrap": True},
+    "actor_grad_clip_value": None,
+    "rollout_length": _MBPO_HOPPER_LENGTHS,
+}
 ARM_KWARGS: dict[str, dict[str, Any]] = {
     "maac-mbpo": _MSE_REFITS,
     "maac-mbpo-ent1": {**_MSE_REFITS, "target_entropy": -1.0},
@@ -102,14 +112,11 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # What is left different: standardised model targets, evaluation of 10 episodes. If this arm learns no faster
     # than the others, the gap to MBPO's published pace is not in any setting the A/B can reach. (hopper_ab8 ran it
     # with a constant length of 1 to 20k: the same run, since the schedule is 1 until 29.6k.)
-    "mbpo": {
-        "horizon": 1,
-        **_NP20,
-        "target_entropy": -1.0,
-        "model_kwargs": {**_MSE_REFITS["model_kwargs"], "bootstrap": True},
-        "actor_grad_clip_value": None,
-        "rollout_length": _MBPO_HOPPER_LENGTHS,
-    },
+    "mbpo": _MBPO,
+    # ... and MBPO's raw model targets (its bnn.py standardises the inputs only): the holdout MSE that picks the
+    # elites and scores the snapshots, the NLL and the log-variance bounds in env units. The last departure of the
+    # mbpo arm from MBPO's model that sb3_pomp can switch off.
+    "mbpo-raw": {**_MBPO, "model_kwargs": {**_MBPO["model_kwargs"], "standardize_targets": False}},
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

@@ -205,6 +205,8 @@ STUDIES = {
     "hopper_ab7": _hopper_ab("hopper_ab7", "maac-mbpo-nll-k5-np20-ln"),
     # ... and MBPO's own settings as far as they go (arm mbpo): is the gap to MBPO's pace in a setting at all?
     "hopper_ab8": _hopper_ab("hopper_ab8", "mbpo"),
+    # ... and MBPO's raw model targets on top (arm mbpo-raw), against mbpo on the same seeds.
+    "hopper_ab9": _hopper_ab("hopper_ab9", "mbpo-raw"),
     # hopper_ab8's two runs continued from their 20k checkpoints to 75k, where MBPO's published Hopper pace is known
     # (a PyTorch port of jannerm/mbpo: about 3100 at 75k), with MBPO's rollout-length schedule (1 until 35k, 6 at 75k;
     # the arm's, which the runs' first 20k, at a constant length of 1, were identical to).

@@ -143,6 +143,10 @@ class ProbabilisticEnsemble(nn.Module):
     :param n_elites: Number of elite members used for rollouts and planning (5).
     :param hidden_sizes: Hidden layer sizes (4 x 200).
     :param activation_fn: Hidden activation (SiLU, a.k.a. swish).
+    :param standardize_targets: Standardise the targets ``[reward, delta_obs]`` with the data's statistics at every
+        fit (the authors' POMP code; default). ``False``: raw targets, as MBPO's ``bnn.py`` (its scaler acts on the
+        inputs only): the NLL, the holdout MSE that picks the elites and the log-variance bounds are then in raw
+        units, so the high-variance dimensions (Hopper's velocity deltas) weigh the most.
     """
 
     def __init__(
@@ -153,6 +157,7 @@ class ProbabilisticEnsemble(nn.Module):
         n_elites: int = 5,
         hidden_sizes: Sequence[int] = (200, 200, 200, 200),
         activation_fn: type[nn.Module] = nn.SiLU,
+        standardize_targets: bool = True,
     ) -> None:
         super().__init__()
         if not 1 <= n_elites <= n_members:
@@ -162,6 +167,7 @@ class ProbabilisticEnsemble(nn.Module):
         self.n_members = n_members
         self.n_elites = n_elites
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.standardize_targets = bool(standardize_targets)
         self.input_dim = obs_dim + action_dim
         self.output_dim = obs_dim + 1  # [reward, delta_obs]
 
@@ -344,13 +350,15 @@ class ProbabilisticEnsemble(nn.Module):
     def set_normalizers(self, inputs: th.Tensor, targets: th.Tensor) -> None:
         """
         Set the input and target standardisation from data (their mean and std, the std kept off 0; a single
-        row leaves the std at 1).
+        row leaves the std at 1). Without ``standardize_targets`` the targets keep mean 0 and std 1 (raw).
 
         :param inputs: Model inputs ``[obs, action]``, ``[N, input_dim]``.
         :param targets: Model targets ``[reward, next_obs - obs]``, ``[N, output_dim]``.
         """
         self.input_mean.copy_(inputs.mean(0))
         self.input_std.copy_(inputs.std(0).clamp_min(1e-6) if inputs.shape[0] > 1 else th.ones_like(self.input_std))
+        if not self.standardize_targets:
+            return
         self.target_mean.copy_(targets.mean(0))
         self.target_std.copy_(targets.std(0).clamp_min(1e-6) if targets.shape[0] > 1 else th.ones_like(self.target_std))
 

@@ -45,6 +45,8 @@ class ModelSettings:
         (MBPO's); see :class:`~sb3_pomp.model_trainer.EnsembleTrainer`.
     :param bootstrap: Train each member on its own bootstrap resample of the data (MBPO's; default ``False``, every
         member sees all of it); see :class:`~sb3_pomp.model_trainer.EnsembleTrainer`.
+    :param standardize_targets: Standardise the model's targets (the authors'; default) or keep them raw (MBPO's);
+        see :class:`~sb3_pomp.dynamics.ProbabilisticEnsemble`.
     """
 
     n_members: int = 7
@@ -64,6 +66,7 @@ class ModelSettings:
     holdout_every: int = 100
     holdout_metric: str = "nll"
     bootstrap: bool = False
+    standardize_targets: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(int(size) for size in self.hidden_sizes))
@@ -92,7 +95,13 @@ class ModelSettings:
     def ensemble(self, obs_dim: int, action_dim: int) -> ProbabilisticEnsemble:
         """A new ensemble of this architecture for ``obs_dim``-dim observations and ``action_dim``-dim actions."""
         return ProbabilisticEnsemble(
-            obs_dim, action_dim, int(self.n_members), int(self.n_elites), self.hidden_sizes, self.activation_fn
+            obs_dim,
+            action_dim,
+            int(self.n_members),
+            int(self.n_elites),
+            self.hidden_sizes,
+            self.activation_fn,
+            standardize_targets=bool(self.standardize_targets),
         )
 
     def trainer(self, ensemble: ProbabilisticEnsemble) -> EnsembleTrainer:

@@ -34,7 +34,7 @@ SAVE_FORMAT = 2
 _FORMAT_1_DECISION_KEYS = ("conservative_coef", "entropy_bonus", "uncertainty_coef", "terminal_action")
 
 #: The ensemble's constructor arguments saved with its state dict (its trainer's go under ``"trainer"``).
-ENSEMBLE_FIELDS = ("obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes")
+ENSEMBLE_FIELDS = ("obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes", "standardize_targets")
 
 
 class PlannedFile(NamedTuple):

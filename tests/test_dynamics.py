@@ -4,9 +4,11 @@ import pytest
 import torch as th
 from settings import predict_members
 
+from sb3_pomp import POMP
 from sb3_pomp.dynamics import EnsembleLinear, ProbabilisticEnsemble
 from sb3_pomp.model_settings import ModelSettings
 from sb3_pomp.model_trainer import EnsembleTrainer, bootstrap_rows, epoch_order, gaussian_nll
+from sb3_pomp.planned_files import ensemble_config
 
 
 def _toy_data(n: int, noise: float, seed: int = 0):
@@ -221,6 +223,48 @@ def test_bootstrapped_members_disagree_more_and_the_setting_reaches_the_trainer(
     flat.fit(*data, generator=th.Generator().manual_seed(0))
     refit = flat.fit(*data, generator=th.Generator().manual_seed(1))
     assert refit.improved and refit.gradient_steps == 20
+
+
+def _fit_scaled(standardize_targets: bool) -> tuple[ProbabilisticEnsemble, float, float]:
+    """A fit on toy data whose reward is 100 times larger than the state deltas: the model, its holdout MSE and
+    the raw mean squared error of its elites' mean predictions of ``[reward, delta_obs]`` on fresh data."""
+    th.manual_seed(0)
+    model = ProbabilisticEnsemble(
+        3, 1, n_members=3, n_elites=2, hidden_sizes=(64, 64), standardize_targets=standardize_targets
+    )
+    obs, act, rew, next_obs, _ = _toy_data(2000, noise=0.05)
+    info = EnsembleTrainer(model).fit(obs, act, 100 * rew, next_obs, generator=th.Generator().manual_seed(0))
+    assert info.improved
+    obs, act, rew, next_obs, _ = _toy_data(2000, noise=0.05, seed=5)
+    with th.no_grad():
+        next_mean, reward_mean, _ = predict_members(model, obs, act, model.elites)
+    mean = th.cat([reward_mean.unsqueeze(-1), next_mean - obs], dim=-1)
+    target = th.cat([100 * rew[:, None], next_obs - obs], dim=1)
+    return model, info.holdout_mse, float(((mean - target) ** 2).mean())
+
+
+def test_raw_targets_keep_identity_statistics_and_score_the_holdout_in_raw_units():
+    """MBPO's raw model targets (``standardize_targets=False``): the fit leaves the target statistics at 0 and 1, the
+    holdout MSE (the elites' and MBPO's snapshot score) is in env units, where the large reward dominates it, and
+    the setting goes from ``ModelSettings`` / ``model_kwargs`` to the ensemble and into PlannedAgent's files."""
+    raw, raw_holdout, raw_error = _fit_scaled(False)
+    assert th.equal(raw.target_mean, th.zeros(4)) and th.equal(raw.target_std, th.ones(4))
+    assert raw_error < 0.05 * float((100 * _toy_data(2000, noise=0.05, seed=5)[2]).var())  # it learned the reward
+    assert 0.5 < raw_holdout / raw_error < 2.0  # the holdout MSE is the raw error
+    standardised, std_holdout, std_error = _fit_scaled(True)
+    assert standardised.target_std[0] > 50 and std_error < 0.05 * float((100 * _toy_data(2000, 0.05, 5)[2]).var())
+    assert std_holdout < 0.05 * raw_holdout  # in standardised units every dimension weighs alike
+    assert ModelSettings(standardize_targets=False).ensemble(3, 1).standardize_targets is False
+    assert ProbabilisticEnsemble(3, 1).standardize_targets is True
+    assert ensemble_config(raw)["standardize_targets"] is False
+
+
+def test_raw_targets_through_pomps_model_kwargs_survive_save_and_load(tmp_path):
+    model = POMP("MlpPolicy", "InvertedPendulum-v5", model_kwargs={"standardize_targets": False}, planner=None)
+    assert model.dynamics.standardize_targets is False
+    model.save(tmp_path / "raw")
+    assert POMP.load(tmp_path / "raw").dynamics.standardize_targets is False
+    assert POMP("MlpPolicy", "InvertedPendulum-v5", planner=None).dynamics.standardize_targets is True
 
 
 def test_model_settings_defaults_are_the_constructors_defaults():

@@ -895,6 +895,13 @@ def test_the_learner_ab_arms_change_only_what_they_name():
         assert abs(lengths.index(length) - mbpo.index(length)) <= 501, length
     assert max(lengths[:20_001]) == 1 and (lengths[35_000], lengths[75_000]) == (2, 6) == (mbpo[35_000], mbpo[75_000])
     assert [s.name for s in study.STUDIES["hopper_ab8"].runs] == ["mbpo_0", "mbpo_1"]
+    raw = study.make_agent("mbpo-raw", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(raw).items() if hyperparameters(mbpo_arm).get(k) != v}
+    raw_settings = mbpo_settings.replace({"standardize_targets": False})
+    assert changed.pop("policy_kwargs") == {**mbpo_arm.policy_kwargs, "model_settings": raw_settings}
+    assert changed == {"model_kwargs": {"holdout_metric": "mse", "bootstrap": True, "standardize_targets": False}}
+    assert raw.dynamics.standardize_targets is False and mbpo_arm.dynamics.standardize_targets is True
+    assert [s.name for s in study.STUDIES["hopper_ab9"].runs] == ["mbpo-raw_0", "mbpo-raw_1"]
     continued = study.STUDIES["hopper_ab8_75k"].runs  # hopper_ab8's runs, continued: the same names and files
     assert [(s.name, s.steps) for s in continued] == [("mbpo_0", 75_000), ("mbpo_1", 75_000)]
     assert all(dict(s.overrides) == {"rollout_length": mbpo_arm.rollout_length} for s in continued)
