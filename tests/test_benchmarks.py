@@ -184,3 +184,75 @@ def test_critic_targets_along_episodes_bins_every_step_and_the_fall_step_has_no_
     # At the fall the soft return is the reward and the target has no tail: the bias is the residual.
     assert rows["0"]["bias"] == pytest.approx(rows["0"]["residual"], abs=1e-4)
     assert len({row["return_mean"] for row in rows.values()}) == 1
+
+
+def test_collected_episodes_splits_a_buffer_into_its_episodes_by_window():
+    """Three episodes (a termination, a truncation, a termination) and an unfinished one, in windows of 5 steps."""
+    from benchmarks.collected_episodes import episode_windows, forward_speed_index
+
+    env = gym.make("Hopper-v5")
+    speed = forward_speed_index("Hopper-v5")
+    assert speed == 5  # Hopper-v5's observation: qpos[1:] (5 values), then qvel, whose first is the forward speed
+    buffer = ReplayBuffer(20, env.observation_space, env.action_space, device="cpu", n_envs=1)
+    # (length, reward per step, forward speed, how it ends): steps 0-3, 4-6, 7-8, then 9-10 unfinished.
+    for length, reward, velocity, end in (
+        (4, 1.0, 2.0, "terminated"),
+        (3, 2.0, 1.0, "truncated"),
+        (2, 3.0, 3.0, "terminated"),
+        (2, 5.0, 9.0, None),
+    ):
+        for t in range(length):
+            obs = np.zeros((1, 11), dtype=np.float32)
+            obs[0, speed] = velocity
+            last = t == length - 1 and end is not None
+            infos = [{"TimeLimit.truncated": last and end == "truncated"}]
+            buffer.add(obs, obs, np.zeros((1, 3)), np.array([reward]), np.array([last]), infos)
+    rows = episode_windows(buffer, speed, window=5, run="r")
+    assert [(r["window_start"], r["n_episodes"]) for r in rows] == [(0, 2), (5, 1)]  # the unfinished one left out
+    first, second = rows
+    assert (first["length_median"], first["length_max"], first["return_median"], first["return_max"]) == (
+        3.5,
+        4,
+        5.0,
+        6.0,
+    )
+    assert (first["speed_median"], first["speed_max"], first["terminated_share"]) == (1.5, 2.0, 0.5)
+    assert (second["length_median"], second["return_max"], second["speed_median"], second["terminated_share"]) == (
+        2.0,
+        6.0,
+        3.0,
+        1.0,
+    )
+    buffer.full = True
+    with pytest.raises(ValueError, match="has not wrapped"):
+        episode_windows(buffer, speed)
+    with pytest.raises(ValueError, match="no forward speed index"):
+        forward_speed_index("InvertedPendulum-v5")
+
+
+def test_fall_foresight_counts_the_falls_the_rule_calls_on_the_models_rollouts():
+    from settings import TINY_POMP_KWARGS
+
+    from benchmarks.collected_episodes import fall_foresight
+    from sb3_pomp import POMP
+
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, planner=None, **TINY_POMP_KWARGS)
+    model.learn(200)  # an untrained policy: every episode falls within a few dozen steps
+    rows = fall_foresight(model, "Hopper-v5", 3, horizon=4)
+    assert [r["k"] for r in rows] == [1, 2, 3, 4] and all(r["falls"] == 3 for r in rows)
+    assert all(0 <= r["foreseen"] <= 3 for r in rows) and rows[0]["episode_length_mean"] < 100
+    # Every state with k real steps after it is a fall start or a quiet one: sum(length - k + 1) over the episodes.
+    total = 3 * rows[0]["episode_length_mean"]
+    assert all(r["falls"] + r["non_falls"] == round(total) - 3 * (r["k"] - 1) for r in rows)
+    assert all(0 <= r["false_alarms"] <= r["non_falls"] for r in rows)
+
+    def always(obs, act, next_obs):
+        return th.ones(obs.shape[0], dtype=th.bool)
+
+    def never(obs, act, next_obs):
+        return th.zeros(obs.shape[0], dtype=th.bool)
+
+    rows = fall_foresight(model, "Hopper-v5", 3, horizon=4, termination_fn=always)
+    assert all(r["foreseen"] == 3 and r["false_alarms"] == r["non_falls"] > 0 for r in rows)
+    rows = fall_foresight(model, "Hopper-v5", 3, horizon=4, termination_fn=never)
+    assert all(r["foreseen"] == 0 and r["false_alarms"] == 0 for r in rows)
