@@ -10,7 +10,9 @@ and one that hops for 1000 steps have the same kind of evaluation curve and very
 
 Then, on the run's snapshot, it plays deterministic episodes and asks whether the model foresees their falls: from
 the state ``k`` steps before each real fall, the elites' mean prediction rolled open loop with the episode's own
-actions, and whether the termination rule calls one of those ``k`` model transitions terminal.
+actions, and whether the termination rule calls one of those ``k`` model transitions terminal. With ``--refit``
+it asks the same of models refit from scratch on the snapshot's buffer by the given rules (MBPO's or ours): is
+what the run's own model misses in the data, or in its history of warm-started refits?
 
     python -m benchmarks.collected_episodes --study hopper_ab4_30k --runs maac-mbpo-nll-k5_0 maac-mbpo-nll-k5_1
 
@@ -48,6 +50,7 @@ WINDOW_COLUMNS = [
 FORESIGHT_COLUMNS = [
     "run",
     "timestep",
+    "model",
     "k",
     "falls",
     "foreseen",
@@ -132,6 +135,7 @@ def fall_foresight(
     horizon: int,
     seed: int = 100,
     termination_fn: Callable[..., Any] | None = None,
+    episodes: list[Any] | None = None,
 ) -> list[dict[str, Any]]:
     """
     Whether ``model``'s learned model sees the falls of its own deterministic episodes ``k = 1..horizon`` steps
@@ -141,12 +145,14 @@ def fall_foresight(
     it (``non_falls``), how often the same call is made (``false_alarms``), so that a model that calls every
     rollout a fall does not score as one that foresees them.
 
-    :return: One row of :data:`FORESIGHT_COLUMNS` per ``k`` (``run`` and ``timestep`` left empty).
+    :param episodes: The episodes to score (default: ``n_episodes`` fresh deterministic ones of ``model``).
+    :return: One row of :data:`FORESIGHT_COLUMNS` per ``k`` (``model``, ``run`` and ``timestep`` left empty).
     """
     from sb3_pomp.diagnose import play_episodes
 
     terminate = termination_fn or model.termination_fn
-    episodes = play_episodes(model, env_id, n_episodes, seed=seed)
+    if episodes is None:
+        episodes = play_episodes(model, env_id, n_episodes, seed=seed)
     summary = {
         "episode_length_mean": float(np.mean([len(e.actions) for e in episodes])),
         "episode_return_mean": float(np.mean([e.rewards.sum() for e in episodes])),
@@ -167,6 +173,7 @@ def fall_foresight(
             {
                 "run": "",
                 "timestep": "",
+                "model": "",
                 "k": k,
                 "falls": len(fall_starts),
                 "foreseen": int(foreseen.sum()),
@@ -194,6 +201,59 @@ def _calls_within(model: Any, terminate: Callable[..., Any], starts: list[tuple[
             called |= terminate(x, a, next_x).reshape(-1).to(th.bool)
             x = next_x
     return called.numpy()
+
+
+#: The refit rules ``--refit`` can compare, as ``model_kwargs`` changes over the defaults.
+REFIT_RULES: dict[str, dict[str, Any]] = {
+    "nll": {"holdout_metric": "nll", "bootstrap": False},  # sb3_pomp's default: NLL score, all data per member
+    "mse-bootstrap": {"holdout_metric": "mse", "bootstrap": True},  # MBPO's (the mbpo arm's)
+}
+
+
+def refit_from_scratch(model: Any, rule: str, seed: int = 0) -> tuple[dict[str, Any], Any]:
+    """
+    A new ensemble of ``model``'s architecture fitted from its initial weights on ``model``'s real buffer by one of
+    :data:`REFIT_RULES`: what that rule makes of the same data without the run's history of warm-started refits.
+
+    :return: The new ensemble's state dict (to load into ``model.dynamics``) and the fit's info.
+    """
+    import torch as th
+
+    settings = model.policy.model_settings.replace(REFIT_RULES[rule])
+    ensemble = settings.ensemble(model.dynamics.obs_dim, model.dynamics.action_dim)
+    data = model._real_view().all()
+    th.manual_seed(seed)
+    info = settings.trainer(ensemble).fit(
+        data.observations,
+        data.actions,
+        data.rewards,
+        data.next_observations,
+        generator=th.Generator().manual_seed(seed),
+    )
+    return ensemble.state_dict(), info
+
+
+def foresight_of_models(
+    model: Any, env_id: str, n_episodes: int, horizon: int, refits: list[str]
+) -> list[dict[str, Any]]:
+    """:func:`fall_foresight` of ``model``'s own ensemble (``model="own"``) and of each rule's refit from scratch
+    (``model="refit-<rule>"``, :func:`refit_from_scratch`), all on the same deterministic episodes."""
+    from sb3_pomp.diagnose import play_episodes
+
+    episodes = play_episodes(model, env_id, n_episodes, seed=100)
+    rows = [{**r, "model": "own"} for r in fall_foresight(model, env_id, 0, horizon, episodes=episodes)]
+    own = {k: v.clone() for k, v in model.dynamics.state_dict().items()}
+    try:
+        for rule in refits:
+            state, info = refit_from_scratch(model, rule)
+            model.dynamics.load_state_dict(state)
+            print(f"refit {rule}: {info.epochs} epochs, holdout MSE {info.holdout_mse:.4f}", flush=True)
+            rows += [
+                {**r, "model": f"refit-{rule}"} for r in fall_foresight(model, env_id, 0, horizon, episodes=episodes)
+            ]
+    finally:
+        model.dynamics.load_state_dict(own)
+    return rows
 
 
 def latest_buffer(paths: RunPaths) -> Any:
@@ -238,6 +298,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--snapshot", type=int, default=None, help="snapshot step for the foresight (default: last)")
     parser.add_argument("--episodes", type=int, default=10, help="deterministic episodes for the foresight (0: none)")
     parser.add_argument("--horizon", type=int, default=15)
+    parser.add_argument(
+        "--refit",
+        nargs="*",
+        default=[],
+        choices=sorted(REFIT_RULES),
+        help="also refit models from scratch on the snapshot's buffer by these rules, scored on the same episodes",
+    )
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
@@ -252,11 +319,13 @@ def main(argv: list[str] | None = None) -> None:
             timestep = args.snapshot or int(read_meta(paths)["timestep"])
             snapshot = paths.snapshot(timestep)
             model = POMP.load(snapshot if snapshot.exists() else paths.at(timestep, ".zip"), device="cpu")
-            for row in fall_foresight(model, study.env_id, args.episodes, args.horizon):
+            model.load_replay_buffer(paths.at(int(read_meta(paths)["timestep"]), ".pkl"))
+            model.replay_buffer.pos = min(model.replay_buffer.pos, timestep)  # the buffer as it was at the snapshot
+            for row in foresight_of_models(model, study.env_id, args.episodes, args.horizon, args.refit):
                 foresight.append({**row, "run": run, "timestep": timestep})
                 print(
-                    f"{run} {timestep}: k={row['k']} foreseen {row['foreseen']} of {row['falls']} falls, "
-                    f"false alarms {row['false_alarms']} of {row['non_falls']}",
+                    f"{run} {timestep} {row['model']}: k={row['k']} foreseen {row['foreseen']} of {row['falls']} "
+                    f"falls, false alarms {row['false_alarms']} of {row['non_falls']}",
                     flush=True,
                 )
     stem = f"collected_episodes_{env_file_name(study.env_id)}{args.tag}"
@@ -265,7 +334,14 @@ def main(argv: list[str] | None = None) -> None:
         write_rows(RESULTS / f"{stem}_foresight.csv", foresight, FORESIGHT_COLUMNS)
     plot(windows, RESULTS / f"{stem}.png")
     info = machine_info()
-    info.update(study=args.study, runs=args.runs, window=args.window, episodes=args.episodes, horizon=args.horizon)
+    info.update(
+        study=args.study,
+        runs=args.runs,
+        window=args.window,
+        episodes=args.episodes,
+        horizon=args.horizon,
+        refit=args.refit,
+    )
     study_file = RESULTS / f"study_{args.study}_machine.json"
     if study_file.exists():
         info["runs_trained_at_commit"] = json.loads(study_file.read_text())["commit"]

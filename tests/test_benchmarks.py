@@ -256,3 +256,29 @@ def test_fall_foresight_counts_the_falls_the_rule_calls_on_the_models_rollouts()
     assert all(r["foreseen"] == 3 and r["false_alarms"] == r["non_falls"] > 0 for r in rows)
     rows = fall_foresight(model, "Hopper-v5", 3, horizon=4, termination_fn=never)
     assert all(r["foreseen"] == 0 and r["false_alarms"] == 0 for r in rows)
+
+
+def test_foresight_of_a_refit_from_scratch_scores_the_same_episodes_and_restores_the_agents_model():
+    from settings import TINY_POMP_KWARGS
+
+    from benchmarks.collected_episodes import foresight_of_models, refit_from_scratch
+    from sb3_pomp import POMP
+
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, planner=None, **TINY_POMP_KWARGS)
+    model.learn(200)
+    before = {k: v.clone() for k, v in model.dynamics.state_dict().items()}
+    rows = foresight_of_models(model, "Hopper-v5", 2, 3, ["nll", "mse-bootstrap"])
+    assert [(r["model"], r["k"]) for r in rows] == [
+        (m, k) for m in ("own", "refit-nll", "refit-mse-bootstrap") for k in (1, 2, 3)
+    ]
+    own = {r["k"]: r for r in rows if r["model"] == "own"}
+    for r in rows:  # the same episodes: the same falls and quiet states for every model
+        assert (r["falls"], r["non_falls"], r["episode_return_mean"]) == (
+            own[r["k"]]["falls"],
+            own[r["k"]]["non_falls"],
+            own[r["k"]]["episode_return_mean"],
+        )
+    assert all(th.equal(v, model.dynamics.state_dict()[k]) for k, v in before.items())
+    state, info = refit_from_scratch(model, "mse-bootstrap")
+    assert info.improved and info.epochs >= 1 and info.n_train + info.n_holdout == model.replay_buffer.size()
+    assert not all(th.equal(state[k], before[k]) for k in before if k.startswith("hidden_layers"))
