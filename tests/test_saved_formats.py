@@ -92,7 +92,10 @@ def test_a_planned_agent_file_with_the_training_arguments_in_the_ensemble_config
     planned.save(tmp_path / "again.zip")
     with zipfile.ZipFile(tmp_path / "again.zip") as archive:
         settings = json.loads(archive.read("planned_agent.json"))
-    assert set(settings["ensemble"]) == {"obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes"}
+    ensemble_keys = {"obs_dim", "action_dim", "n_members", "n_elites", "hidden_sizes", "standardize_targets"}
+    assert set(settings["ensemble"]) == ensemble_keys
+    # Saved before raw targets were an option: its model standardised them, and still does.
+    assert planned.dynamics.standardize_targets is True and settings["ensemble"]["standardize_targets"] is True
     # Format 1 held the decision rule's settings at the top level (its entropy_bonus a bool): now one entry.
     assert planned.decision.entropy_bonus == "always" and planned.decision.conservative_coef == 0.1
     assert settings["format"] == 2 and settings["decision"] == planned.decision.as_dict()
