@@ -101,11 +101,9 @@ def episode_windows(buffer: Any, speed_index: int, window: int = 5000, run: str 
         return []
     starts = np.r_[0, ends[:-1] + 1]
     length = ends - starts + 1
-    returns = np.add.reduceat(buffer.rewards[:n, 0], starts)
-    speeds = np.add.reduceat(buffer.observations[:n, 0, speed_index], starts) / np.maximum(length, 1)
-    if ends[-1] < n - 1:  # reduceat's last segment runs to n: cut it to the last episode's end
-        returns[-1] = buffer.rewards[starts[-1] : ends[-1] + 1, 0].sum()
-        speeds[-1] = buffer.observations[starts[-1] : ends[-1] + 1, 0, speed_index].mean()
+    finished = ends[-1] + 1  # up to the last episode's end: reduceat's last segment then stops there
+    returns = np.add.reduceat(buffer.rewards[:finished, 0], starts)
+    speeds = np.add.reduceat(buffer.observations[:finished, 0, speed_index], starts) / length
     rows = []
     for lo in range(0, n, window):
         sel = (starts >= lo) & (starts < lo + window)
@@ -256,12 +254,17 @@ def foresight_of_models(
     return rows
 
 
-def latest_buffer(paths: RunPaths) -> Any:
-    """The run's real replay buffer at its latest checkpoint."""
+def latest_checkpoint_step(paths: RunPaths) -> int:
+    """The env step of the run's latest checkpoint."""
     meta = read_meta(paths)
     if meta is None:
         raise SystemExit(f"no checkpoint of {paths.stem} under {paths.checkpoints} (unpack it first)")
-    with paths.at(int(meta["timestep"]), ".pkl").open("rb") as f:
+    return int(meta["timestep"])
+
+
+def load_buffer(paths: RunPaths, timestep: int) -> Any:
+    """The run's real replay buffer at its checkpoint of ``timestep``."""
+    with paths.at(timestep, ".pkl").open("rb") as f:
         return pickle.load(f)
 
 
@@ -314,12 +317,13 @@ def main(argv: list[str] | None = None) -> None:
     windows, foresight = [], []
     for run in args.runs:
         paths = RunPaths(RESULTS, default_checkpoints(), study.env_id, specs[run])
-        windows += episode_windows(latest_buffer(paths), speed_index, args.window, run)
+        last = latest_checkpoint_step(paths)
+        windows += episode_windows(load_buffer(paths, last), speed_index, args.window, run)
         if args.episodes:
-            timestep = args.snapshot or int(read_meta(paths)["timestep"])
+            timestep = args.snapshot or last
             snapshot = paths.snapshot(timestep)
             model = POMP.load(snapshot if snapshot.exists() else paths.at(timestep, ".zip"), device="cpu")
-            model.load_replay_buffer(paths.at(int(read_meta(paths)["timestep"]), ".pkl"))
+            model.load_replay_buffer(paths.at(last, ".pkl"))
             model.replay_buffer.pos = min(model.replay_buffer.pos, timestep)  # the buffer as it was at the snapshot
             for row in foresight_of_models(model, study.env_id, args.episodes, args.horizon, args.refit):
                 foresight.append({**row, "run": run, "timestep": timestep})
