@@ -282,3 +282,34 @@ def test_foresight_of_a_refit_from_scratch_scores_the_same_episodes_and_restores
     state, info = refit_from_scratch(model, "mse-bootstrap")
     assert info.improved and info.epochs >= 1 and info.n_train + info.n_holdout == model.replay_buffer.size()
     assert not all(th.equal(state[k], before[k]) for k in before if k.startswith("hidden_layers"))
+
+
+def test_planned_snapshots_plays_the_same_seeds_with_and_without_the_planner_and_resumes(tmp_path):
+    from settings import TINY_POMP_KWARGS
+
+    from benchmarks.planned_snapshots import COLUMNS, attach_planner, play_snapshot, summarise
+    from sb3_pomp import POMP
+
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, planner=None, **TINY_POMP_KWARGS)
+    model.learn(200)
+    kwargs = attach_planner(model, "Hopper-v5", {"n_iterations": 2, "n_step_sizes": 4})
+    assert model.policy.planner is not None and kwargs["n_iterations"] == 2 and kwargs["max_improvement"] == 20.0
+    out = tmp_path / "planned.csv"
+    rows = play_snapshot(model, "Hopper-v5", "tiny_0", 200, [5, 6], out)
+    assert [(r["seed"], r["decision"]) for r in rows] == [(5, "policy"), (5, "planner"), (6, "policy"), (6, "planner")]
+    assert model.policy.planner is not None  # the policy-alone episodes put the planner back
+    planned = [r for r in rows if r["decision"] == "planner"]
+    alone = [r for r in rows if r["decision"] == "policy"]
+    # An untrained policy falls within a few dozen steps; the planner changes the actions, so the episodes differ.
+    assert all(r["terminated"] == 1 and 0 < r["length"] < 200 for r in rows)
+    assert [r["return"] for r in planned] != [r["return"] for r in alone]
+    # Deterministic: the policy alone replays its episodes exactly.
+    again = play_snapshot(model, "Hopper-v5", "tiny_0", 0, [5], tmp_path / "again.csv", decisions=("policy",))
+    assert again[0]["return"] == alone[0]["return"]
+    assert [r["seed"] for r in play_snapshot(model, "Hopper-v5", "tiny_0", 200, [5, 6, 7], out)] == [7, 7]
+    with out.open() as f:
+        stored = list(csv.DictReader(f))
+    assert list(stored[0]) == COLUMNS and len(stored) == 6  # seed 7 added, 5 and 6 not played twice
+    summary = {r["decision"]: r for r in summarise(out)}
+    assert summary["policy"]["episodes"] == summary["planner"]["episodes"] == 3
+    assert summary["policy"]["falls"] == 3
