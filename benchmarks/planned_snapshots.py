@@ -34,7 +34,7 @@ from benchmarks.common import RESULTS, default_checkpoints, env_file_name, machi
 from benchmarks.critic_targets import load_at
 from benchmarks.study import STUDIES, RunPaths
 
-COLUMNS = ["run", "timestep", "decision", "seed", "return", "length", "terminated", "speed", "decision_s"]
+COLUMNS = ["run", "timestep", "decision", "seed", "return", "length", "terminated", "speed", "distance", "decision_s"]
 SUMMARY_COLUMNS = ["run", "timestep", "decision", "episodes", "return_mean", "return_min", "return_max"]
 SUMMARY_COLUMNS += ["length_mean", "falls", "speed_mean", "decision_s"]
 DECISIONS = ("policy", "planner")
@@ -52,21 +52,27 @@ def attach_planner(model: Any, env_id: str, planner_kwargs: dict[str, Any] | Non
 
 
 def play(model: Any, env: Any, seed: int, speed_index: int) -> dict[str, Any]:
-    """One deterministic episode of ``model.predict`` (its planner, if one is attached) from ``env.reset(seed)``."""
+    """
+    One deterministic episode of ``model.predict`` (its planner, if one is attached) from ``env.reset(seed)``;
+    ``speed`` is the mean of the observation's entry ``speed_index`` (:func:`forward_speed_index`), ``distance`` how
+    far the body moved forward.
+    """
     obs, _ = env.reset(seed=seed)
+    x0 = float(env.unwrapped.data.qpos[0])
     total, length, terminated, truncated, speeds = 0.0, 0, False, False, []
     start = time.perf_counter()
     while not (terminated or truncated):
         action = model.predict(obs, deterministic=True)[0]
         obs, reward, terminated, truncated, _ = env.step(action)
         total, length = total + float(reward), length + 1
-        speeds.append(float(env.unwrapped.data.qvel[speed_index]))
+        speeds.append(float(obs[speed_index]))
     seconds = time.perf_counter() - start
     return dict(
         seed=seed,
         length=length,
         terminated=int(terminated),
         speed=float(np.mean(speeds)),
+        distance=float(env.unwrapped.data.qpos[0]) - x0,
         decision_s=seconds / length,
         **{"return": total},
     )

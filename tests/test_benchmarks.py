@@ -302,6 +302,9 @@ def test_planned_snapshots_plays_the_same_seeds_with_and_without_the_planner_and
     alone = [r for r in rows if r["decision"] == "policy"]
     # An untrained policy falls within a few dozen steps; the planner changes the actions, so the episodes differ.
     assert all(r["terminated"] == 1 and 0 < r["length"] < 200 for r in rows)
+    # The speed is the torso's forward velocity: over an episode it adds up to the distance moved.
+    dt = gym.make("Hopper-v5").unwrapped.dt
+    assert all(r["speed"] * r["length"] * dt == pytest.approx(r["distance"], rel=0.1, abs=1e-3) for r in rows)
     assert [r["return"] for r in planned] != [r["return"] for r in alone]
     # Deterministic: the policy alone replays its episodes exactly.
     again = play_snapshot(model, "Hopper-v5", "tiny_0", 0, [5], tmp_path / "again.csv", decisions=("policy",))
