@@ -10,6 +10,8 @@ seed (the learning study's evaluation protocol, one episode per row).
 
     python -m benchmarks.planned_snapshots --study hopper_ab4_30k --runs maac-mbpo-nll-k5_0 maac-mbpo-nll-k5_1 \\
         --steps 30000 --episodes 5 --tag _k5
+    python -m benchmarks.planned_snapshots ... --planner-kwargs '{"horizon": 10}' --tag _k5_h10   # D3P, H = 10
+    python -m benchmarks.planned_snapshots ... --planner cem --planner-kwargs '{"horizon": 10}' --tag _k5_cem
 
 Per episode it records the return, the length, whether the body fell (``terminated``), the mean forward speed and
 the planner's seconds per decision. Rows are appended as each episode ends; a restarted command skips the (run,
@@ -40,15 +42,22 @@ SUMMARY_COLUMNS += ["length_mean", "falls", "speed_mean", "decision_s"]
 DECISIONS = ("policy", "planner")
 
 
-def attach_planner(model: Any, env_id: str, planner_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+def attach_planner(
+    model: Any, env_id: str, planner_kwargs: dict[str, Any] | None = None, planner: str | None = None
+) -> dict[str, Any]:
     """
-    Give ``model`` the ``pomp`` arm's planner for ``env_id`` (``pomp.yml``: its ``planner`` and ``planner_kwargs``,
-    updated by ``planner_kwargs``) with the default decision rule, and return the planner's arguments.
+    Give ``model`` a planner with the default decision rule and return the planner's arguments: the ``pomp`` arm's
+    for ``env_id`` (``pomp.yml``'s ``planner`` and ``planner_kwargs``, updated by ``planner_kwargs``), or, when
+    ``planner`` names another one (e.g. ``"cem"``), that planner with ``planner_kwargs`` alone.
     """
     entry = pomp_hyperparams(env_id)
-    kwargs = {**(entry.get("planner_kwargs") or {}), **(planner_kwargs or {})}
-    model.set_planner(entry.get("planner", "d3p"), None, **kwargs)
-    return kwargs
+    own = entry.get("planner", "d3p")
+    if planner is None or planner == own:
+        planner, kwargs = own, {**(entry.get("planner_kwargs") or {}), **(planner_kwargs or {})}
+    else:
+        kwargs = dict(planner_kwargs or {})
+    model.set_planner(planner, None, **kwargs)
+    return {"planner": planner, **kwargs}
 
 
 def play(model: Any, env: Any, seed: int, speed_index: int) -> dict[str, Any]:
@@ -203,7 +212,7 @@ def main(argv: list[str] | None = None) -> None:
         paths = RunPaths(RESULTS, default_checkpoints(), study.env_id, specs[run])
         for timestep in args.steps:
             model = load_at(paths, timestep)
-            planner_kwargs = attach_planner(model, study.env_id, args.planner_kwargs)
+            planner_kwargs = attach_planner(model, study.env_id, args.planner_kwargs, args.planner)
             play_snapshot(model, study.env_id, run, timestep, seeds, out)
     write_rows(Path(f"{stem}_summary.csv"), summarise(out), SUMMARY_COLUMNS)
     plot(out, stem.with_suffix(".png"))

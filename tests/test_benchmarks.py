@@ -294,6 +294,10 @@ def test_planned_snapshots_plays_the_same_seeds_with_and_without_the_planner_and
     model.learn(200)
     kwargs = attach_planner(model, "Hopper-v5", {"n_iterations": 2, "n_step_sizes": 4})
     assert model.policy.planner is not None and kwargs["n_iterations"] == 2 and kwargs["max_improvement"] == 20.0
+    assert attach_planner(model, "Hopper-v5", {"horizon": 5}, planner="cem") == {"planner": "cem", "horizon": 5}
+    assert type(model.policy.planner.planner).__name__ == "CEMPlanner" and model.policy.planner.planner.horizon == 5
+    attach_planner(model, "Hopper-v5", {"n_iterations": 2, "n_step_sizes": 4})
+    assert type(model.policy.planner.planner).__name__ == "D3PPlanner"
     out = tmp_path / "planned.csv"
     rows = play_snapshot(model, "Hopper-v5", "tiny_0", 200, [5, 6], out)
     assert [(r["seed"], r["decision"]) for r in rows] == [(5, "policy"), (5, "planner"), (6, "policy"), (6, "planner")]
