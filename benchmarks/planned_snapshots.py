@@ -189,12 +189,15 @@ def plot(path: Path, out: Path) -> None:
 def main(argv: list[str] | None = None) -> None:
     import torch as th
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False
+    )
     parser.add_argument("--study", required=True, choices=sorted(STUDIES))
     parser.add_argument("--runs", nargs="+", required=True, help="run names of the study, e.g. maac-mbpo-nll-k5_0")
     parser.add_argument("--steps", nargs="+", type=int, required=True, help="snapshot steps (every 10k, or the last)")
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=1000, help="the first episode seed")
+    parser.add_argument("--planner", default=None, help="another planner than pomp.yml's (e.g. cem, mppi)")
     parser.add_argument("--planner-kwargs", type=json.loads, default=None, help="e.g. '{\"n_iterations\": 3}'")
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
