@@ -40,6 +40,8 @@ COLUMNS = ["run", "timestep", "decision", "seed", "return", "length", "terminate
 SUMMARY_COLUMNS = ["run", "timestep", "decision", "episodes", "return_mean", "return_min", "return_max"]
 SUMMARY_COLUMNS += ["length_mean", "falls", "speed_mean", "decision_s"]
 DECISIONS = ("policy", "planner")
+#: Planners that need no gradient of the dynamics: the only ones the oracle (the real env as the model) can run.
+ORACLE_PLANNERS = ("cem", "mppi", "random_shooting")
 
 
 def attach_planner(
@@ -60,9 +62,9 @@ def attach_planner(
     return {"planner": planner, **kwargs}
 
 
-def play(model: Any, env: Any, seed: int, speed_index: int) -> dict[str, Any]:
+def play(act: Any, env: Any, seed: int, speed_index: int) -> dict[str, Any]:
     """
-    One deterministic episode of ``model.predict`` (its planner, if one is attached) from ``env.reset(seed)``;
+    One episode of ``act(obs) -> env action`` from ``env.reset(seed)``;
     ``speed`` is the mean of the observation's entry ``speed_index`` (:func:`forward_speed_index`), ``distance`` how
     far the body moved forward.
     """
@@ -71,7 +73,7 @@ def play(model: Any, env: Any, seed: int, speed_index: int) -> dict[str, Any]:
     total, length, terminated, truncated, speeds = 0.0, 0, False, False, []
     start = time.perf_counter()
     while not (terminated or truncated):
-        action = model.predict(obs, deterministic=True)[0]
+        action = act(obs)
         obs, reward, terminated, truncated, _ = env.step(action)
         total, length = total + float(reward), length + 1
         speeds.append(float(obs[speed_index]))
@@ -85,6 +87,63 @@ def play(model: Any, env: Any, seed: int, speed_index: int) -> dict[str, Any]:
         decision_s=seconds / length,
         **{"return": total},
     )
+
+
+class RealDynamics:
+    """
+    The real env as the planning problem's dynamics, ``(obs [B, n], act [B, m]) -> (next_obs, reward)``: each row's
+    MuJoCo state is set from its observation (``critic_targets.set_planar_state``: exact for Hopper unless a velocity
+    was clipped) and stepped once with its action, one row at a time (a benchmark oracle, not a batched model).
+    No gradient flows through it, so only the sampling planners (:data:`ORACLE_PLANNERS`) can plan with it.
+    """
+
+    def __init__(self, env_id: str, agent: Any) -> None:
+        import gymnasium as gym
+
+        self.env, self.agent = gym.make(env_id), agent
+        self.env.reset(seed=0)
+
+    def __call__(self, obs: Any, act: Any) -> tuple[Any, Any]:
+        import torch as th
+
+        from benchmarks.common import env_action
+        from benchmarks.critic_targets import set_planar_state
+
+        states, rewards = [], []
+        for x, a in zip(obs.detach().cpu().numpy(), act.detach().cpu().numpy()):
+            set_planar_state(self.env, x)
+            next_obs, reward, *_ = self.env.unwrapped.step(env_action(self.agent, a))
+            states.append(next_obs)
+            rewards.append(reward)
+        return th.as_tensor(np.array(states), dtype=obs.dtype), th.as_tensor(np.array(rewards), dtype=obs.dtype)
+
+
+def oracle_act(model: Any, dynamics: RealDynamics) -> Any:
+    """
+    ``obs -> env action`` of the attached planner on the agent's own planning problem (its critic at the last step,
+    its policy as the initial plan, its termination rule, the evaluation decision's conservative term) with the real
+    env in place of the model: what planning could do with a perfect model and this critic.
+    """
+    import torch as th
+
+    from benchmarks.common import env_action
+    from sb3_pomp.planning import CEMPlanner, MPPIPlanner, RandomShootingPlanner
+
+    decision = model.policy.planner
+    if not isinstance(decision.planner, (CEMPlanner, MPPIPlanner, RandomShootingPlanner)):
+        name = type(decision.planner).__name__
+        raise ValueError(f"the oracle needs a sampling planner ({ORACLE_PLANNERS}), not {name}: pass --planner cem")
+
+    def act(obs: Any) -> Any:
+        model.policy.set_training_mode(False)
+        with th.no_grad():
+            problem = decision.problem(model.policy, True)
+            problem.dynamics = dynamics
+            x = th.as_tensor(obs, dtype=th.float32).reshape(1, -1)
+            first = decision.planner.plan(x, problem, deterministic=True).first_action
+        return env_action(model, first.numpy()[0])
+
+    return act
 
 
 def _done(path: Path) -> set[tuple[str, int, str, int]]:
@@ -113,22 +172,27 @@ def play_snapshot(
     decisions: tuple[str, ...] = DECISIONS,
 ) -> list[dict[str, Any]]:
     """
-    Play each of ``seeds`` with each of ``decisions`` (the policy alone, the attached planner), interleaved by seed so
+    Play each of ``seeds`` with each of ``decisions`` (the policy alone, the attached planner on the model, the same
+    planner on the real env: ``"oracle"``, :func:`oracle_act`; all deterministic), interleaved by seed so
     that a slow stretch of the machine weighs on both alike; append each finished episode to ``out``, skipping the
     rows it already holds, and return the new rows.
     """
     import gymnasium as gym
 
     env, speed_index, done, rows = gym.make(env_id), forward_speed_index(env_id), _done(out), []
+    acts = {"policy": lambda obs: model.predict(obs, deterministic=True)[0], "planner": None}
+    acts["planner"] = acts["policy"]
+    if "oracle" in decisions:
+        acts["oracle"] = oracle_act(model, RealDynamics(env_id, model))
     for seed in seeds:
         for decision in decisions:
             if (run, timestep, decision, seed) in done:
                 continue
             if decision == "policy":
                 with policy_alone(model):
-                    cell = play(model, env, seed, speed_index)
+                    cell = play(acts[decision], env, seed, speed_index)
             else:
-                cell = play(model, env, seed, speed_index)
+                cell = play(acts[decision], env, seed, speed_index)
             row = {"run": run, "timestep": timestep, "decision": decision, **cell}
             _append(out, row)
             rows.append(row)
@@ -163,7 +227,7 @@ def summarise(path: Path) -> list[dict[str, Any]]:
 
 
 def plot(path: Path, out: Path) -> None:
-    """Each episode's return, the policy's against the planner's on the same seed."""
+    """Each episode's return, the policy's against the planner's (and the oracle's) on the same seed."""
     import matplotlib
     import pandas as pd
 
@@ -171,14 +235,17 @@ def plot(path: Path, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     frame = pd.read_csv(path)
-    paired = frame.pivot_table(index=["run", "timestep", "seed"], columns="decision", values="return").dropna()
+    paired = frame.pivot_table(index=["run", "timestep", "seed"], columns="decision", values="return")
     fig, ax = plt.subplots(figsize=(5, 4.5))
     for (run, timestep), g in paired.groupby(level=["run", "timestep"]):
-        ax.scatter(g["policy"], g["planner"], label=f"{run} at {int(timestep) // 1000}k", s=25)
+        for decision, marker in (("planner", "o"), ("oracle", "x")):
+            if decision in g:
+                label = f"{run} at {int(timestep) // 1000}k, {decision}"
+                ax.scatter(g["policy"], g[decision], label=label, s=25, marker=marker)
     top = float(np.nanmax(paired.to_numpy())) if len(paired) else 1.0
     ax.plot([0, top], [0, top], color="k", lw=0.8)
     ax.set_xlabel("return, policy alone")
-    ax.set_ylabel("return, with the planner (same episode seed)")
+    ax.set_ylabel("return, planned (same episode seed)")
     ax.set_title("D3P on study snapshots")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -199,6 +266,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=1000, help="the first episode seed")
     parser.add_argument("--planner", default=None, help="another planner than pomp.yml's (e.g. cem, mppi)")
     parser.add_argument("--planner-kwargs", type=json.loads, default=None, help="e.g. '{\"n_iterations\": 3}'")
+    parser.add_argument("--oracle", action="store_true", help="also the planner with the real env as its model")
     parser.add_argument("--tag", default="")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
@@ -216,7 +284,8 @@ def main(argv: list[str] | None = None) -> None:
         for timestep in args.steps:
             model = load_at(paths, timestep)
             planner_kwargs = attach_planner(model, study.env_id, args.planner_kwargs, args.planner)
-            play_snapshot(model, study.env_id, run, timestep, seeds, out)
+            decisions = (*DECISIONS, "oracle") if args.oracle else DECISIONS
+            play_snapshot(model, study.env_id, run, timestep, seeds, out, decisions)
     write_rows(Path(f"{stem}_summary.csv"), summarise(out), SUMMARY_COLUMNS)
     plot(out, stem.with_suffix(".png"))
     info = machine_info() | {"arguments": vars(args), "planner_kwargs": planner_kwargs}

@@ -320,3 +320,34 @@ def test_planned_snapshots_plays_the_same_seeds_with_and_without_the_planner_and
     summary = {r["decision"]: r for r in summarise(out)}
     assert summary["policy"]["episodes"] == summary["planner"]["episodes"] == 3
     assert summary["policy"]["falls"] == 3
+
+
+def test_the_oracle_plans_on_the_real_env_stepped_from_each_rows_observation(tmp_path):
+    from settings import TINY_POMP_KWARGS
+
+    from benchmarks.planned_snapshots import RealDynamics, attach_planner, oracle_act, play_snapshot
+    from sb3_pomp import POMP
+
+    model = POMP("MlpPolicy", "Hopper-v5", seed=0, planner=None, **TINY_POMP_KWARGS)
+    model.learn(200)
+    # A batch of real states and actions: the oracle's next observations and rewards are the env's own.
+    env = gym.make("Hopper-v5")
+    obs, _ = env.reset(seed=3)
+    starts, actions, expected, rewards = [], [], [], []
+    for a in np.random.default_rng(0).uniform(-1, 1, (6, 3)).astype(np.float32):
+        starts.append(obs)
+        actions.append(a)
+        obs, r, *_ = env.step(a)
+        expected.append(obs)
+        rewards.append(r)
+    next_obs, reward = RealDynamics("Hopper-v5", model)(th.as_tensor(np.array(starts)), th.as_tensor(np.array(actions)))
+    assert next_obs.shape == (6, 11) and reward.shape == (6,)
+    np.testing.assert_allclose(next_obs.numpy(), np.array(expected), atol=1e-4)
+    np.testing.assert_allclose(reward.numpy(), np.array(rewards), atol=1e-4)
+    # The oracle needs a planner that does not differentiate the dynamics.
+    attach_planner(model, "Hopper-v5", {"n_iterations": 1, "n_step_sizes": 2})
+    with pytest.raises(ValueError, match="sampling planner"):
+        oracle_act(model, RealDynamics("Hopper-v5", model))
+    attach_planner(model, "Hopper-v5", {"horizon": 3, "n_iterations": 2, "n_samples": 16, "n_elites": 4}, "cem")
+    rows = play_snapshot(model, "Hopper-v5", "tiny_0", 200, [5], tmp_path / "oracle.csv", ("policy", "oracle"))
+    assert [r["decision"] for r in rows] == ["policy", "oracle"] and all(r["length"] > 0 for r in rows)
