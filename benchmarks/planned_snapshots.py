@@ -246,7 +246,7 @@ def plot(path: Path, out: Path) -> None:
     ax.plot([0, top], [0, top], color="k", lw=0.8)
     ax.set_xlabel("return, policy alone")
     ax.set_ylabel("return, planned (same episode seed)")
-    ax.set_title("D3P on study snapshots")
+    ax.set_title("Decision-time planning on study snapshots")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
