@@ -253,6 +253,20 @@ def plot(path: Path, out: Path) -> None:
     plt.close(fig)
 
 
+def write_machine_file(path: Path, info: dict[str, Any]) -> None:
+    """
+    Write ``info`` (this invocation's machine, commit and arguments) to ``path``, keeping under ``"invocations"``
+    those of every earlier invocation that wrote there: a CSV filled by several resumed or extended commands names
+    the code and arguments of each.
+    """
+    earlier: list[dict[str, Any]] = []
+    if path.exists():
+        old = json.loads(path.read_text())
+        earlier = old.get("invocations") or [{k: old.get(k) for k in ("date", "commit", "arguments")}]
+    this = {k: info.get(k) for k in ("date", "commit", "arguments")}
+    path.write_text(json.dumps({**info, "invocations": [*earlier, this]}, indent=2) + "\n")
+
+
 def main(argv: list[str] | None = None) -> None:
     import torch as th
 
@@ -292,7 +306,7 @@ def main(argv: list[str] | None = None) -> None:
     study_file = RESULTS / f"study_{study.name}_machine.json"
     if study_file.exists():  # the code that trained the snapshots (this file's "commit" is the measurement's)
         info["snapshots_trained_at_commit"] = json.loads(study_file.read_text())["commit"]
-    Path(f"{stem}_machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    write_machine_file(Path(f"{stem}_machine.json"), info)
 
 
 if __name__ == "__main__":

@@ -351,3 +351,21 @@ def test_the_oracle_plans_on_the_real_env_stepped_from_each_rows_observation(tmp
     attach_planner(model, "Hopper-v5", {"horizon": 3, "n_iterations": 2, "n_samples": 16, "n_elites": 4}, "cem")
     rows = play_snapshot(model, "Hopper-v5", "tiny_0", 200, [5], tmp_path / "oracle.csv", ("policy", "oracle"))
     assert [r["decision"] for r in rows] == ["policy", "oracle"] and all(r["length"] > 0 for r in rows)
+
+
+def test_planned_snapshots_machine_file_keeps_every_invocations_commit_and_arguments(tmp_path):
+    import json
+
+    from benchmarks.planned_snapshots import write_machine_file
+
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps({"date": "d0", "commit": "c0", "arguments": {"runs": ["a_0"]}, "cpu": "x"}))
+    write_machine_file(path, {"date": "d1", "commit": "c1", "arguments": {"runs": ["a_1"]}, "cpu": "y"})
+    write_machine_file(path, {"date": "d2", "commit": "c2", "arguments": {"runs": ["a_0"]}, "cpu": "y"})
+    info = json.loads(path.read_text())
+    assert info["commit"] == "c2" and info["cpu"] == "y"
+    assert [(i["commit"], i["arguments"]["runs"]) for i in info["invocations"]] == [
+        ("c0", ["a_0"]),
+        ("c1", ["a_1"]),
+        ("c2", ["a_0"]),
+    ]
