@@ -114,6 +114,17 @@ def write_rows(path: Path, rows: list[dict[str, Any]], fieldnames: list[str] | N
         writer.writerows(rows)
 
 
+def append_row(path: Path, row: dict[str, Any], fieldnames: list[str]) -> None:
+    """Append one row to the CSV at ``path`` (its header first if the file is new): a benchmark that stops keeps every
+    row it finished, and a restart skips them."""
+    new_file = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fieldnames)
+        if new_file:
+            writer.writeheader()
+        writer.writerow(row)
+
+
 def write_machine_info(name: str) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}_machine.json"

@@ -22,6 +22,7 @@ run, step and decision), a PNG and ``..._machine.json`` (with the commit that tr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import time
@@ -32,7 +33,15 @@ import numpy as np
 
 from benchmarks.arms import pomp_hyperparams
 from benchmarks.collected_episodes import forward_speed_index
-from benchmarks.common import RESULTS, default_checkpoints, env_file_name, machine_info, policy_alone, write_rows
+from benchmarks.common import (
+    RESULTS,
+    append_row,
+    default_checkpoints,
+    env_file_name,
+    machine_info,
+    policy_alone,
+    write_rows,
+)
 from benchmarks.critic_targets import load_at
 from benchmarks.study import STUDIES, RunPaths
 
@@ -127,15 +136,16 @@ def oracle_act(model: Any, dynamics: RealDynamics) -> Any:
     import torch as th
 
     from benchmarks.common import env_action
-    from sb3_pomp.planning import CEMPlanner, MPPIPlanner, RandomShootingPlanner
+    from sb3_pomp.planning import PLANNERS
 
     decision = model.policy.planner
-    if not isinstance(decision.planner, (CEMPlanner, MPPIPlanner, RandomShootingPlanner)):
+    if not isinstance(decision.planner, tuple(PLANNERS[name] for name in ORACLE_PLANNERS)):
         name = type(decision.planner).__name__
         raise ValueError(f"the oracle needs a sampling planner ({ORACLE_PLANNERS}), not {name}: pass --planner cem")
 
+    model.policy.set_training_mode(False)  # as predict does
+
     def act(obs: Any) -> Any:
-        model.policy.set_training_mode(False)
         with th.no_grad():
             problem = decision.problem(model.policy, True)
             problem.dynamics = dynamics
@@ -151,15 +161,6 @@ def _done(path: Path) -> set[tuple[str, int, str, int]]:
         return set()
     with path.open() as f:
         return {(r["run"], int(r["timestep"]), r["decision"], int(r["seed"])) for r in csv.DictReader(f)}
-
-
-def _append(path: Path, row: dict[str, Any]) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
 
 
 def play_snapshot(
@@ -180,21 +181,21 @@ def play_snapshot(
     import gymnasium as gym
 
     env, speed_index, done, rows = gym.make(env_id), forward_speed_index(env_id), _done(out), []
-    acts = {"policy": lambda obs: model.predict(obs, deterministic=True)[0], "planner": None}
-    acts["planner"] = acts["policy"]
+
+    def predict(obs: Any) -> Any:  # the policy alone inside policy_alone, else with the attached planner
+        return model.predict(obs, deterministic=True)[0]
+
+    acts = {"policy": predict, "planner": predict}
     if "oracle" in decisions:
         acts["oracle"] = oracle_act(model, RealDynamics(env_id, model))
     for seed in seeds:
         for decision in decisions:
             if (run, timestep, decision, seed) in done:
                 continue
-            if decision == "policy":
-                with policy_alone(model):
-                    cell = play(acts[decision], env, seed, speed_index)
-            else:
+            with policy_alone(model) if decision == "policy" else contextlib.nullcontext():
                 cell = play(acts[decision], env, seed, speed_index)
             row = {"run": run, "timestep": timestep, "decision": decision, **cell}
-            _append(out, row)
+            append_row(out, row, COLUMNS)
             rows.append(row)
             print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
     env.close()

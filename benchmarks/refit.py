@@ -44,6 +44,7 @@ import torch as th
 
 from benchmarks.arms import pomp_hyperparams
 from benchmarks.common import RESULTS, write_machine_info, write_rows
+from benchmarks.common import append_row as append_csv_row
 from sb3_pomp import POMP
 from sb3_pomp.buffers import RealBufferView, TransitionBatch
 from sb3_pomp.dynamics import ProbabilisticEnsemble
@@ -117,12 +118,7 @@ def load_trainer(trainer: EnsembleTrainer, path: Path) -> dict[str, Any] | None:
 
 def append_row(path: Path, row: dict[str, Any]) -> None:
     """One finished refit, appended at once (a stopped run keeps it; a restart skips what is there)."""
-    new_file = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        if new_file:
-            writer.writeheader()
-        writer.writerow(row)
+    append_csv_row(path, row, COLUMNS)
     print(row, flush=True)
 
 
