@@ -1,13 +1,21 @@
 """The one POMP update function (:func:`pomp_update`, run eagerly here): the compiled whole update's Adam step and
 gradient clipping equal torch's, and its update with those steps equals its update with the optimisers' own."""
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch as th
 from settings import assert_close_states, critic_batches, update_fn, updates_from_one_state
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_pomp import POMP
+from sb3_pomp.buffers import TransitionBatch
 from sb3_pomp.pomp.adam import AdamSettings, AdamTensors, adam_step_
 from sb3_pomp.pomp.arguments import update_settings
+from sb3_pomp.pomp.policies import BatchedContinuousCritic
 from sb3_pomp.pomp.update import TensorAdamStepper, UpdateNetworks, clip_gradients_, pomp_update
 
 
@@ -117,3 +125,95 @@ def test_tensor_adam_update_equals_the_optimiser_steps(fitted, monkeypatch, clip
     target_after = [state[f"policy.critic_target.{name}"] for name, _ in model.critic_target.named_parameters()]
     assert all(th.equal(a, b) for a, b in zip(target_after, target_before)) == (step == 1)
     assert not th.equal(state["policy.actor.mu.weight"], model.actor.mu.weight)
+
+
+# ------------------------------------------------------------------------ the update against SB3's SAC (issue 31)
+class _FixedBatchBuffer(ReplayBuffer):
+    """SB3's replay buffer, sampling one given batch every time (set ``fixed`` before training)."""
+
+    fixed: ReplayBufferSamples
+
+    def sample(self, batch_size: int, env=None) -> ReplayBufferSamples:  # noqa: ARG002 - SB3's signature
+        return self.fixed
+
+
+def _hopper_transitions(n: int, seed: int) -> TransitionBatch:
+    """``n`` real Hopper-v5 transitions under random actions, episodes restarted at a fall (so some are terminal)."""
+    env = gym.make("Hopper-v5")
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    rows = []
+    while len(rows) < n:
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        rows.append((obs, action, reward, next_obs, float(terminated)))
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    env.close()
+    obs, actions, rewards, next_obs, dones = (th.as_tensor(np.array(column), dtype=th.float32) for column in zip(*rows))
+    return TransitionBatch(obs, actions, rewards, next_obs, dones)
+
+
+def _sac_critic_state(critic: BatchedContinuousCritic) -> dict[str, th.Tensor]:
+    """The batched critic's weights in the layout of SB3's ``ContinuousCritic`` (``qf{i}.{2 * layer}.weight``)."""
+    state = {}
+    for i in range(critic.n_critics):
+        for j, layer in enumerate(critic.layers):
+            state[f"qf{i}.{2 * j}.weight"] = layer.weight[i].detach().T.clone()
+            state[f"qf{i}.{2 * j}.bias"] = layer.bias[i, 0].detach().clone()
+    return state
+
+
+def test_update_at_horizon_one_on_real_data_is_sb3_sacs_training_step():
+    """
+    The learner every POMP arm shares (critic, actor, target) against SB3's own SAC: at H = 1 (the MAAC loss is SAC's
+    actor loss, no model step) on the same real Hopper batch, from the same weights, three of POMP's updates give
+    SB3 SAC's ``train(gradient_steps=3)`` weights: the soft Bellman targets over terminal and non-terminal
+    transitions, the twin critic's step, the actor's step through the just-updated critic and the Polyak updates.
+
+    The temperature is fixed at 0 and the actor's standard deviation pinned at its lower clamp (its head's output
+    -30, clamped to -20, so it gets no gradient), because the two draw the policy's noise in different orders; the
+    temperature's own step is checked against SAC's loss in test_pomp.py.
+    """
+    common = dict(
+        learning_rate=1e-3,
+        gamma=0.99,
+        tau=0.05,
+        ent_coef=0.0,
+        learning_starts=0,
+        seed=0,
+        policy_kwargs=dict(net_arch=[32, 32]),
+    )
+    pomp = POMP("MlpPolicy", "Hopper-v5", horizon=1, planner=None, actor_grad_clip_value=None, **common)
+    sac = SAC("MlpPolicy", "Hopper-v5", replay_buffer_class=_FixedBatchBuffer, buffer_size=10, **common)
+    with th.no_grad():
+        pomp.actor.log_std.weight.zero_()
+        pomp.actor.log_std.bias.fill_(-30.0)
+    sac.actor.load_state_dict(pomp.actor.state_dict())
+    sac.critic.load_state_dict(_sac_critic_state(pomp.critic))
+    sac.critic_target.load_state_dict(_sac_critic_state(pomp.critic_target))
+
+    batch = _hopper_transitions(64, seed=3)
+    assert 0 < batch.dones.sum() < 64  # both kinds of Bellman target
+    sac.replay_buffer.fixed = ReplayBufferSamples(
+        batch.observations, batch.actions, batch.next_observations, batch.dones[:, None], batch.rewards[:, None]
+    )
+    sac.set_logger(configure(None, []))
+    sac.train(gradient_steps=3, batch_size=64)
+    update = update_fn(pomp)
+    for step in range(3):
+        update(step, batch, batch.observations)
+
+    tolerance = dict(rtol=1e-4, atol=1e-6)
+    for name, value in sac.actor.state_dict().items():
+        th.testing.assert_close(
+            pomp.actor.state_dict()[name], value, msg=lambda m, n=name: f"actor {n}: {m}", **tolerance
+        )
+    for ours, theirs, label in ((pomp.critic, sac.critic, "critic"), (pomp.critic_target, sac.critic_target, "target")):
+        for name, value in theirs.state_dict().items():
+            th.testing.assert_close(
+                _sac_critic_state(ours)[name], value, msg=lambda m, n=name, k=label: f"{k} {n}: {m}", **tolerance
+            )
+    # The comparison is not vacuous: the updates moved every network.
+    assert not th.allclose(
+        _sac_critic_state(pomp.critic)["qf1.0.weight"], _sac_critic_state(pomp.critic_target)["qf1.0.weight"]
+    )
