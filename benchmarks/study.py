@@ -235,6 +235,20 @@ STUDIES = {
         (RunSpec("pomp-learned", 0, 20_000), RunSpec("pomp-rule", 0, 20_000)),
         compile_updates="auto",
     ),
+    # Issue 31, item 5 (Walker2d-v5, never run): the model-free references, which do not depend on the learner
+    # that item 3 chooses for POMP and MAAC: SAC 3 seeds to 100k and CrossQ one seed to 30k with the zoo's settings
+    # (its Walker2d-v4 entries), SAC seed 0 first, CrossQ (about 30x a SAC step) second. The POMP and MAAC runs
+    # follow in their own study once the learner is chosen; the CSVs of both enter the task's one report.
+    "walker2d_baselines": Study(
+        "walker2d_baselines",
+        "Walker2d-v5",
+        (
+            RunSpec("sac", 0, 100_000),
+            RunSpec("crossq", 0, 30_000),
+            RunSpec("sac", 1, 100_000),
+            RunSpec("sac", 2, 100_000),
+        ),
+    ),
     # Issue 33, item 3: a terminating env with no written rule (POMP learns it: pomp.yml's default entry) against
     # SB3 SAC with the zoo's settings, 2 seeds each. POMP to 15k (about 3 h of one core), SAC to 100k (about 1 h):
     # the curves compare at equal steps up to 15k, and SAC's go on to show how many steps it needs for POMP's level.

@@ -1040,3 +1040,22 @@ def test_compile_updates_follow_the_compiler_on_the_path(tmp_path):
     with pytest.raises(ValueError, match="compile_updates must be one of"):
         study.resolve_compile_updates("on")
     assert study.STUDIES["halfcheetah"].compile_updates == "auto" and study.STUDIES["hopper"].compile_updates == "off"
+
+
+def test_walker2d_baselines_take_the_zoos_walker2d_entries():
+    """Issue 31's Walker2d references: SAC (3 seeds to 100k) and CrossQ (one seed to 30k) with the zoo's Walker2d-v4
+    entries on Walker2d-v5, the same observations and rewards as the POMP arms' task."""
+    runs = study.STUDIES["walker2d_baselines"].runs
+    assert [(s.name, s.steps) for s in runs] == [
+        ("sac_0", 100_000),
+        ("crossq_0", 30_000),
+        ("sac_1", 100_000),
+        ("sac_2", 100_000),
+    ]
+    env_id = "Walker2d-v5"
+    env = make_vec_env(env_id, n_envs=1, seed=0)
+    sac = study.make_agent("sac", env_id, env, 0)
+    assert sac.learning_starts == 10_000 and sac.observation_space.shape == (17,)
+    crossq = study.make_agent("crossq", env_id, env, 0)
+    assert (crossq.learning_rate, crossq.learning_starts, crossq.policy_delay) == (1e-3, 5000, 3)
+    assert crossq.policy_kwargs["net_arch"] == {"pi": [256, 256], "qf": [2048, 2048]}
