@@ -653,17 +653,43 @@ def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: lis
             lock.flush()
             if _run_is_done(paths):
                 continue
-            command = [sys.executable, "-m", "benchmarks.study", "run", "--env", study.env_id, "--arm", spec.arm]
-            command += ["--seed", str(spec.seed), "--steps", str(spec.steps), "--threads", str(threads)]
-            command += ["--tag", spec.tag, "--buffer-size", str(spec.buffer_size)]
-            command += ["--compile-updates", study.compile_updates]
-            command += ["--results", str(results), "--checkpoints", str(checkpoints)]
+            command = run_command(study, spec, threads, results, checkpoints)
             with paths.log.open("a") as log:
                 log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command)}\n")
                 log.flush()
                 code = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, cwd=Path.cwd())
             if code != 0:
                 print(f"{paths.stem} exited with {code}; see {paths.log}", flush=True)
+
+
+def run_command(study: Study, spec: RunSpec, threads: int, results: Path, checkpoints: Path) -> list[str]:
+    """
+    The process a lane starts for one run: ``run --study S --run NAME``, which takes the run's whole
+    :class:`RunSpec` (its ``overrides`` included) and the study's task and ``compile_updates`` from :data:`STUDIES`
+    (:func:`resolve_run`), so that nothing of the spec is lost between the lane and the run.
+    """
+    command = [sys.executable, "-m", "benchmarks.study", "run", "--study", study.name, "--run", spec.name]
+    return command + ["--threads", str(threads), "--results", str(results), "--checkpoints", str(checkpoints)]
+
+
+def resolve_run(args: argparse.Namespace) -> tuple[str, RunSpec, str]:
+    """
+    The env id, run spec and ``compile_updates`` of a ``run`` command: the study's run named by ``--run`` (what a
+    lane starts, :func:`run_command`), or a run outside any study from ``--env``, ``--arm``, ``--steps`` and the
+    other flags (no overrides).
+
+    :raises SystemExit: For an unknown run name, or a run without ``--run`` that lacks ``--env``, ``--arm`` or
+        ``--steps``.
+    """
+    if args.run is not None:
+        study = STUDIES[args.study]
+        specs = {spec.name: spec for spec in study.runs}
+        if args.run not in specs:
+            raise SystemExit(f"study {study.name} has no run {args.run!r}; its runs: {', '.join(specs)}")
+        return study.env_id, specs[args.run], study.compile_updates
+    if args.env is None or args.arm is None or args.steps is None:
+        raise SystemExit("run needs --study and --run (a study's run), or --env, --arm and --steps")
+    return args.env, RunSpec(args.arm, args.seed, args.steps, args.tag, args.buffer_size), args.compile_updates
 
 
 def packs_dir(results: Path = RESULTS) -> Path:
@@ -752,6 +778,9 @@ def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] |
         info.update(study=study.name, env=study.env_id, commit=commit, started=time.strftime("%Y-%m-%d %H:%M"))
         info["torch_threads"] = str(threads)
         info["runs"] = [f"{s.arm} seed {s.seed} to {s.steps}" for s in study.runs]
+        if mf.exists():  # a study started again goes on on HEAD's code: keep what ran before, and where each run was
+            info["history"] = continued_history(study, json.loads(mf.read_text()))
+            print(f"study {study.name} goes on on {commit[:10]}; its earlier commits are in {mf.name} ('history')")
         mf.write_text(json.dumps(info, indent=2) + "\n")
     commit = json.loads(mf.read_text())["commit"]
     tree = worktree_for(commit)
@@ -771,6 +800,27 @@ def launch(study: Study, jobs: int, threads: int, start: bool, only: list[str] |
         proc = subprocess.Popen(command, cwd=tree, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         (checkpoints / f"lane_{study.name}_{i}.pid").write_text(f"{proc.pid}\n")
         print(f"lane {i}: pid {proc.pid}, code at {tree} ({commit[:10]}), log {log.name}")
+
+
+def continued_history(
+    study: Study, previous: dict[str, Any], results: Path = RESULTS, checkpoints: Path | None = None
+) -> list[dict[str, Any]]:
+    """
+    The machine file's ``history`` when ``study`` is started again on other code: the previous file's own history,
+    then its commit, start and run list with the env step each run had reached (from its checkpoint, else its CSV),
+    so that the results can say which steps each commit trained.
+    """
+    checkpoints = checkpoints or default_checkpoints()
+    reached = {}
+    for spec in study.runs:
+        paths = RunPaths(results, checkpoints, study.env_id, spec)
+        meta = read_meta(paths)
+        rows = _csv_rows(paths.csv)
+        reached[spec.name] = int(meta["timestep"]) if meta else max((int(r["timestep"]) for r in rows), default=0)
+    entry = {k: previous[k] for k in ("commit", "started", "runs") if k in previous}
+    entry["until"] = time.strftime("%Y-%m-%d %H:%M")
+    entry["steps_reached"] = reached
+    return [*previous.get("history", []), entry]
 
 
 def lane_pid_files(study: Study, checkpoints: Path) -> list[Path]:
@@ -843,7 +893,8 @@ def _seconds_per_1k(rows: list[dict[str, Any]], window: int = 5) -> float:
     return (w1 - w0) / (t1 - t0) * 1000
 
 
-def main(argv: list[str] | None = None) -> None:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m benchmarks.study``."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = ["start", "resume", "status", "stop", "report", "run", "lane", "fork", "pack", "unpack"]
     parser.add_argument("command", choices=commands)
@@ -864,7 +915,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--runs", help="start/resume/lane: only these runs, e.g. 'sac_0,pomp_0' (default: all)")
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--checkpoints", type=Path, default=None)
-    args = parser.parse_args(argv)
+    parser.add_argument("--run", help="run: the name of one of --study's runs (e.g. mbpo_0), as a lane starts it")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
     study = STUDIES[args.study]
     only = args.runs.split(",") if args.runs else None
     if args.command in ("start", "resume"):
@@ -881,7 +937,7 @@ def main(argv: list[str] | None = None) -> None:
         unpack(study, args.results, args.checkpoints)
     elif args.command == "fork":
         if not args.from_study or not args.from_run:
-            parser.error("fork needs --from-study and --from-run")
+            raise SystemExit("fork needs --from-study and --from-run")
         source_study = STUDIES[args.from_study]
         (source_spec,) = [r for r in source_study.runs if r.name == args.from_run]
         checkpoints = args.checkpoints or default_checkpoints()
@@ -892,13 +948,11 @@ def main(argv: list[str] | None = None) -> None:
     elif args.command == "lane":
         lane(study, args.results, args.checkpoints or default_checkpoints(), args.threads, only)
     else:
-        if args.env is None or args.arm is None or args.steps is None:
-            parser.error("run needs --env, --arm and --steps")
+        env_id, spec, compile_updates = resolve_run(args)
         import torch as th
 
         th.set_num_threads(args.threads)
-        spec = RunSpec(args.arm, args.seed, args.steps, args.tag, args.buffer_size)
-        run(args.env, spec, args.results, args.checkpoints, compile_updates=args.compile_updates)
+        run(env_id, spec, args.results, args.checkpoints, compile_updates=compile_updates)
 
 
 if __name__ == "__main__":

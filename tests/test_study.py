@@ -1059,3 +1059,39 @@ def test_walker2d_baselines_take_the_zoos_walker2d_entries():
     crossq = study.make_agent("crossq", env_id, env, 0)
     assert (crossq.learning_rate, crossq.learning_starts, crossq.policy_delay) == (1e-3, 5000, 3)
     assert crossq.policy_kwargs["net_arch"] == {"pi": [256, 256], "qf": [2048, 2048]}
+
+
+@pytest.mark.parametrize("name", sorted(study.STUDIES))
+def test_a_lanes_run_command_carries_the_whole_run_spec(name):
+    """What a lane starts resolves to the study's own run spec, overrides included: hopper_ab8_75k's lanes started
+    ``run --env --arm --seed --steps`` and so lost MBPO's rollout schedule (its runs rolled 1 step from 35k to 49k)."""
+    s = study.STUDIES[name]
+    for spec in s.runs:
+        command = study.run_command(s, spec, 1, Path("r"), Path("c"))
+        assert command[1:4] == ["-m", "benchmarks.study", "run"]
+        args = study.parser().parse_args(command[3:])
+        assert study.resolve_run(args) == (s.env_id, spec, s.compile_updates)
+        assert (args.threads, args.results, args.checkpoints) == (1, Path("r"), Path("c"))
+    if name == "hopper_ab8_75k":
+        assert all(dict(spec.overrides)["rollout_length"] == (30_143, 160_143, 1, 15) for spec in s.runs)
+
+
+def test_a_run_outside_a_study_and_a_wrong_run_name():
+    args = study.parser().parse_args(["run", "--env", ENV, "--arm", "sac", "--seed", "2", "--steps", "300"])
+    assert study.resolve_run(args) == (ENV, study.RunSpec("sac", 2, 300), "off")
+    with pytest.raises(SystemExit, match="study hopper_ab8_75k has no run 'mbpo_2'; its runs: mbpo_0, mbpo_1"):
+        study.resolve_run(study.parser().parse_args(["run", "--study", "hopper_ab8_75k", "--run", "mbpo_2"]))
+    with pytest.raises(SystemExit, match="run needs --study and --run"):
+        study.resolve_run(study.parser().parse_args(["run", "--arm", "sac"]))
+
+
+def test_a_study_started_again_keeps_its_earlier_commit_and_where_each_run_was(runs, tmp_path):
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    mini = study.Study("mini", ENV, (study.RunSpec("pomp", 0, 400), study.RunSpec("sac", 1, 600)))
+    earlier = {"commit": "a" * 40, "started": "2026-12-21 20:40", "runs": ["x"], "history": [{"commit": "b" * 40}]}
+    history = study.continued_history(mini, earlier, results, checkpoints)
+    assert history[0] == {"commit": "b" * 40}
+    assert {k: history[1][k] for k in ("commit", "started", "runs")} == {
+        k: earlier[k] for k in ("commit", "started", "runs")
+    }
+    assert history[1]["steps_reached"] == {"pomp_0": 300, "sac_1": 0}
