@@ -219,6 +219,20 @@ STUDIES = {
         ),
         compile_updates="auto",
     ),
+    # The counterfactual of hopper_ab8_75k's jump: both of its runs evaluated at most 1487 / 2005 while they rolled one
+    # step (to 49k / 44k, the lanes' lost override) and 2007-3184 at once when MBPO's schedule gave them 3. Forked
+    # from their packs at 48k / 43k (the model buffer regenerated from the model), they go on 5k steps at a constant
+    # rollout length of 1: does the jump come without the longer rollouts? (Tagged runs: their CSVs stay out of the
+    # task's report.)
+    "hopper_ab8_len1": Study(
+        "hopper_ab8_len1",
+        "Hopper-v5",
+        tuple(
+            RunSpec("mbpo", seed, steps, tag="len1", overrides=(("rollout_length", 1),))
+            for seed, steps in ((0, 53_000), (1, 48_000))
+        ),
+        compile_updates="auto",
+    ),
     # Issue 33, item 2: the learned termination rule where a written one exists. InvertedPendulum 3 seeds to 15k
     # (the first study's pomp runs, with the rule, reached 1000 in 3 of 3), then Hopper seed 0 to 20k with the
     # learned rule and with the written one (arm pomp-rule, the pomp arm: the first Hopper study's pomp_0 keeps
