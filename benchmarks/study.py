@@ -196,6 +196,11 @@ STUDIES = {
     # the lift of the longer rollouts grow after 20k, as CrossQ's did? On the code of this study's start commit, whose
     # default training path is hopper_ab4's (the changes since are options that are off).
     "hopper_ab4_30k": _hopper_ab("hopper_ab4_30k", "maac-mbpo-nll-k5", steps=30_000),
+    # ... and on to 50k (issue 31, item 3): MBPO's learner lifted at 44k-50k, as soon as its rollouts grew past one
+    # step (hopper_ab8_75k, hopper_ab8_len1). Does the paper's learner with rollouts of up to 5 steps (N_p = 10,
+    # target entropy -|A|, MAAC's H = 3) lift there too? The same runs from their 30k checkpoints, on later code
+    # whose default training path is theirs (the options added since are off).
+    "hopper_ab4_50k": _hopper_ab("hopper_ab4_50k", "maac-mbpo-nll-k5", steps=50_000),
     # ... and a layer-normalised critic (arm maac-mbpo-nll-ln), against maac-mbpo-nll (hopper_ab2) on the same seeds.
     "hopper_ab5": _hopper_ab("hopper_ab5", "maac-mbpo-nll-ln"),
     # ... and MBPO's 20 updates per env step on top of the longer rollouts (arm maac-mbpo-nll-k5-np20), against
