@@ -9,7 +9,9 @@ commit, checkpointed after every evaluation, resumed with one command, reported 
     python -m benchmarks.study stop   --study hopper            # stop the lanes (resumable at once)
     python -m benchmarks.study pack   --study hopper            # unfinished POMP/MAAC/CrossQ runs -> results/resume/
     python -m benchmarks.study report --study hopper            # PNG, table every 10k steps, wall cost
-    python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # one run, foreground
+    python -m benchmarks.study run --study hopper --run sac_0   # one of a study's runs, foreground (as a lane runs it)
+    python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # a run outside any study
+    python -m benchmarks.study start  --study hopper_ab8_75k    # again, on HEAD: the machine file keeps the old commit
     python -m benchmarks.study fork --study hopper_sac_long --from-study hopper --from-run sac_0   # go on longer
     python -m benchmarks.study start  --study halfcheetah_nobonus --jobs 1   # the pomp-nobonus arm, seeds 0-2
 
