@@ -33,6 +33,7 @@ ARMS = (
     "maac-mbpo-nll-k5-np20-ln",
     "mbpo",
     "mbpo-raw",
+    "mbpo-k5",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -56,6 +57,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "maac-mbpo-nll-k5-np20-ln": None,
     "mbpo": None,
     "mbpo-raw": None,
+    "mbpo-k5": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -117,6 +119,10 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # elites and scores the snapshots, the NLL and the log-variance bounds in env units. The last departure of the
     # mbpo arm from MBPO's model that sb3_pomp can switch off.
     "mbpo-raw": {**_MBPO, "model_kwargs": {**_MBPO["model_kwargs"], "standardize_targets": False}},
+    # ... and the k5 arm's rollouts (1 at 5k, 5 from 15k) in place of MBPO's schedule (1 until 35k): the mbpo runs
+    # jumped from at most 1000-2000 to 2000-3300 as soon as their rollouts grew past one step at 44k-49k
+    # (hopper_ab8_75k). Does MBPO's learner jump as soon as its rollouts are long, at 15k-30k?
+    "mbpo-k5": {**_MBPO, **_K5_ROLLOUTS},
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

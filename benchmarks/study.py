@@ -214,6 +214,8 @@ STUDIES = {
     "hopper_ab8": _hopper_ab("hopper_ab8", "mbpo"),
     # ... and MBPO's raw model targets on top (arm mbpo-raw), against mbpo on the same seeds.
     "hopper_ab9": _hopper_ab("hopper_ab9", "mbpo-raw"),
+    # ... and MBPO's learner with the k5 arm's rollouts (arm mbpo-k5) from the start, to 30k.
+    "hopper_ab10": _hopper_ab("hopper_ab10", "mbpo-k5", steps=30_000),
     # hopper_ab8's two runs continued from their 20k checkpoints to 75k, where MBPO's published Hopper pace is known
     # (a PyTorch port of jannerm/mbpo: about 3100 at 75k), with MBPO's rollout-length schedule (1 until 35k, 6 at 75k;
     # the arm's, which the runs' first 20k, at a constant length of 1, were identical to).

@@ -902,6 +902,13 @@ def test_the_learner_ab_arms_change_only_what_they_name():
     assert changed == {"model_kwargs": {"holdout_metric": "mse", "bootstrap": True, "standardize_targets": False}}
     assert raw.dynamics.standardize_targets is False and mbpo_arm.dynamics.standardize_targets is True
     assert [s.name for s in study.STUDIES["hopper_ab9"].runs] == ["mbpo-raw_0", "mbpo-raw_1"]
+    k5 = study.make_agent("mbpo-k5", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(k5).items() if hyperparameters(mbpo_arm).get(k) != v}
+    assert changed == {"rollout_length": (5000, 15000, 1, 5)} and k5.model_pipeline.trainer.bootstrap
+    assert [(s.name, s.steps) for s in study.STUDIES["hopper_ab10"].runs] == [
+        ("mbpo-k5_0", 30_000),
+        ("mbpo-k5_1", 30_000),
+    ]
     continued = study.STUDIES["hopper_ab8_75k"].runs  # hopper_ab8's runs, continued: the same names and files
     assert [(s.name, s.steps) for s in continued] == [("mbpo_0", 75_000), ("mbpo_1", 75_000)]
     assert all(dict(s.overrides) == {"rollout_length": mbpo_arm.rollout_length} for s in continued)
