@@ -651,10 +651,7 @@ def worktree_for(commit: str) -> Path:
 
 def _run_is_done(paths: RunPaths) -> bool:
     """Done when its checkpoint says so, or, on a machine without the checkpoints, when its tracked CSV does."""
-    meta = read_meta(paths)
-    if meta is not None:
-        return int(meta["timestep"]) >= paths.run.steps
-    return any(int(row["timestep"]) >= paths.run.steps for row in _csv_rows(paths.csv))
+    return _progress(paths)[1] >= paths.run.steps
 
 
 def lane(study: Study, results: Path, checkpoints: Path, threads: int, only: list[str] | None = None) -> None:
@@ -834,12 +831,7 @@ def continued_history(
     so that the results can say which steps each commit trained.
     """
     checkpoints = checkpoints or default_checkpoints()
-    reached = {}
-    for spec in study.runs:
-        paths = RunPaths(results, checkpoints, study.env_id, spec)
-        meta = read_meta(paths)
-        rows = _csv_rows(paths.csv)
-        reached[spec.name] = int(meta["timestep"]) if meta else max((int(r["timestep"]) for r in rows), default=0)
+    reached = {spec.name: _progress(RunPaths(results, checkpoints, study.env_id, spec))[1] for spec in study.runs}
     entry = {k: previous[k] for k in ("commit", "started", "runs") if k in previous}
     entry["until"] = time.strftime("%Y-%m-%d %H:%M")
     entry["steps_reached"] = reached
@@ -885,9 +877,7 @@ def status(study: Study, results: Path = RESULTS, checkpoints: Path | None = Non
     print(f"study {study.name} ({study.env_id})\n{header}")
     for spec in study.runs:
         paths = RunPaths(results, checkpoints, study.env_id, spec)
-        meta = read_meta(paths)
-        rows = meta["rows"] if meta else _csv_rows(paths.csv)
-        t = int(meta["timestep"]) if meta else (int(rows[-1]["timestep"]) if rows else 0)
+        rows, t = _progress(paths)
         last = {r["decision"]: float(r["mean_return"]) for r in rows}
         per_k = _seconds_per_1k(rows)
         left = (spec.steps - t) / 1000 * per_k / 3600 if per_k else float("nan")
@@ -898,6 +888,16 @@ def status(study: Study, results: Path = RESULTS, checkpoints: Path | None = Non
         pol, pla = last.get("policy", float("nan")), last.get("planner", float("nan"))
         print(f"{spec.name:{width}s} {state:8s} {t:6d}/{spec.steps:6d} {pol:8.1f} {pla:8.1f} {per_k:7.0f} {left:7.1f}")
     return lines
+
+
+def _progress(paths: RunPaths) -> tuple[list[dict[str, Any]], int]:
+    """A run's evaluation rows and the env step it has reached: from its checkpoint, else (on a machine without the
+    checkpoints) from its tracked CSV; no rows and step 0 for a run not started."""
+    meta = read_meta(paths)
+    if meta is not None:
+        return meta["rows"], int(meta["timestep"])
+    rows = _csv_rows(paths.csv)
+    return rows, max((int(row["timestep"]) for row in rows), default=0)
 
 
 def _csv_rows(path: Path) -> list[dict[str, Any]]:

@@ -2,6 +2,8 @@
 
 from collections.abc import Callable
 
+import gymnasium as gym
+import numpy as np
 import torch as th
 from torch import nn
 
@@ -18,6 +20,24 @@ from sb3_pomp.pomp.update import UpdateLosses
 #: Small but real POMP settings so that agent-level tests run in seconds (refits at steps 101, 151, 201, ...):
 #: the experiments' smoke settings, one definition for both.
 TINY_POMP_KWARGS = TINY_POMP_SETTINGS
+
+
+def random_env_transitions(env_id: str, n: int, seed: int) -> TransitionBatch:
+    """
+    ``n`` real transitions of a uniformly random policy on ``env_id``, episodes restarted when they end; ``dones``
+    are the env's own ``terminated`` flags (1.0), truncations are not.
+    """
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = []
+    for _ in range(n):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        rows.append((obs, action, reward, next_obs, float(terminated)))
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    env.close()
+    return TransitionBatch(*(th.as_tensor(np.array(column), dtype=th.float32) for column in zip(*rows)))
 
 
 def predict_members(

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from settings import TINY_POMP_KWARGS
+from settings import TINY_POMP_KWARGS, random_env_transitions
 
 from sb3_pomp import POMP
 from sb3_pomp.learned_termination import LearnedTermination, TerminationTrainer
@@ -22,20 +22,9 @@ DATA = Path(__file__).parent / "data"
 
 
 def random_transitions(env_id: str, n: int, seed: int) -> tuple[th.Tensor, ...]:
-    """``n`` real transitions of a uniformly random policy (the env's own ``terminated`` flags)."""
-    env = gym.make(env_id)
-    env.action_space.seed(seed)
-    obs, _ = env.reset(seed=seed)
-    rows = []
-    for _ in range(n):
-        action = env.action_space.sample()
-        next_obs, _, terminated, truncated, _ = env.step(action)
-        rows.append((obs, action, next_obs, terminated))
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    env.close()
-    obs, actions, next_obs, terminated = (np.array(column) for column in zip(*rows))
-    as_float = [th.as_tensor(x, dtype=th.float32) for x in (obs, actions, next_obs)]
-    return (*as_float, th.as_tensor(terminated))
+    """``n`` real transitions of a uniformly random policy: obs, actions, next obs and the env's ``terminated``."""
+    batch = random_env_transitions(env_id, n, seed)
+    return batch.observations, batch.actions, batch.next_observations, batch.dones.bool()
 
 
 @pytest.fixture(scope="module")

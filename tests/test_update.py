@@ -1,18 +1,15 @@
 """The one POMP update function (:func:`pomp_update`, run eagerly here): the compiled whole update's Adam step and
 gradient clipping equal torch's, and its update with those steps equals its update with the optimisers' own."""
 
-import gymnasium as gym
-import numpy as np
 import pytest
 import torch as th
-from settings import assert_close_states, critic_batches, update_fn, updates_from_one_state
+from settings import assert_close_states, critic_batches, random_env_transitions, update_fn, updates_from_one_state
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_pomp import POMP
-from sb3_pomp.buffers import TransitionBatch
 from sb3_pomp.pomp.adam import AdamSettings, AdamTensors, adam_step_
 from sb3_pomp.pomp.arguments import update_settings
 from sb3_pomp.pomp.policies import BatchedContinuousCritic
@@ -137,22 +134,6 @@ class _FixedBatchBuffer(ReplayBuffer):
         return self.fixed
 
 
-def _hopper_transitions(n: int, seed: int) -> TransitionBatch:
-    """``n`` real Hopper-v5 transitions under random actions, episodes restarted at a fall (so some are terminal)."""
-    env = gym.make("Hopper-v5")
-    obs, _ = env.reset(seed=seed)
-    env.action_space.seed(seed)
-    rows = []
-    while len(rows) < n:
-        action = env.action_space.sample()
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        rows.append((obs, action, reward, next_obs, float(terminated)))
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    env.close()
-    obs, actions, rewards, next_obs, dones = (th.as_tensor(np.array(column), dtype=th.float32) for column in zip(*rows))
-    return TransitionBatch(obs, actions, rewards, next_obs, dones)
-
-
 def _sac_critic_state(critic: BatchedContinuousCritic) -> dict[str, th.Tensor]:
     """The batched critic's weights in the layout of SB3's ``ContinuousCritic`` (``qf{i}.{2 * layer}.weight``)."""
     state = {}
@@ -192,7 +173,7 @@ def test_update_at_horizon_one_on_real_data_is_sb3_sacs_training_step():
     sac.critic.load_state_dict(_sac_critic_state(pomp.critic))
     sac.critic_target.load_state_dict(_sac_critic_state(pomp.critic_target))
 
-    batch = _hopper_transitions(64, seed=3)
+    batch = random_env_transitions("Hopper-v5", 64, seed=3)
     assert 0 < batch.dones.sum() < 64  # both kinds of Bellman target
     sac.replay_buffer.fixed = ReplayBufferSamples(
         batch.observations, batch.actions, batch.next_observations, batch.dones[:, None], batch.rewards[:, None]
