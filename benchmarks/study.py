@@ -52,6 +52,8 @@ with ``save_model_buffer``). A packed checkpoint leaves the model buffer out (43
 rollout length 1, too large to commit at every session's end): a run resumed from a pack regenerates it at its
 next refit and holds 1, 2, then 3 refits' rollouts instead of 4 for the 750 steps after that refit, so it is not
 bit for bit the uninterrupted run there (it is the same algorithm; each such resume is logged in the run's log).
+A pack keeps the replay buffer's next observations only where they are not the next row's observation (restored
+exactly by ``unpack``; a fifth of a Hopper pack).
 
 A study runs from the commit it was started on (a ``git worktree`` outside the repository, recreated from
 the recorded commit when missing), so code changed meanwhile does not change it. CSVs and the study's
@@ -67,6 +69,7 @@ import argparse
 import contextlib
 import csv
 import fcntl
+import io
 import json
 import os
 import pickle
@@ -78,6 +81,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from benchmarks.arms import (
     ARM_KWARGS,
@@ -511,7 +516,6 @@ def fork(source: RunPaths, target: RunPaths) -> None:
     """
     import shutil
 
-    import numpy as np
     from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 
     meta = read_meta(source)
@@ -717,6 +721,47 @@ def packs_dir(results: Path = RESULTS) -> Path:
     return results / "resume"
 
 
+#: The attribute a packed replay buffer keeps its next observations in (see :func:`compact_replay_buffer`).
+_PACKED_NEXT = "_packed_next_observations"
+
+
+def compact_replay_buffer(pickled: bytes) -> bytes:
+    """
+    A pickled SB3 ``ReplayBuffer`` without the copy of every observation that ``next_observations`` is: a stored
+    transition's next observation is the next row's observation except where an episode ends, at the newest row
+    and in the unfilled tail, so only those rows are kept (a fifth of a Hopper pack, exactly restored by
+    :func:`restore_replay_buffer`). Other buffers (dict observations, SB3's ``optimize_memory_usage``) are
+    returned as they are.
+
+    :param pickled: The ``.pkl`` that ``save_replay_buffer`` wrote.
+    :return: The pickled buffer to pack.
+    """
+    buffer = pickle.loads(pickled)
+    nxt = getattr(buffer, "next_observations", None)
+    obs = getattr(buffer, "observations", None)
+    if not isinstance(nxt, np.ndarray) or not isinstance(obs, np.ndarray) or nxt.shape != obs.shape:
+        return pickled
+    rows = np.flatnonzero(~(nxt == np.roll(obs, -1, axis=0)).reshape(len(nxt), -1).all(axis=1))
+    buffer.next_observations = None
+    setattr(buffer, _PACKED_NEXT, (rows, nxt[rows]))
+    compact = pickle.dumps(buffer, protocol=pickle.HIGHEST_PROTOCOL)
+    restored = pickle.loads(restore_replay_buffer(compact)).next_observations
+    assert restored.dtype == nxt.dtype and np.array_equal(restored, nxt, equal_nan=True), "buffer not restorable"
+    return compact
+
+
+def restore_replay_buffer(pickled: bytes) -> bytes:
+    """The inverse of :func:`compact_replay_buffer` (a buffer that was not compacted is returned as it is)."""
+    buffer = pickle.loads(pickled)
+    if not hasattr(buffer, _PACKED_NEXT):
+        return pickled
+    rows, values = getattr(buffer, _PACKED_NEXT)
+    delattr(buffer, _PACKED_NEXT)
+    buffer.next_observations = np.roll(buffer.observations, -1, axis=0)
+    buffer.next_observations[rows] = values
+    return pickle.dumps(buffer, protocol=pickle.HIGHEST_PROTOCOL)
+
+
 def pack(study: Study, results: Path = RESULTS, checkpoints: Path | None = None, arms: tuple = PACKED_ARMS) -> None:
     """
     Copy the latest checkpoint set of every unfinished run of ``arms`` into ``results/resume/<stem>.tar.xz``
@@ -740,8 +785,12 @@ def pack(study: Study, results: Path = RESULTS, checkpoints: Path | None = None,
         t = int(meta["timestep"])
         tmp = target.with_name(target.name + ".tmp")
         with tarfile.open(tmp, "w:xz") as archive:
-            for file in (paths.meta, paths.at(t, ".zip"), paths.at(t, ".pkl"), paths.at(t, ".state.pkl")):
+            for file in (paths.meta, paths.at(t, ".zip"), paths.at(t, ".state.pkl")):
                 archive.add(file, arcname=file.name)
+            buffer = compact_replay_buffer(paths.at(t, ".pkl").read_bytes())
+            member = tarfile.TarInfo(paths.at(t, ".pkl").name)
+            member.size, member.mtime = len(buffer), int(time.time())
+            archive.addfile(member, io.BytesIO(buffer))
         os.replace(tmp, target)
         print(f"packed {paths.stem} at t={t}: {target} ({target.stat().st_size / 2**20:.1f} MiB)")
 
@@ -763,6 +812,8 @@ def unpack(study: Study, results: Path = RESULTS, checkpoints: Path | None = Non
             if local is not None and int(local["timestep"]) >= int(packed["timestep"]):
                 continue
             archive.extractall(checkpoints, filter="data")
+        buffer = checkpoints / paths.at(int(packed["timestep"]), ".pkl").name
+        buffer.write_bytes(restore_replay_buffer(buffer.read_bytes()))
         print(f"unpacked {paths.stem} at t={packed['timestep']} from {source}")
 
 

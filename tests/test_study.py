@@ -24,6 +24,7 @@ from settings import TINY_POMP_KWARGS
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.save_util import load_from_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 import benchmarks.arms as arms
@@ -452,12 +453,46 @@ def test_pack_and_unpack_carry_an_unfinished_run_to_a_new_machine(runs, tmp_path
     # Every checkpoint file but the model buffer (43 MB per run on Hopper), which a resumed run regenerates.
     assert [f for f in local if f.endswith(study.MODEL_BUFFER_SUFFIX)] == [f"{ENV}_pomp_0_resume_300.model_buffer.pt"]
     assert checkpoint_files(checkpoints, "pomp") == [f for f in local if not f.endswith(study.MODEL_BUFFER_SUFFIX)]
+    before, after = (load_from_pkl(d / f"{ENV}_pomp_0_resume_300.pkl") for d in (dirs(runs["A"])[1], checkpoints))
+    nested_equal(vars(after), vars(before), "replay buffer")  # restored exactly, next observations included
     study.unpack(mini, results, checkpoints)  # the local checkpoint is as new: nothing to do
     protocol = dict(CASES["pomp"][3], n_eval=1, n_planner_eval=1, make=no_new_agent)
     study.run(ENV, mini.runs[0], results, checkpoints, **protocol)
     assert [int(r["timestep"]) for r in read_rows(paths_of(tmp_path / "copy", "pomp").csv)][-1] == 400
     study.pack(mini, results, checkpoints)  # finished now: its pack is removed
     assert not any(study.packs_dir(results).iterdir())
+
+
+@pytest.mark.parametrize("steps", [240, 500])  # the ring partly filled, and wrapped (its newest row mid-array)
+def test_a_packed_replay_buffer_leaves_out_the_next_observations_and_restores_them_exactly(steps, tmp_path):
+    """Packs keep a real buffer's next observations only where they are not the next row's observation."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from stable_baselines3.common.save_util import save_to_pkl
+
+    env = gym.make(ENV)
+    buffer = ReplayBuffer(300, env.observation_space, env.action_space, device="cpu")
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    ends = 0
+    for _ in range(steps):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        infos = [{"TimeLimit.truncated": truncated and not terminated}]
+        buffer.add(obs[None], next_obs[None], action[None], np.array([reward]), np.array([terminated]), infos)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+        ends += terminated or truncated
+    assert ends > 3  # random Hopper episodes end every few dozen steps
+    save_to_pkl(tmp_path / "buffer.pkl", buffer)  # SB3's own pickle, as save_replay_buffer writes it
+    original = (tmp_path / "buffer.pkl").read_bytes()
+    compact = study.compact_replay_buffer(original)
+    assert len(compact) < 0.6 * len(original)
+    assert pickle.loads(compact).next_observations is None
+    restored = pickle.loads(study.restore_replay_buffer(compact))
+    for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        a, b = getattr(buffer, key), getattr(restored, key)
+        assert a.dtype == b.dtype and np.array_equal(a, b), key
+    assert (restored.pos, restored.full, restored.buffer_size) == (buffer.pos, buffer.full, buffer.buffer_size)
+    assert study.restore_replay_buffer(original) == original  # an old pack's buffer is left as it is
 
 
 def tiny_crossq(arm: str, env_id: str, env: Any, seed: int) -> Any:
