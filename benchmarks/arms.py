@@ -34,6 +34,7 @@ ARMS = (
     "mbpo",
     "mbpo-raw",
     "mbpo-k5",
+    "mbpo-k5-maac",
 )
 #: The arms that are POMP agents, and what each changes in the decision rule's settings (``decision``; ``None``: no
 #: planner).
@@ -58,6 +59,7 @@ POMP_ARMS: dict[str, dict[str, Any] | None] = {
     "mbpo": None,
     "mbpo-raw": None,
     "mbpo-k5": None,
+    "mbpo-k5-maac": None,
     # Issue 33: POMP with the learned termination rule where pomp.yml's env has a written one (the pomp arm's).
     "pomp-learned": {},
     # ... and its control: the pomp arm itself (the written rule), under a name that keeps the first studies' files.
@@ -123,6 +125,9 @@ ARM_KWARGS: dict[str, dict[str, Any]] = {
     # jumped from at most 1000-2000 to 2000-3300 as soon as their rollouts grew past one step at 44k-49k
     # (hopper_ab8_75k). Does MBPO's learner jump as soon as its rollouts are long, at 15k-30k?
     "mbpo-k5": {**_MBPO, **_K5_ROLLOUTS},
+    # ... and MAAC's actor loss as POMP trains it (H = 3 through the model, the authors' clip of the actor's gradients
+    # by value 5.0) in place of SAC's: the learner a POMP agent with MBPO's settings would have (issue 31, item 3).
+    "mbpo-k5-maac": {**_MBPO, **_K5_ROLLOUTS, "horizon": 3, "actor_grad_clip_value": 5.0},
     "pomp-learned": {"termination_fn": "learned"},
 }
 #: The arms evaluated with their planner too.

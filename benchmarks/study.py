@@ -221,6 +221,9 @@ STUDIES = {
     "hopper_ab9": _hopper_ab("hopper_ab9", "mbpo-raw"),
     # ... and MBPO's learner with the k5 arm's rollouts (arm mbpo-k5) from the start, to 30k.
     "hopper_ab10": _hopper_ab("hopper_ab10", "mbpo-k5", steps=30_000),
+    # ... and with MAAC's actor loss (H = 3, arm mbpo-k5-maac) on the same seeds: does the pathwise loss through the
+    # model keep what SAC's loss gets from MBPO's learner?
+    "hopper_ab11": _hopper_ab("hopper_ab11", "mbpo-k5-maac", steps=30_000),
     # hopper_ab8's two runs continued from their 20k checkpoints to 75k, where MBPO's published Hopper pace is known
     # (a PyTorch port of jannerm/mbpo: about 3100 at 75k), with MBPO's rollout-length schedule (1 until 35k, 6 at 75k;
     # the arm's, which the runs' first 20k, at a constant length of 1, were identical to).

@@ -944,6 +944,14 @@ def test_the_learner_ab_arms_change_only_what_they_name():
         ("mbpo-k5_0", 30_000),
         ("mbpo-k5_1", 30_000),
     ]
+    maac_loss = study.make_agent("mbpo-k5-maac", ENV, env, 0)
+    changed = {k: v for k, v in hyperparameters(maac_loss).items() if hyperparameters(k5).get(k) != v}
+    assert changed == {"horizon": 3, "actor_grad_clip_value": 5.0} and maac_loss.planner is None
+    assert (maac_loss.horizon, maac_loss.actor_grad_clip_value) == (3, 5.0) == (nll.horizon, nll.actor_grad_clip_value)
+    assert [(s.name, s.steps) for s in study.STUDIES["hopper_ab11"].runs] == [
+        ("mbpo-k5-maac_0", 30_000),
+        ("mbpo-k5-maac_1", 30_000),
+    ]
     continued = study.STUDIES["hopper_ab8_75k"].runs  # hopper_ab8's runs, continued: the same names and files
     assert [(s.name, s.steps) for s in continued] == [("mbpo_0", 75_000), ("mbpo_1", 75_000)]
     assert all(dict(s.overrides) == {"rollout_length": mbpo_arm.rollout_length} for s in continued)
