@@ -13,6 +13,8 @@ commit, checkpointed after every evaluation, resumed with one command, reported 
     python -m benchmarks.study run --env Hopper-v5 --arm sac --seed 0 --steps 100000   # a run outside any study
     python -m benchmarks.study start  --study hopper_ab8_75k    # again, on HEAD: the machine file keeps the old commit
     python -m benchmarks.study fork --study hopper_sac_long --from-study hopper --from-run sac_0   # go on longer
+    python -m benchmarks.study fork --study hopper_ab8_h3 --runs mbpo_0 --from-study hopper_ab8_75k --from-run mbpo_0 \
+        --from-pack pack.tar.xz   # from a pack (git show 3ef350f:benchmarks/results/resume/Hopper-v5_mbpo_0.tar.xz)
     python -m benchmarks.study start  --study halfcheetah_nobonus --jobs 1   # the pomp-nobonus arm, seeds 0-2
 
 Arms (all at the same evaluation protocol):
@@ -246,6 +248,29 @@ STUDIES = {
         "Hopper-v5",
         tuple(
             RunSpec("mbpo", seed, steps, tag="len1", overrides=(("rollout_length", 1),))
+            for seed, steps in ((0, 53_000), (1, 48_000))
+        ),
+        compile_updates="auto",
+    ),
+    # ... and the lift's other counterfactual: the same packs at 48k / 43k forked into MAAC's actor loss as POMP trains
+    # it (H = 3, the authors' clip 5.0) with MBPO's schedule (length 3 from the first refit), 5k steps as len1: does
+    # the pathwise loss through the model share the jump that SAC's loss (H = 1) made there? Forked with
+    # ``fork --from-pack`` from the packs in 3ef350f (see docs/results.md).
+    "hopper_ab8_h3": Study(
+        "hopper_ab8_h3",
+        "Hopper-v5",
+        tuple(
+            RunSpec(
+                "mbpo",
+                seed,
+                steps,
+                tag="h3",
+                overrides=(
+                    ("horizon", 3),
+                    ("actor_grad_clip_value", 5.0),
+                    ("rollout_length", ARM_KWARGS["mbpo"]["rollout_length"]),
+                ),
+            )
             for seed, steps in ((0, 53_000), (1, 48_000))
         ),
         compile_updates="auto",
@@ -528,6 +553,7 @@ def fork(source: RunPaths, target: RunPaths) -> None:
         raise SystemExit(f"{target.stem} exists already")
     t = int(meta["timestep"])
     target.checkpoints.mkdir(parents=True, exist_ok=True)
+    target.csv.parent.mkdir(parents=True, exist_ok=True)
     buffer = load_from_pkl(source.at(t, ".pkl"))
     stored = buffer.buffer_size if buffer.full else buffer.pos
     if buffer.full and (buffer.pos != 0 or t != buffer.buffer_size * buffer.n_envs):
@@ -800,8 +826,6 @@ def pack(study: Study, results: Path = RESULTS, checkpoints: Path | None = None,
 
 def unpack(study: Study, results: Path = RESULTS, checkpoints: Path | None = None) -> None:
     """Restore packed checkpoints that are newer than (or missing from) the checkpoint folder."""
-    import tarfile
-
     checkpoints = checkpoints or default_checkpoints()
     checkpoints.mkdir(parents=True, exist_ok=True)
     for spec in study.runs:
@@ -809,15 +833,44 @@ def unpack(study: Study, results: Path = RESULTS, checkpoints: Path | None = Non
         source = packs_dir(results) / f"{paths.stem}.tar.xz"
         if not source.exists():
             continue
-        with tarfile.open(source, "r:xz") as archive:
-            packed = json.loads(archive.extractfile(paths.meta.name).read())  # type: ignore[union-attr]
-            local = read_meta(paths)
-            if local is not None and int(local["timestep"]) >= int(packed["timestep"]):
-                continue
-            archive.extractall(checkpoints, filter="data")
-        buffer = checkpoints / paths.at(int(packed["timestep"]), ".pkl").name
-        buffer.write_bytes(restore_replay_buffer(buffer.read_bytes()))
-        print(f"unpacked {paths.stem} at t={packed['timestep']} from {source}")
+        local = read_meta(paths)
+        if local is not None and int(local["timestep"]) >= int(_packed_meta(source, paths)["timestep"]):
+            continue
+        t = _extract_pack(source, paths)
+        print(f"unpacked {paths.stem} at t={t} from {source}")
+
+
+def _packed_meta(pack_file: Path, paths: RunPaths) -> dict[str, Any]:
+    import tarfile
+
+    with tarfile.open(pack_file, "r:xz") as archive:
+        return json.loads(archive.extractfile(paths.meta.name).read())  # type: ignore[union-attr]
+
+
+def _extract_pack(pack_file: Path, paths: RunPaths) -> int:
+    """Extract ``paths``' packed checkpoint into its checkpoint folder (the replay buffer restored); its step."""
+    import tarfile
+
+    paths.checkpoints.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(pack_file, "r:xz") as archive:
+        archive.extractall(paths.checkpoints, filter="data")
+    t = int(read_meta(paths)["timestep"])  # type: ignore[index]
+    buffer = paths.at(t, ".pkl")
+    buffer.write_bytes(restore_replay_buffer(buffer.read_bytes()))
+    return t
+
+
+def fork_from_pack(pack_file: Path, env_id: str, source: RunSpec, target: RunPaths) -> None:
+    """
+    :func:`fork` from a packed checkpoint of ``source`` (a run of ``env_id``), e.g. an older pack from the history:
+    ``git show <commit>:benchmarks/results/resume/<stem>.tar.xz > pack.tar.xz`` (hopper_ab8_len1 forked so).
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = RunPaths(Path(tmp), Path(tmp) / "checkpoints", env_id, source)
+        _extract_pack(pack_file, paths)
+        fork(paths, target)
 
 
 def unfinished_runs(
@@ -989,6 +1042,7 @@ def parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--from-study", help="fork: the study whose run is forked into --study's first run")
     parser.add_argument("--from-run", help="fork: that run's name, e.g. sac_0")
+    parser.add_argument("--from-pack", type=Path, help="fork: from this pack of --from-run (not its checkpoints)")
     parser.add_argument("--runs", help="start/resume/lane: only these runs, e.g. 'sac_0,pomp_0' (default: all)")
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--checkpoints", type=Path, default=None)
@@ -1018,10 +1072,14 @@ def main(argv: list[str] | None = None) -> None:
         source_study = STUDIES[args.from_study]
         (source_spec,) = [r for r in source_study.runs if r.name == args.from_run]
         checkpoints = args.checkpoints or default_checkpoints()
-        fork(
-            RunPaths(args.results, checkpoints, source_study.env_id, source_spec),
-            RunPaths(args.results, checkpoints, study.env_id, study.runs[0]),
-        )
+        targets = [r for r in study.runs if not only or r.name in only]
+        if len(targets) != 1 or (only and len(only) != 1):
+            raise SystemExit(f"fork into one run: name it with --runs, one of {', '.join(r.name for r in study.runs)}")
+        target = RunPaths(args.results, checkpoints, study.env_id, targets[0])
+        if args.from_pack:
+            fork_from_pack(args.from_pack, source_study.env_id, source_spec, target)
+        else:
+            fork(RunPaths(args.results, checkpoints, source_study.env_id, source_spec), target)
     elif args.command == "lane":
         lane(study, args.results, args.checkpoints or default_checkpoints(), args.threads, only)
     else:

@@ -463,6 +463,35 @@ def test_pack_and_unpack_carry_an_unfinished_run_to_a_new_machine(runs, tmp_path
     assert not any(study.packs_dir(results).iterdir())
 
 
+def test_a_run_forked_from_a_pack_goes_on_with_its_overrides(runs, tmp_path):
+    """fork --from-pack (hopper_ab8_h3: a pack from the history) -> a tagged run that changes the actor's loss."""
+    results, checkpoints = copy_of(runs["A"], tmp_path)
+    source = study.RunSpec("pomp", 0, 400)
+    study.pack(study.Study("mini", ENV, (source,)), results, checkpoints)
+    pack_file = tmp_path / "old_pack.tar.xz"  # as `git show <commit>:benchmarks/results/resume/...` writes it
+    shutil.move(study.packs_dir(results) / f"{ENV}_pomp_0.tar.xz", pack_file)
+    new_results, new_checkpoints = tmp_path / "new" / "results", tmp_path / "new" / "checkpoints"
+    overrides = (("horizon", 1), ("actor_grad_clip_value", 2.0))
+    spec = study.RunSpec("pomp", 0, 400, tag="h1", buffer_size=5000, overrides=overrides)  # the tiny run's buffer
+    target = study.RunPaths(new_results, new_checkpoints, ENV, spec)
+    study.fork_from_pack(pack_file, ENV, source, target)
+    assert read_rows(target.csv) == read_rows(paths_of(runs["A"], "pomp").csv)[:4]  # its rows to 300 (two planner)
+    before, after = (
+        load_from_pkl(d / f"{stem}_resume_300.pkl")
+        for d, stem in ((checkpoints, f"{ENV}_pomp_0"), (new_checkpoints, target.stem))
+    )
+    nested_equal(vars(after), vars(before), "replay buffer")
+    protocol = dict(CASES["pomp"][3], n_eval=1, n_planner_eval=1, make=no_new_agent)
+    study.run(ENV, spec, new_results, new_checkpoints, **protocol)
+    model, meta, _ = latest_checkpoint(target, "pomp")
+    assert meta["forked_from"] == f"{ENV}_pomp_0" and meta["timestep"] == 400
+    assert (model.horizon, model.actor_grad_clip_value) == (1, 2.0)
+    assert meta["overrides"] == [[300, {"horizon": "1", "actor_grad_clip_value": "2.0"}]]
+    assert [int(r["timestep"]) for r in read_rows(target.csv) if r["decision"] == "policy"] == [100, 200, 300, 400]
+    with pytest.raises(SystemExit, match="fork into one run"):
+        study.main(["fork", "--study", "hopper_ab8_h3", "--from-study", "hopper_ab8_75k", "--from-run", "mbpo_0"])
+
+
 @pytest.mark.parametrize("steps", [240, 500])  # the ring partly filled, and wrapped (its newest row mid-array)
 def test_a_packed_replay_buffer_leaves_out_the_next_observations_and_restores_them_exactly(steps, tmp_path):
     """Packs keep a real buffer's next observations only where they are not the next row's observation."""
