@@ -1073,7 +1073,7 @@ def main(argv: list[str] | None = None) -> None:
         (source_spec,) = [r for r in source_study.runs if r.name == args.from_run]
         checkpoints = args.checkpoints or default_checkpoints()
         targets = [r for r in study.runs if not only or r.name in only]
-        if len(targets) != 1 or (only and len(only) != 1):
+        if len(targets) != 1:
             raise SystemExit(f"fork into one run: name it with --runs, one of {', '.join(r.name for r in study.runs)}")
         target = RunPaths(args.results, checkpoints, study.env_id, targets[0])
         if args.from_pack:
